@@ -1,0 +1,537 @@
+"""Scenario model: what a TOML scenario file says, loaded and validated in one pass.
+
+A scenario names a net (built-in or a `.net.xml` path), the simulation step, the seed, when an episode ends,
+the decision period N of Time-Period RL, the vehicles (SUMO-driven `target`s and `ego`s driven by our planner),
+the traffic rules (LTL text), the label parameters and the reward preset. The format is documented in
+`docs/scenarios.md`. Every problem found is reported at once as `FILE: field: message (got value)`.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field, fields, replace
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+from tprl_sumo import nets
+from tprl_sumo.errors import ScenarioError
+
+__all__ = [
+    "Scenario",
+    "VehicleSpec",
+    "EpisodeEnd",
+    "RuleSpec",
+    "LabelParams",
+    "RewardSpec",
+    "load",
+    "loads",
+    "SCENARIOS_DIR",
+    "REWARD_PRESETS",
+]
+
+SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+ROLES = ("target", "ego")
+REWARD_PRESETS = ("paper", "progress")
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle: who drives it, its size and dynamics, where and when it departs."""
+
+    id: str
+    role: str = "target"
+    route: tuple[str, ...] = ()  # edge ids of ONE lap (for loop=True) or of the whole trip
+    route_name: str | None = None  # the named route it came from, if any
+    loop: bool = True  # drive the route again and again (closed routes only)
+    depart_time: float = 0.0  # [s]
+    depart_speed: float = 0.0  # [m/s]
+    desired_speed: float = 0.278  # [m/s]
+    lane: int = 0  # depart lane index, 0 = rightmost
+    depart_pos: float = 0.0  # [m] along the first edge (front bumper)
+    length: float = 0.5  # [m]
+    width: float = 0.25  # [m]
+    wheelbase: float = 0.33  # [m]
+    min_gap: float = 0.1  # [m] SUMO standstill gap
+    max_steer: float = 0.5  # [rad]
+    max_steer_rate: float = 1.5  # [rad/s]
+    max_accel: float = 0.5  # [m/s^2]
+    max_decel: float = 1.0  # [m/s^2] comfortable braking
+    emergency_decel: float = 2.0  # [m/s^2] full braking
+    tau: float = 1.0  # [s] SUMO car-following headway (targets, and the ego under the `sumo` driver)
+    sumo_lane_changes: bool = False  # may SUMO change lanes for this vehicle (targets / `sumo` ego driver)
+    color: str = ""  # SUMO colour "r,g,b" (empty: by role)
+
+    @property
+    def is_ego(self) -> bool:
+        return self.role == "ego"
+
+
+@dataclass(frozen=True)
+class EpisodeEnd:
+    """An episode ends when every ego has driven `ego_laps` laps, or at `max_time`, whichever comes first."""
+
+    ego_laps: int | None = 5
+    max_time: float | None = None  # [s] simulated
+
+
+@dataclass(frozen=True)
+class RuleSpec:
+    """A traffic rule: LTL text over the label atoms, weighted in the reward."""
+
+    name: str
+    formula: str
+    weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class LabelParams:
+    """Parameters of the atomic propositions (see docs/rules.md for the definitions)."""
+
+    dense_radius: float = 1.5  # [m] r_dense: distance within which other vehicles count as "near"
+    dense_count: int = 1  # dense when at least this many other vehicles are within dense_radius
+    reaction_time: float = 0.3  # [s] safe distance: reaction time of the following vehicle
+    ego_decel: float = 1.0  # [m/s^2] safe distance: braking of the following vehicle (conservative)
+    other_decel: float = 2.0  # [m/s^2] safe distance: braking of the leading vehicle (its worst case)
+    min_safe_gap: float = 0.1  # [m] safe distance never below this
+    relation_range: float = 5.0  # [m] longitudinal range of in_front / behind / left / right / sd_*
+    lane_end_threshold: float = 1.0  # [m] a right lane ending within this counts as "no right lane"
+
+
+@dataclass(frozen=True)
+class RewardSpec:
+    """Reward preset: `paper` = rules only; `progress` adds a progress term [per m of route driven]."""
+
+    preset: str = "paper"
+    progress_weight: float = 0.0  # reward per metre of route progress (used by the `progress` preset)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Paths are absolute; routes are resolved to edge lists."""
+
+    name: str
+    path: Path | None
+    net: str  # built-in name or the path given
+    net_file: Path
+    step_length: float  # [s]
+    seed: int
+    episode: EpisodeEnd
+    decision_period: int  # N [sim steps]
+    vehicles: tuple[VehicleSpec, ...]
+    rules: tuple[RuleSpec, ...] = ()
+    labels: LabelParams = field(default_factory=LabelParams)
+    reward: RewardSpec = field(default_factory=RewardSpec)
+    routes: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    description: str = ""
+    sumo_args: tuple[str, ...] = ()
+
+    @property
+    def egos(self) -> tuple[VehicleSpec, ...]:
+        return tuple(v for v in self.vehicles if v.is_ego)
+
+    @property
+    def targets(self) -> tuple[VehicleSpec, ...]:
+        return tuple(v for v in self.vehicles if not v.is_ego)
+
+    def vehicle(self, vid: str) -> VehicleSpec:
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(f"no vehicle {vid!r} in scenario {self.name!r}; vehicles: {[v.id for v in self.vehicles]}")
+
+    def with_overrides(self, **changes: Any) -> "Scenario":
+        """A copy with top-level fields replaced (e.g. seed=3, episode=EpisodeEnd(...))."""
+        return replace(self, **changes)
+
+
+# ----------------------------------------------------------------------------------------------- validation
+_MISSING = object()
+
+
+class _Checker:
+    """Collects problems instead of stopping at the first one."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.problems: list[tuple[str, str]] = []
+
+    def err(self, where: str, msg: str) -> None:
+        self.problems.append((where, msg))
+
+    def take(self, table: dict, key: str, where: str, kind: str, default: Any = _MISSING, **rng: Any) -> Any:
+        """Pop `key` from `table`, check its type and range; on a problem record it and return the default."""
+        if key not in table:
+            if default is _MISSING:
+                self.err(f"{where}{key}", f"missing (expected {kind})")
+                return None
+            return default
+        value = table.pop(key)
+        ok, value = _coerce(value, kind)
+        if not ok:
+            self.err(f"{where}{key}", f"must be {kind} (got {value!r})")
+            return None if default is _MISSING else default
+        for op, bound in rng.items():
+            good = {
+                "gt": lambda v: v > bound,
+                "ge": lambda v: v >= bound,
+                "lt": lambda v: v < bound,
+                "le": lambda v: v <= bound,
+            }[op](value)
+            if not good:
+                sym = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}[op]
+                self.err(f"{where}{key}", f"must be {sym} {bound} (got {value!r})")
+                return None if default is _MISSING else default
+        return value
+
+    def unknown(self, table: dict, where: str, allowed: list[str]) -> None:
+        for key in table:
+            self.err(f"{where}{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _coerce(value: Any, kind: str) -> tuple[bool, Any]:
+    if kind == "a number":
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False, value
+        return True, float(value)
+    if kind == "an integer":
+        if isinstance(value, bool) or not isinstance(value, int):
+            return False, value
+        return True, value
+    if kind == "a boolean":
+        return isinstance(value, bool), value
+    if kind == "a string":
+        return isinstance(value, str), value
+    if kind == "a table":
+        return isinstance(value, dict), value
+    if kind == "a list":
+        return isinstance(value, list), value
+    if kind == "a string or a list of edge ids":
+        ok = isinstance(value, str) or (isinstance(value, list) and all(isinstance(x, str) for x in value))
+        return ok, value
+    raise AssertionError(kind)
+
+
+_VEHICLE_NUMBERS = {
+    # name: (kind, range) ; defaults come from VehicleSpec
+    "depart_time": ("a number", {"ge": 0.0}),
+    "depart_speed": ("a number", {"ge": 0.0}),
+    "desired_speed": ("a number", {"gt": 0.0}),
+    "depart_pos": ("a number", {"ge": 0.0}),
+    "length": ("a number", {"gt": 0.0}),
+    "width": ("a number", {"gt": 0.0}),
+    "wheelbase": ("a number", {"gt": 0.0}),
+    "min_gap": ("a number", {"ge": 0.0}),
+    "max_steer": ("a number", {"gt": 0.0, "lt": 1.5}),
+    "max_steer_rate": ("a number", {"gt": 0.0}),
+    "max_accel": ("a number", {"gt": 0.0}),
+    "max_decel": ("a number", {"gt": 0.0}),
+    "emergency_decel": ("a number", {"gt": 0.0}),
+    "tau": ("a number", {"gt": 0.0}),
+}
+_LABEL_FIELDS = {f.name: f for f in fields(LabelParams)}
+_VEHICLE_DEFAULTS = {f.name: f.default for f in fields(VehicleSpec)}
+
+
+@lru_cache(maxsize=16)
+def _read_net(net_file: str):
+    import sumolib
+
+    return sumolib.net.readNet(net_file, withInternal=True)
+
+
+def _resolve_net(ck: _Checker, raw: Any, base: Path) -> tuple[str, Path | None]:
+    if raw is None:
+        return "", None
+    builtin = nets.builtin_names()
+    if raw in builtin:
+        return raw, nets.net_path(raw)
+    p = Path(raw).expanduser()
+    if not p.is_absolute():
+        p = (base / p).resolve()
+    if not raw.endswith(".net.xml"):
+        ck.err("net", f"must be a built-in net ({', '.join(builtin)}) or a path to a .net.xml file (got {raw!r})")
+        return raw, None
+    if not p.is_file():
+        ck.err("net", f"file not found: {p} (got {raw!r})")
+        return raw, None
+    return raw, p
+
+
+def _check_route(ck: _Checker, where: str, edges: list[str], net, loop: bool) -> bool:
+    ok = True
+    for k, e in enumerate(edges):
+        if not net.hasEdge(e):
+            ck.err(f"{where}[{k}]", f"edge {e!r} is not in the net")
+            ok = False
+        elif net.getEdge(e).getFunction() == "internal":
+            ck.err(f"{where}[{k}]", f"edge {e!r} is a junction-internal edge; list normal edges only")
+            ok = False
+    if not ok:
+        return False
+    pairs = list(zip(edges, edges[1:]))
+    if loop:
+        pairs.append((edges[-1], edges[0]))
+    for k, (a, b) in enumerate(pairs):
+        if b not in {x.getID() for x in net.getEdge(a).getOutgoing()}:
+            what = "the last edge does not lead back to the first (loop = true)" if k == len(edges) - 1 else (
+                "route is disconnected"
+            )
+            ck.err(where, f"{what}: no connection {a!r} -> {b!r}")
+            ok = False
+    return ok
+
+
+def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None) -> Scenario:
+    """Parse and validate scenario TOML text. Raises `ScenarioError` listing every problem."""
+    shown = str(path)
+    base = base_dir if base_dir is not None else (Path(path).resolve().parent if path != "<string>" else Path.cwd())
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(shown, [("", f"not valid TOML: {exc}")]) from None
+    ck = _Checker(shown)
+
+    name = ck.take(raw, "name", "", "a string", default=Path(shown).stem)
+    description = ck.take(raw, "description", "", "a string", default="")
+    net_raw = ck.take(raw, "net", "", "a string")
+    step_length = ck.take(raw, "step_length", "", "a number", default=0.02, gt=0.0, le=1.0)
+    seed = ck.take(raw, "seed", "", "an integer", default=0, ge=0, lt=2**31)
+    period = ck.take(raw, "decision_period", "", "an integer", default=300, ge=1)
+    net_name, net_file = _resolve_net(ck, net_raw, base)
+
+    sumo_args: tuple[str, ...] = ()
+    sumo_tbl = ck.take(raw, "sumo", "", "a table", default={})
+    if sumo_tbl:
+        sumo_tbl = dict(sumo_tbl)
+        extra = ck.take(sumo_tbl, "extra_args", "sumo.", "a list", default=[])
+        if extra is not None:
+            if not all(isinstance(a, str) for a in extra):
+                ck.err("sumo.extra_args", f"must be a list of strings (got {extra!r})")
+            else:
+                sumo_args = tuple(extra)
+        ck.unknown(sumo_tbl, "sumo.", ["extra_args"])
+
+    # episode
+    ep = ck.take(raw, "episode", "", "a table", default={})
+    ep = dict(ep or {})
+    ego_laps = ck.take(ep, "ego_laps", "episode.", "an integer", default=None, ge=1)
+    max_time = ck.take(ep, "max_time", "episode.", "a number", default=None, gt=0.0)
+    ck.unknown(ep, "episode.", ["ego_laps", "max_time"])
+    if ego_laps is None and max_time is None:
+        ck.err("episode", "needs ego_laps and/or max_time (got neither)")
+    episode = EpisodeEnd(ego_laps=ego_laps, max_time=max_time)
+
+    net = None
+    if net_file is not None:
+        try:
+            net = _read_net(str(net_file))
+        except Exception as exc:  # sumolib raises assorted XML errors
+            ck.err("net", f"cannot read {net_file}: {exc}")
+
+    # named routes: the built-in net's, then the scenario's own [routes]
+    routes: dict[str, tuple[str, ...]] = {}
+    if net_name in nets.builtin_names():
+        routes.update({k: tuple(v) for k, v in nets.named_routes(net_name).items()})
+    rt = ck.take(raw, "routes", "", "a table", default={})
+    for rname, redges in dict(rt or {}).items():
+        if not (isinstance(redges, list) and redges and all(isinstance(e, str) for e in redges)):
+            ck.err(f"routes.{rname}", f"must be a non-empty list of edge ids (got {redges!r})")
+            continue
+        routes[rname] = tuple(redges)
+
+    # vehicles
+    vehicles: list[VehicleSpec] = []
+    vlist = ck.take(raw, "vehicles", "", "a list")
+    if vlist is not None and not vlist:
+        ck.err("vehicles", "needs at least one vehicle (got an empty list)")
+    seen: set[str] = set()
+    for i, vt in enumerate(vlist or []):
+        where = f"vehicles[{i}]."
+        if not isinstance(vt, dict):
+            ck.err(f"vehicles[{i}]", f"must be a table (got {vt!r})")
+            continue
+        vt = dict(vt)
+        vid = ck.take(vt, "id", where, "a string")
+        if vid is not None:
+            if not vid or any(c.isspace() for c in vid):
+                ck.err(f"{where}id", f"must be a non-empty id without spaces (got {vid!r})")
+            elif vid in seen:
+                ck.err(f"{where}id", f"duplicate vehicle id (got {vid!r})")
+            seen.add(vid)
+        role = ck.take(vt, "role", where, "a string", default="target")
+        if role is not None and role not in ROLES:
+            ck.err(f"{where}role", f"must be one of {', '.join(ROLES)} (got {role!r})")
+        loop = ck.take(vt, "loop", where, "a boolean", default=True)
+        lane = ck.take(vt, "lane", where, "an integer", default=0, ge=0)
+        sumo_lc = ck.take(vt, "sumo_lane_changes", where, "a boolean", default=role == "ego")
+        color = ck.take(vt, "color", where, "a string", default="")
+        nums = {}
+        for key, (kind, rng) in _VEHICLE_NUMBERS.items():
+            nums[key] = ck.take(vt, key, where, kind, default=_VEHICLE_DEFAULTS[key], **rng)
+        route_raw = ck.take(vt, "route", where, "a string or a list of edge ids")
+        route_name = None
+        edges: list[str] = []
+        if isinstance(route_raw, str):
+            route_name = route_raw
+            if route_raw not in routes:
+                ck.err(f"{where}route", f"unknown named route (known: {', '.join(sorted(routes)) or 'none'}) (got {route_raw!r})")
+            else:
+                edges = list(routes[route_raw])
+        elif isinstance(route_raw, list):
+            if not route_raw:
+                ck.err(f"{where}route", "must not be empty (got [])")
+            edges = list(route_raw)
+        ck.unknown(vt, where, ["id", "role", "route", "loop", "lane", "sumo_lane_changes", "color", *_VEHICLE_NUMBERS])
+        if net is not None and edges and loop is not None:
+            route_ok = _check_route(ck, f"{where}route", edges, net, bool(loop))
+            if route_ok:
+                first = net.getEdge(edges[0])
+                if lane is not None and lane >= first.getLaneNumber():
+                    ck.err(f"{where}lane", f"edge {edges[0]!r} has lanes 0..{first.getLaneNumber() - 1} (got {lane})")
+                if nums["depart_pos"] is not None and nums["depart_pos"] > first.getLength():
+                    ck.err(
+                        f"{where}depart_pos",
+                        f"must be <= the length of edge {edges[0]!r} ({first.getLength():.3f} m) (got {nums['depart_pos']})",
+                    )
+        if nums["depart_speed"] is not None and nums["desired_speed"] is not None and (
+            nums["depart_speed"] > nums["desired_speed"] + 1e-9
+        ):
+            ck.err(f"{where}depart_speed", f"must be <= desired_speed {nums['desired_speed']} (got {nums['depart_speed']})")
+        if nums["wheelbase"] is not None and nums["length"] is not None and nums["wheelbase"] >= nums["length"]:
+            ck.err(f"{where}wheelbase", f"must be < length {nums['length']} (got {nums['wheelbase']})")
+        if None in (vid, role, loop, lane, sumo_lc, color) or None in nums.values() or not edges:
+            continue
+        vehicles.append(
+            VehicleSpec(
+                id=vid, role=role, route=tuple(edges), route_name=route_name, loop=loop, lane=lane,
+                sumo_lane_changes=sumo_lc, color=color, **nums,
+            )
+        )
+    if vlist and all(isinstance(v, dict) for v in vlist) and len(vehicles) == len(vlist):
+        if not any(v.is_ego for v in vehicles):
+            ck.err("vehicles", "needs at least one vehicle with role = 'ego'")
+        _check_departures(ck, vehicles)
+
+    # rules
+    rules: list[RuleSpec] = []
+    rlist = ck.take(raw, "rules", "", "a list", default=[])
+    rule_names: set[str] = set()
+    for i, rtab in enumerate(rlist or []):
+        where = f"rules[{i}]."
+        if not isinstance(rtab, dict):
+            ck.err(f"rules[{i}]", f"must be a table (got {rtab!r})")
+            continue
+        rtab = dict(rtab)
+        rname = ck.take(rtab, "name", where, "a string")
+        formula = ck.take(rtab, "formula", where, "a string")
+        weight = ck.take(rtab, "weight", where, "a number", default=1.0, ge=0.0)
+        ck.unknown(rtab, where, ["name", "formula", "weight"])
+        if rname is not None:
+            if rname in rule_names:
+                ck.err(f"{where}name", f"duplicate rule name (got {rname!r})")
+            rule_names.add(rname)
+        if formula is not None:
+            msg = _formula_problem(formula)
+            if msg:
+                ck.err(f"{where}formula", msg)
+        if None not in (rname, formula, weight):
+            rules.append(RuleSpec(name=rname, formula=formula, weight=weight))
+
+    # labels
+    labels = LabelParams()
+    lt = ck.take(raw, "labels", "", "a table", default={})
+    if lt:
+        lt = dict(lt)
+        vals = {}
+        for key, f in _LABEL_FIELDS.items():
+            kind = "an integer" if f.type in ("int", int) else "a number"
+            rng = {"ge": 1} if kind == "an integer" else ({"ge": 0.0} if key in ("reaction_time", "min_safe_gap") else {"gt": 0.0})
+            vals[key] = ck.take(lt, key, "labels.", kind, default=f.default, **rng)
+        ck.unknown(lt, "labels.", list(_LABEL_FIELDS))
+        if None not in vals.values():
+            labels = LabelParams(**vals)
+
+    # reward
+    reward = RewardSpec()
+    rw = ck.take(raw, "reward", "", "a table", default={})
+    if rw:
+        rw = dict(rw)
+        preset = ck.take(rw, "preset", "reward.", "a string", default="paper")
+        if preset is not None and preset not in REWARD_PRESETS:
+            ck.err("reward.preset", f"must be one of {', '.join(REWARD_PRESETS)} (got {preset!r})")
+        default_w = 0.0 if preset == "paper" else 1.0
+        pw = ck.take(rw, "progress_weight", "reward.", "a number", default=default_w, ge=0.0)
+        ck.unknown(rw, "reward.", ["preset", "progress_weight"])
+        if preset in REWARD_PRESETS and pw is not None:
+            if preset == "paper" and pw != 0.0:
+                ck.err("reward.progress_weight", f"must be 0 with preset 'paper' (got {pw})")
+            reward = RewardSpec(preset=preset, progress_weight=pw)
+
+    ck.unknown(
+        raw, "",
+        ["name", "description", "net", "step_length", "seed", "decision_period", "episode", "vehicles", "rules",
+         "labels", "reward", "routes", "sumo"],
+    )
+    if ck.problems:
+        raise ScenarioError(shown, ck.problems)
+    return Scenario(
+        name=name, path=Path(path).resolve() if path != "<string>" else None, net=net_name, net_file=net_file,
+        step_length=step_length, seed=seed, episode=episode, decision_period=period, vehicles=tuple(vehicles),
+        rules=tuple(rules), labels=labels, reward=reward, routes=routes, description=description,
+        sumo_args=sumo_args,
+    )
+
+
+def _formula_problem(text: str) -> str | None:
+    """Parse an LTL rule with the rules package (a leaf module); the error text names the column."""
+    try:
+        from tprl_sumo.rules import KNOWN_ATOMS, FormulaError, parse
+    except ImportError:  # the rules package is optional for structural validation
+        return None
+    try:
+        parse(text, known_atoms=KNOWN_ATOMS)
+    except FormulaError as exc:
+        return f"{exc} (got {text!r})"
+    return None
+
+
+def _check_departures(ck: _Checker, vehicles: list[VehicleSpec]) -> None:
+    """Reject vehicles that would depart overlapping another one (same lane, bumpers closer than a length)."""
+    for i, a in enumerate(vehicles):
+        for j in range(i + 1, len(vehicles)):
+            b = vehicles[j]
+            if a.route[0] != b.route[0] or a.lane != b.lane:
+                continue
+            first, second = (a, b) if a.depart_time <= b.depart_time else (b, a)
+            # where the earlier one is when the later one departs (constant speed: a lower bound on its travel)
+            moved = first.depart_speed * (second.depart_time - first.depart_time)
+            gap = abs(first.depart_pos + moved - second.depart_pos)
+            need = max(first.length, second.length) + max(first.min_gap, second.min_gap)
+            if gap < need:
+                k = vehicles.index(second)
+                ck.err(
+                    f"vehicles[{k}].depart_pos",
+                    f"departs on top of {first.id!r}: bumper gap {gap:.3f} m at t={second.depart_time:g} s "
+                    f"is less than length + min_gap = {need:.3f} m (got {second.depart_pos})",
+                )
+
+
+def load(path: str | Path) -> Scenario:
+    """Load and validate a scenario file; a bare name (`oval_train`) is looked up in `scenarios/`."""
+    p = Path(path)
+    if not p.exists() and p.suffix == "" and (SCENARIOS_DIR / f"{p.name}.toml").is_file():
+        p = SCENARIOS_DIR / f"{p.name}.toml"
+    if not p.is_file():
+        raise ScenarioError(str(path), [("", "file not found")])
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(str(path), [("", f"cannot read: {exc}")]) from None
+    return loads(text, path=str(path), base_dir=p.resolve().parent)

@@ -1,0 +1,186 @@
+"""Frenet frame along a polyline: (x, y) <-> (s, d), vectorised with numpy.
+
+The reference line of a route is the centre line of its rightmost lane (lane 0), chained through the junction
+internal lanes; `s` is the arc length along it [m] and `d` the signed lateral offset [m], positive to the left
+(SUMO's `getLateralLanePosition` convention). On a closed loop `s` wraps modulo the lap length.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+
+import numpy as np
+
+__all__ = ["FrenetFrame"]
+
+
+class FrenetFrame:
+    """Arc-length parametrisation of a polyline, with projection and its inverse.
+
+    Args:
+        xy: (n, 2) polyline vertices [m]. Consecutive duplicates are dropped.
+        closed: the line is a loop; the last vertex connects back to the first and `s` wraps.
+    """
+
+    def __init__(self, xy: np.ndarray, closed: bool = False) -> None:
+        pts = np.asarray(xy, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+            raise ValueError(f"FrenetFrame needs an (n>=2, 2) polyline, got shape {pts.shape}")
+        keep = np.ones(len(pts), dtype=bool)
+        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
+        pts = pts[keep]
+        if closed and np.linalg.norm(pts[-1] - pts[0]) > 1e-9:
+            pts = np.vstack([pts, pts[:1]])
+        if len(pts) < 2:
+            raise ValueError("FrenetFrame polyline has fewer than 2 distinct points")
+        self.closed = closed
+        self.points = pts
+        self._a = pts[:-1]
+        seg = np.diff(pts, axis=0)
+        self._seg_len = np.linalg.norm(seg, axis=1)
+        self._dir = seg / self._seg_len[:, None]
+        self.s_nodes = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        self.length = float(self.s_nodes[-1])
+        self._heading_seg = np.arctan2(self._dir[:, 1], self._dir[:, 0])
+        # plain-Python copies for the scalar fast path (one vehicle per call, every simulation step)
+        self._py = (
+            self._a[:, 0].tolist(), self._a[:, 1].tolist(), self._dir[:, 0].tolist(), self._dir[:, 1].tolist(),
+            self._seg_len.tolist(), self.s_nodes.tolist(),
+        )
+
+    # ------------------------------------------------------------------ queries
+    def wrap(self, s: np.ndarray | float) -> np.ndarray | float:
+        """Map s into [0, length) on a loop; clip to [0, length] otherwise [m]."""
+        if self.closed:
+            return np.mod(s, self.length)
+        return np.clip(s, 0.0, self.length)
+
+    def signed_gap(self, s_from: np.ndarray | float, s_to: np.ndarray | float) -> np.ndarray | float:
+        """Longitudinal distance from `s_from` to `s_to` [m]; on a loop the shortest signed one."""
+        if isinstance(s_from, float) and isinstance(s_to, float):
+            ds = s_to - s_from
+            if self.closed:
+                ds = (ds + 0.5 * self.length) % self.length - 0.5 * self.length
+            return ds
+        ds = np.asarray(s_to, dtype=float) - np.asarray(s_from, dtype=float)
+        if self.closed:
+            ds = np.mod(ds + 0.5 * self.length, self.length) - 0.5 * self.length
+        return ds if np.ndim(ds) else float(ds)
+
+    def project_point(self, x: float, y: float, s_hint: float) -> tuple[float, float]:
+        """Scalar projection near `s_hint` (a local search over neighbouring segments) -> (s, d) [m].
+
+        About 20x cheaper than `project` for one point; used to track vehicles step by step. The search
+        re-centres until the closest segment is inside its window, so any hint on the right branch works.
+        """
+        ax, ay, ux, uy, ln, s0 = self._py
+        n = len(ax)
+        centre = bisect.bisect_right(s0, s_hint % self.length if self.closed else s_hint) - 1
+        centre = min(max(centre, 0), n - 1)
+        for _ in range(64):
+            best = (math.inf, 0, 0.0, 0.0)
+            for k in range(centre - 3, centre + 4):
+                if self.closed:
+                    j = k % n
+                elif 0 <= k < n:
+                    j = k
+                else:
+                    continue
+                rx, ry = x - ax[j], y - ay[j]
+                t = rx * ux[j] + ry * uy[j]
+                t = 0.0 if t < 0.0 else (ln[j] if t > ln[j] else t)
+                ex, ey = rx - t * ux[j], ry - t * uy[j]
+                dist2 = ex * ex + ey * ey
+                if dist2 < best[0] - 1e-15:
+                    best = (dist2, k, t, ux[j] * ry - uy[j] * rx)
+            if abs(best[1] - centre) < 3 or (not self.closed and best[1] in (0, n - 1)):
+                break
+            centre = best[1]
+        _, k, t, d = best
+        j = k % n if self.closed else k
+        s = s0[j] + t
+        if self.closed and s >= self.length:
+            s -= self.length
+        return s, d
+
+    def _segment(self, s: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self.s_nodes, s, side="right") - 1, 0, len(self._a) - 1)
+
+    def xy(self, s: np.ndarray | float, d: np.ndarray | float = 0.0) -> np.ndarray:
+        """Cartesian points at (s, d) [m]; shape (..., 2)."""
+        s = self.wrap(np.asarray(s, dtype=float))
+        d = np.asarray(d, dtype=float)
+        i = self._segment(s)
+        u = self._dir[i]
+        base = self._a[i] + u * (s - self.s_nodes[i])[..., None]
+        normal = np.stack([-u[..., 1], u[..., 0]], axis=-1)
+        return base + normal * d[..., None]
+
+    def heading(self, s: np.ndarray | float) -> np.ndarray | float:
+        """Tangent heading at s [rad, CCW from +x], piecewise constant per segment."""
+        out = self._heading_seg[self._segment(self.wrap(np.asarray(s, dtype=float)))]
+        return out if np.ndim(out) else float(out)
+
+    def curvature(self, s: np.ndarray | float, window: float = 0.2) -> np.ndarray | float:
+        """Signed curvature [1/m] from the heading change over +-window/2 around s (left turn > 0)."""
+        s = np.asarray(s, dtype=float)
+        h0 = self.heading(s - 0.5 * window)
+        h1 = self.heading(s + 0.5 * window)
+        out = np.angle(np.exp(1j * (np.asarray(h1) - np.asarray(h0)))) / window
+        return out if np.ndim(out) else float(out)
+
+    def project(
+        self,
+        x: np.ndarray | float,
+        y: np.ndarray | float,
+        s_hint: float | None = None,
+        window: float = 5.0,
+    ) -> tuple[np.ndarray | float, np.ndarray | float]:
+        """Closest-point projection of points onto the line: returns (s, d) [m].
+
+        With `s_hint`, only segments within +-window [m] of the hint are searched (cheap for long routes);
+        without it, all segments are.
+        """
+        px = np.asarray(x, dtype=float)
+        py = np.asarray(y, dtype=float)
+        scalar = px.ndim == 0 and py.ndim == 0
+        p = np.stack(np.broadcast_arrays(px, py), axis=-1).reshape(-1, 2)
+        if s_hint is None:
+            idx = np.arange(len(self._a))
+        else:
+            lo, hi = s_hint - window, s_hint + window
+            if self.closed:
+                lo_w, hi_w = lo % self.length, hi % self.length
+                s0 = self.s_nodes[:-1]
+                s1 = self.s_nodes[1:]
+                if hi - lo >= self.length:
+                    mask = np.ones(len(self._a), dtype=bool)
+                elif lo_w <= hi_w:
+                    mask = (s1 >= lo_w) & (s0 <= hi_w)
+                else:
+                    mask = (s1 >= lo_w) | (s0 <= hi_w)
+                idx = np.nonzero(mask)[0]
+            else:
+                i0 = self._segment(np.array(max(lo, 0.0)))
+                i1 = self._segment(np.array(min(hi, self.length)))
+                idx = np.arange(int(i0), int(i1) + 1)
+        a = self._a[idx]
+        u = self._dir[idx]
+        ln = self._seg_len[idx]
+        rel = p[:, None, :] - a[None, :, :]
+        t = np.clip(np.einsum("mnk,nk->mn", rel, u), 0.0, ln[None, :])
+        foot = a[None, :, :] + u[None, :, :] * t[..., None]
+        dist2 = np.sum((p[:, None, :] - foot) ** 2, axis=-1)
+        j = np.argmin(dist2, axis=1)
+        rows = np.arange(len(p))
+        seg = idx[j]
+        s = self.s_nodes[seg] + t[rows, j]
+        r = rel[rows, j]
+        d = u[j, 0] * r[:, 1] - u[j, 1] * r[:, 0]
+        if self.closed:
+            s = np.mod(s, self.length)
+        if scalar:
+            return float(s[0]), float(d[0])
+        shape = np.broadcast_shapes(px.shape, py.shape)
+        return s.reshape(shape), d.reshape(shape)

@@ -1,0 +1,300 @@
+"""The simulated world: a SUMO session, the scenario's vehicles in route coordinates, pluggable ego drivers.
+
+Each step: every departed ego's driver proposes its next pose (or lets SUMO drive); overridden poses go to SUMO
+with `moveToXY` (exact position, kept on the route) and `setPreviousSpeed`, so SUMO traffic reacts to them;
+SUMO steps; then every vehicle's state is read back and mapped to its route's Frenet frame (s, d), laps are
+counted from route progress, and collisions are checked by SUMO and by our own footprint overlap test.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from tprl_sumo.scenario import Scenario, VehicleSpec
+from tprl_sumo.sim.route import RouteGeometry, route_geometry
+from tprl_sumo.sim.session import SumoSession
+
+__all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "Pose", "CollisionEvent", "boxes_overlap"]
+
+MOVE_EXACT_ON_ROUTE = 3  # moveToXY keepRoute bits: 1 = map onto the route, 2 = keep the exact position
+
+
+@dataclass
+class Pose:
+    """An overridden vehicle pose for the next step: front-bumper centre [m], heading [rad, CCW from +x], speed."""
+
+    x: float
+    y: float
+    psi: float
+    speed: float
+
+
+class EgoDriver(Protocol):
+    """Drives one ego. `control` returns the pose for the next step, or None to let SUMO drive."""
+
+    name: str
+
+    def attach(self, world: "World", vid: str) -> None:
+        """Called once when the vehicle has departed (its state is valid)."""
+
+    def control(self, world: "World", vid: str) -> Pose | None:
+        """The pose the vehicle shall have after the coming step."""
+
+
+class SumoDriver:
+    """SUMO drives the ego with its own car-following and lane-change models (a baseline for authoring)."""
+
+    name = "sumo"
+
+    def attach(self, world: "World", vid: str) -> None:
+        spec = world.scenario.vehicle(vid)
+        # 0b011001010101 = SUMO default (1621); 0 = no lane changes at all (the vehicle keeps its lane)
+        world.traci.vehicle.setLaneChangeMode(vid, 1621 if spec.sumo_lane_changes else 0)
+
+    def control(self, world: "World", vid: str) -> Pose | None:
+        return None
+
+
+@dataclass
+class VehicleState:
+    """One vehicle as seen this step. Positions are the vehicle CENTRE unless named otherwise."""
+
+    id: str
+    spec: VehicleSpec
+    geometry: RouteGeometry
+    present: bool = False  # departed and not yet arrived
+    departed_at: float | None = None  # [s]
+    x: float = 0.0  # [m] centre
+    y: float = 0.0
+    psi: float = 0.0  # [rad] heading, CCW from +x
+    speed: float = 0.0  # [m/s]
+    accel: float = 0.0  # [m/s^2]
+    lane_id: str = ""
+    route_index: int = 0
+    s: float = 0.0  # [m] along the route's reference line (lane 0 centre), in [0, lap) for loops
+    d: float = 0.0  # [m] lateral offset from the reference line, + = left
+    lane: int = 0  # route lane index containing the centre (0 = rightmost)
+    progress: float = 0.0  # [m] route distance driven since departure
+    laps: int = 0  # completed laps (loop routes)
+    overridden: bool = False
+
+    @property
+    def role(self) -> str:
+        return self.spec.role
+
+    @property
+    def front_xy(self) -> tuple[float, float]:
+        h = 0.5 * self.spec.length
+        return self.x + h * math.cos(self.psi), self.y + h * math.sin(self.psi)
+
+
+@dataclass(frozen=True)
+class CollisionEvent:
+    """A collision that started this step, seen by SUMO (`source='sumo'`) or our footprint test (`'footprint'`)."""
+
+    time: float
+    a: str
+    b: str
+    source: str
+
+
+def _corners(x: float, y: float, psi: float, length: float, width: float) -> np.ndarray:
+    c, s = math.cos(psi), math.sin(psi)
+    hl, hw = 0.5 * length, 0.5 * width
+    local = np.array([[hl, hw], [hl, -hw], [-hl, -hw], [-hl, hw]])
+    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test of two convex quadrilaterals given as (4, 2) corner arrays."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
+        pa = a @ normals.T
+        pb = b @ normals.T
+        if np.any((pa.max(axis=0) < pb.min(axis=0)) | (pb.max(axis=0) < pa.min(axis=0))):
+            return False
+    return True
+
+
+class World:
+    """The scenario running in SUMO, with ego drivers.
+
+    Args:
+        scenario: validated scenario.
+        drivers: ego id -> driver; egos without one are driven by `SumoDriver`.
+        session: an existing session to use (else one is created; `fcd_file` / `gui` are passed to it).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        drivers: dict[str, EgoDriver] | None = None,
+        *,
+        gui: bool = False,
+        fcd_file: str | None = None,
+        extra_args: tuple[str, ...] = (),
+    ) -> None:
+        self.scenario = scenario
+        self.session = SumoSession(scenario, gui=gui, fcd_file=fcd_file, extra_args=extra_args)
+        self.traci = self.session.traci
+        self.drivers: dict[str, EgoDriver] = {}
+        for v in scenario.egos:
+            self.drivers[v.id] = (drivers or {}).get(v.id) or SumoDriver()
+        unknown = set(drivers or {}) - set(self.drivers)
+        if unknown:
+            raise ValueError(f"drivers given for vehicles that are not egos: {sorted(unknown)}")
+        self.states: dict[str, VehicleState] = {}
+        self.collisions: list[CollisionEvent] = []
+        self.teleports = 0
+        self._touching: set[tuple[str, str]] = set()
+        self._pending: dict[str, Pose] = {}
+        self.listeners: list = []  # callables(world) after every step (recorders, monitors)
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def reset(self, seed: int | None = None) -> None:
+        """Start (or reload) the scenario at t = 0."""
+        if self.session.is_open:
+            self.session.reload(seed)
+        else:
+            self.session.start(seed)
+        sc = self.scenario
+        self.states = {
+            v.id: VehicleState(id=v.id, spec=v, geometry=route_geometry(str(sc.net_file), v.route, v.loop))
+            for v in sc.vehicles
+        }
+        self.collisions = []
+        self.teleports = 0
+        self._touching = set()
+        self._pending = {}
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------------------- stepping
+    @property
+    def time(self) -> float:
+        return self.session.time
+
+    @property
+    def step_length(self) -> float:
+        return self.scenario.step_length
+
+    def step(self) -> list[CollisionEvent]:
+        """Advance one step; returns the collisions that started in it."""
+        tv = self.traci.vehicle
+        for vid, driver in self.drivers.items():
+            st = self.states[vid]
+            if not st.present:
+                continue
+            pose = driver.control(self, vid)
+            st.overridden = pose is not None
+            if pose is not None:
+                tv.moveToXY(vid, "", -1, pose.x, pose.y, 90.0 - math.degrees(pose.psi), MOVE_EXACT_ON_ROUTE)
+                tv.setPreviousSpeed(vid, max(pose.speed, 0.0))
+        self.session.step()
+        new = self._refresh()
+        for fn in self.listeners:
+            fn(self)
+        return new
+
+    def _refresh(self) -> list[CollisionEvent]:
+        tv = self.traci.vehicle
+        sim = self.traci.simulation
+        now = sim.getTime()
+        for vid in sim.getDepartedIDList():
+            if vid in self.states:
+                st = self.states[vid]
+                st.present = True
+                st.departed_at = now
+                self._read(st, first=True)
+                if vid in self.drivers:
+                    self.drivers[vid].attach(self, vid)
+        for vid in sim.getArrivedIDList():
+            if vid in self.states:
+                self.states[vid].present = False
+        for st in self.states.values():
+            if st.present and st.departed_at != now:
+                self._read(st, first=False)
+        self.teleports += sim.getStartingTeleportNumber()
+        return self._collisions(now)
+
+    def _read(self, st: VehicleState, first: bool) -> None:
+        tv = self.traci.vehicle
+        vid = st.id
+        fx, fy = tv.getPosition(vid)
+        st.psi = math.radians(90.0 - tv.getAngle(vid))
+        h = 0.5 * st.spec.length
+        st.x, st.y = fx - h * math.cos(st.psi), fy - h * math.sin(st.psi)
+        st.speed = tv.getSpeed(vid)
+        st.accel = tv.getAcceleration(vid)
+        st.lane_id = tv.getLaneID(vid)
+        st.route_index = tv.getRouteIndex(vid)
+        g = st.geometry
+        if first:
+            hint = g.edge_hint(st.route_index, tv.getLanePosition(vid) - h)
+            s, d = g.to_frenet(st.x, st.y, s_hint=hint)
+            st.progress = 0.0
+        else:
+            s, d = g.to_frenet(st.x, st.y, s_hint=st.s)
+            st.progress += g.frame.signed_gap(st.s, s) if g.closed else s - st.s
+        st.s, st.d = s, d
+        st.lane = g.lane_index(d)
+        if g.closed:
+            st.laps = int(math.floor(st.progress / g.length + 1e-9))
+
+    def _collisions(self, now: float) -> list[CollisionEvent]:
+        new: list[CollisionEvent] = []
+        touching: set[tuple[str, str]] = set()
+        for c in self.traci.simulation.getCollisions():
+            pair = tuple(sorted((c.collider, c.victim)))
+            touching.add(pair)
+            if pair not in self._touching:
+                new.append(CollisionEvent(now, pair[0], pair[1], "sumo"))
+        present = [s for s in self.states.values() if s.present]
+        for i, a in enumerate(present):
+            ca = None
+            for b in present[i + 1 :]:
+                if (a.x - b.x) ** 2 + (a.y - b.y) ** 2 > (a.spec.length + b.spec.length) ** 2:
+                    continue
+                ca = _corners(a.x, a.y, a.psi, a.spec.length, a.spec.width) if ca is None else ca
+                cb = _corners(b.x, b.y, b.psi, b.spec.length, b.spec.width)
+                if boxes_overlap(ca, cb):
+                    pair = tuple(sorted((a.id, b.id)))
+                    if pair not in touching and pair not in self._touching:
+                        new.append(CollisionEvent(now, pair[0], pair[1], "footprint"))
+                    touching.add(pair)
+        self._touching = touching
+        self.collisions.extend(new)
+        return new
+
+    # ----------------------------------------------------------------------------------------------- queries
+    @property
+    def egos(self) -> list[VehicleState]:
+        return [self.states[v.id] for v in self.scenario.egos]
+
+    def others(self, vid: str) -> list[VehicleState]:
+        """Present vehicles other than `vid`."""
+        return [s for k, s in self.states.items() if k != vid and s.present]
+
+    def egos_done(self) -> bool:
+        """Every ego has finished its laps (False while an ego has not departed)."""
+        laps = self.scenario.episode.ego_laps
+        if laps is None:
+            return False
+        return all(st.departed_at is not None and (st.laps >= laps or not st.present) for st in self.egos)
+
+    def episode_over(self) -> bool:
+        """Laps done for every ego, or max_time reached."""
+        mt = self.scenario.episode.max_time
+        return self.egos_done() or (mt is not None and self.time >= mt - 1e-9)

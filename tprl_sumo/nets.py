@@ -65,7 +65,7 @@ _FIXED_OPTIONS = [
     "--offset.disable-normalization", "true",
     "--no-turnarounds", "true",
     "--junctions.corner-detail", "8",
-    "--junctions.internal-link-detail", "12",
+    "--junctions.internal-link-detail", "30",
     "--tls.guess", "false",
 ]
 

@@ -104,6 +104,19 @@ class FrenetFrame:
             s -= self.length
         return s, d
 
+    def pose_at(self, s: float, d: float = 0.0) -> tuple[float, float, float]:
+        """Scalar (x, y, heading) at (s, d) [m, m, rad]: the fast path of `xy` + `heading` for one point."""
+        ax, ay, ux, uy, ln, s0 = self._py
+        if self.closed:
+            s = s % self.length
+        else:
+            s = 0.0 if s < 0.0 else (self.length if s > self.length else s)
+        j = bisect.bisect_right(s0, s) - 1
+        j = 0 if j < 0 else (len(ax) - 1 if j >= len(ax) else j)
+        t = s - s0[j]
+        cx, cy = ux[j], uy[j]
+        return ax[j] + cx * t - cy * d, ay[j] + cy * t + cx * d, math.atan2(cy, cx)
+
     def _segment(self, s: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(self.s_nodes, s, side="right") - 1, 0, len(self._a) - 1)
 

@@ -7,7 +7,6 @@ precision, collisions reported (not teleported), no teleports for waiting vehicl
 
 from __future__ import annotations
 
-import math
 import os
 import shutil
 import tempfile
@@ -17,8 +16,7 @@ from xml.sax.saxutils import quoteattr
 import sumo
 
 from tprl_sumo.errors import DisplayError, SimulationError
-from tprl_sumo.scenario import Scenario, VehicleSpec
-from tprl_sumo.sim.route import route_geometry
+from tprl_sumo.scenario import Scenario
 
 __all__ = ["SumoSession", "display_available", "sumo_binary"]
 
@@ -39,14 +37,9 @@ def display_available() -> bool:
     return bool(os.environ.get("DISPLAY"))
 
 
-def _loop_repetitions(sc: Scenario, spec: VehicleSpec, lap_len: float) -> int:
-    """How many laps to put in a looping vehicle's SUMO route so it never runs out before the episode ends."""
-    if sc.episode.max_time is not None:
-        horizon = sc.episode.max_time
-    else:
-        slowest = min(v.desired_speed for v in sc.vehicles)
-        horizon = (sc.episode.ego_laps or 1) * lap_len / slowest * 2.0 + max(v.depart_time for v in sc.vehicles)
-    return max(2, int(math.ceil(horizon * spec.desired_speed * 1.2 / lap_len)) + 2)
+#: laps in a looping vehicle's SUMO route. Kept short on purpose: moveToXY restricted to the route costs
+#: about 5 us per route edge, so the World appends one lap whenever a vehicle starts its second one.
+LOOP_LAPS_IN_ROUTE = 2
 
 
 def write_routes(sc: Scenario, path: Path) -> None:
@@ -63,8 +56,7 @@ def write_routes(sc: Scenario, path: Path) -> None:
         )
         edges = list(v.route)
         if v.loop:
-            lap = route_geometry(str(sc.net_file), v.route, True).length
-            edges = edges * _loop_repetitions(sc, v, lap)
+            edges = edges * LOOP_LAPS_IN_ROUTE  # the World extends the route by a lap as each lap starts
         lines.append(
             f'  <vehicle id={quoteattr(v.id)} type={quoteattr("vt_" + v.id)} depart="{v.depart_time:.3f}" '
             f'departLane="{v.lane}" departPos="{v.depart_pos}" departSpeed="{v.depart_speed}">'

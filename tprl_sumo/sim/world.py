@@ -16,7 +16,7 @@ import numpy as np
 
 from tprl_sumo.scenario import Scenario, VehicleSpec
 from tprl_sumo.sim.route import RouteGeometry, route_geometry
-from tprl_sumo.sim.session import SumoSession
+from tprl_sumo.sim.session import LOOP_LAPS_IN_ROUTE, SumoSession
 
 __all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "Pose", "CollisionEvent", "boxes_overlap"]
 
@@ -81,6 +81,7 @@ class VehicleState:
     progress: float = 0.0  # [m] route distance driven since departure
     laps: int = 0  # completed laps (loop routes)
     overridden: bool = False
+    route_end: int = 0  # length of the vehicle's SUMO route (loops are extended lap by lap)
 
     @property
     def role(self) -> str:
@@ -217,6 +218,7 @@ class World:
                 st = self.states[vid]
                 st.present = True
                 st.departed_at = now
+                st.route_end = len(st.spec.route) * (LOOP_LAPS_IN_ROUTE if st.spec.loop else 1)
                 self._read(st, first=True)
                 if vid in self.drivers:
                     self.drivers[vid].attach(self, vid)
@@ -240,6 +242,12 @@ class World:
         st.accel = tv.getAcceleration(vid)
         st.lane_id = tv.getLaneID(vid)
         st.route_index = tv.getRouteIndex(vid)
+        n_lap = len(st.spec.route)
+        if st.spec.loop and st.route_index >= st.route_end - n_lap:
+            # the last lap of the SUMO route started: replace what is left by two more laps (SUMO keeps the
+            # edges already passed, so indices stay lap-aligned: route_index % n_lap = position in the lap)
+            tv.setRoute(vid, list(st.spec.route) * LOOP_LAPS_IN_ROUTE)
+            st.route_end = st.route_index + n_lap * LOOP_LAPS_IN_ROUTE
         g = st.geometry
         if first:
             hint = g.edge_hint(st.route_index, tv.getLanePosition(vid) - h)

@@ -1,0 +1,213 @@
+"""`tprl` command line: parse arguments, call the library, print results. Bad input exits with status 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from tprl_sumo.errors import UserError
+
+__all__ = ["main", "build_parser"]
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= v < 2**31:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^31), got {text!r}")
+    return v
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=None, sort_keys=False))
+
+
+# ------------------------------------------------------------------------------------------------ commands
+def cmd_nets_build(args: argparse.Namespace) -> int:
+    from tprl_sumo import nets
+
+    if args.check:
+        differ = nets.diff_against_committed(args.names or None)
+        if differ:
+            print(f"nets differ from a fresh build: {', '.join(differ)} (run `tprl nets build`)")
+            return 1
+        print("all nets equal a fresh build")
+        return 0
+    if args.scale != 1.0 and args.out is None:
+        raise UserError("--scale other than 1 needs --out DIR (the committed model-scale nets are never overwritten)")
+    built = nets.build(args.names or None, scale=args.scale, out_dir=args.out)
+    for p in built:
+        print(p)
+    return 0
+
+
+def cmd_scenario_check(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.errors import ScenarioError
+
+    bad = 0
+    for f in args.files:
+        try:
+            sc = scenario.load(f)
+        except ScenarioError as exc:
+            bad += 1
+            for line in exc.lines():
+                print(line, file=sys.stderr)
+            continue
+        print(f"{f}: ok ({sc.name}: net {sc.net}, {len(sc.vehicles)} vehicles, {len(sc.rules)} rules)")
+    return 2 if bad else 0
+
+
+def _driver_factory(name: str, scenario) -> Callable | None:
+    if name == "sumo":
+        return None
+    if name == "override":
+        from tprl_sumo.sim.drivers import LaneKeepOverride
+
+        return lambda vid: LaneKeepOverride()
+    raise UserError(f"--ego-driver: unknown driver {name!r}")
+
+
+def cmd_scenario_run(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.sim.recording import prepare_record_dir
+    from tprl_sumo.sim.run import run_scenario
+
+    sc = scenario.load(args.file)
+    record = prepare_record_dir(args.record) if args.record else None
+    summary = run_scenario(
+        sc,
+        _driver_factory(args.ego_driver, sc),
+        duration=args.duration,
+        seed=args.seed,
+        record_dir=record,
+        progress=not args.json and not args.no_progress,
+        driver_name=args.ego_driver,
+    )
+    if args.json:
+        _print_json(summary)
+    else:
+        print(_format_summary(summary))
+        if record:
+            print(f"recording: {record}")
+    return 0
+
+
+def _format_summary(s: dict) -> str:
+    lines = [
+        f"scenario {s['scenario']} (seed {s['seed']}, ego driver {s['ego_driver']}): "
+        f"{s['sim_time_s']:.2f} sim s in {s['sim_steps']} steps, {s['wall_time_s']:.2f} s wall",
+    ]
+    for vid, v in s["vehicles"].items():
+        lines.append(f"  {vid:<12} {v['role']:<6} laps {v['laps']:>3}  distance {v['distance_m']:8.2f} m  "
+                     f"mean speed {v['mean_speed_mps']:.3f} m/s")
+    lines.append(f"  collisions {s['collisions']}  teleports {s['teleports']}  "
+                 f"episode complete {'yes' if s['episode_complete'] else 'no'}")
+    return "\n".join(lines)
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.sim.run import bench_sim
+
+    res = bench_sim(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats)
+    if args.json:
+        _print_json(res)
+    else:
+        for k, v in res.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.sim.run import run_scenario
+
+    sc = scenario.load(args.scenario)
+    print(f"tprl demo: running {sc.name} headless ({sc.description})")
+    summary = run_scenario(sc, None, seed=args.seed, progress=True, driver_name="sumo")
+    print(_format_summary(summary))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tprl", description="Rule-obeying lane-change agents on SUMO (TPRL).")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    d = sub.add_parser("demo", help="run the main job on defaults")
+    d.add_argument("--scenario", default="scenarios/oval_train.toml")
+    d.add_argument("--seed", type=_seed, default=None)
+    d.set_defaults(func=cmd_demo)
+
+    nets_p = sub.add_parser("nets", help="SUMO maps")
+    nets_sub = nets_p.add_subparsers(dest="nets_command", metavar="ACTION")
+    nets_sub.required = True
+    b = nets_sub.add_parser("build", help="regenerate the *.net.xml from the plain-XML sources with netconvert")
+    b.add_argument("names", nargs="*", help="built-in nets to build (default: all)")
+    b.add_argument("--scale", type=_positive_float, default=1.0,
+                   help="geometry and speed factor (e.g. 7 = full-size cars); needs --out")
+    b.add_argument("--out", type=Path, default=None, help="output directory for a scaled build")
+    b.add_argument("--check", action="store_true", help="only check that a fresh build equals the committed nets")
+    b.set_defaults(func=cmd_nets_build)
+
+    sc_p = sub.add_parser("scenario", help="check and run scenario files")
+    sc_sub = sc_p.add_subparsers(dest="scenario_command", metavar="ACTION")
+    sc_sub.required = True
+    c = sc_sub.add_parser("check", help="validate scenario files (all problems in one pass)")
+    c.add_argument("files", nargs="+")
+    c.set_defaults(func=cmd_scenario_check)
+    r = sc_sub.add_parser("run", help="run a scenario headless and print a summary")
+    r.add_argument("file")
+    r.add_argument("--ego-driver", choices=["sumo", "override"], default="sumo",
+                   help="sumo: SUMO drives the egos; override: our lane-keeping override sets their pose")
+    r.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds to run [s]")
+    r.add_argument("--seed", type=_seed, default=None)
+    r.add_argument("--record", type=Path, default=None, help="write a recording (steps.csv, fcd.xml) to DIR")
+    r.add_argument("--json", action="store_true", help="print one JSON object")
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(func=cmd_scenario_run)
+
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
+    bench_sub.required = True
+    bs = bench_sub.add_parser("sim", help="bare SUMO steps/s on the oval scenario (the ceiling)")
+    bs.add_argument("--scenario", default="scenarios/oval_train.toml")
+    bs.add_argument("--steps", type=int, default=20000)
+    bs.add_argument("--repeats", type=int, default=5)
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_bench_sim)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"tprl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tprl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Low-level ego driving: vehicle model, hybrid A* planner, MPC tracker, emergency brake."""

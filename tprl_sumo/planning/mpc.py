@@ -1,0 +1,894 @@
+"""Linear time-varying MPC tracking a reference with the kinematic bicycle, solved by OSQP.
+
+Why this shape: the tracker runs inside RL training at every control period, so nothing may be rebuilt per
+call. The QP (states and inputs over the horizon, sparse) is set up once with a fixed sparsity pattern; each
+:meth:`MPCTracker.solve` only recomputes the numbers -- the bicycle's discrete Jacobians along a nominal
+trajectory, the cost's rotation into the reference frame, the bounds -- writes them into OSQP's CSC data
+through a precomputed index map and calls ``update`` + ``solve`` warm-started from the shifted previous
+solution.
+
+Model: the exact discrete bicycle of :func:`tprl_sumo.planning.vehicle.step` (constant inputs over ``dt``
+move the rear axle on an arc), linearised at each stage about the nominal trajectory (the previous
+solution shifted by one control period, or the reference when there is none). The prediction therefore
+matches the simulation up to linearisation error only.
+
+Cost (sum over stages k = 1..H, the terminal stage weighted ``terminal_factor`` times more):
+``w_lat e_lat^2 + w_lon e_lon^2 + w_heading e_psi^2 + w_speed e_v^2`` with the position error resolved in
+the reference's frame, plus ``w_accel (a - a_ref)^2 + w_steer (delta - delta_ref)^2`` where ``a_ref``,
+``delta_ref`` are the feed-forward inputs implied by the reference (so curves are tracked without steady
+offset), plus ``w_steer_rate (delta_k - delta_{k-1})^2 / dt^2`` including the step from the steer applied now.
+
+Constraints: ``|delta| <= max_steer``, ``|delta_k - delta_{k-1}| <= max_steer_rate * dt`` (the first step
+from ``prev_steer`` uses the control period), ``-max_decel <= a <= max_accel``, ``0 <= v <= max_speed``.
+The speed upper bound is relaxed to what braking can reach when the car starts above ``max_speed``, so the QP
+is feasible for every finite state; non-finite input or a solver failure returns a safe fallback (the
+shifted previous plan, else braking) with a status that says so -- :meth:`MPCTracker.solve` does not raise
+on bad numbers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from tprl_sumo.planning.vehicle import VehicleParams, step, wrap_angle
+
+__all__ = [
+    "MPCConfig",
+    "MPCSolution",
+    "MPCTracker",
+    "PolylinePath",
+    "reference_from_trajectory",
+    "reference_from_path",
+    "bench_mpc",
+]
+
+FloatArray = NDArray[np.float64]
+NX, NU = 4, 2
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass
+class MPCConfig:
+    """Horizon, weights and solver settings of :class:`MPCTracker` (weights are per squared SI unit)."""
+
+    horizon: int = 20
+    """Number of prediction steps H."""
+    dt: float = 0.1
+    """Prediction step [s]; each predicted input is held this long."""
+    control_period: float | None = None
+    """Time between :meth:`MPCTracker.solve` calls [s]; ``None`` = ``dt``. Sets the first steer-rate bound
+    and how far the previous solution is shifted for the warm start."""
+    w_lat: float = 400.0
+    """Lateral (cross-reference) position error [1/m^2]."""
+    w_lon: float = 40.0
+    """Longitudinal (along-reference) position error [1/m^2]."""
+    w_heading: float = 20.0
+    """Heading error [1/rad^2]."""
+    w_speed: float = 10.0
+    """Speed error [s^2/m^2]."""
+    w_accel: float = 1.0
+    """Acceleration deviation from the reference's feed-forward [s^4/m^2]."""
+    w_steer: float = 1.0
+    """Steering deviation from the reference's feed-forward [1/rad^2]."""
+    w_steer_rate: float = 0.05
+    """Steering rate [s^2/rad^2]."""
+    terminal_factor: float = 3.0
+    """Multiplier of the state weights at the last stage."""
+    eps_abs: float = 1e-4
+    """OSQP absolute tolerance."""
+    eps_rel: float = 1e-4
+    """OSQP relative tolerance."""
+    max_iter: int = 400
+    """OSQP iteration cap; hitting it triggers the fallback."""
+    polish: bool = False
+    """OSQP solution polishing (off: it costs a second factorisation and the MPC does not need it)."""
+    warm_start: bool = True
+    """Warm-start OSQP from the shifted previous solution."""
+    check_termination: int = 5
+    """OSQP checks convergence every this many iterations."""
+    time_limit: float = 0.0
+    """OSQP wall-clock limit per solve [s]; 0 = none (tests must not depend on machine speed)."""
+    max_nominal_dev: tuple[float, float] = (0.3, 0.5)
+    """Largest (position [m], heading [rad]) gap between the state and the shifted previous solution for the
+    latter to be the linearisation point; otherwise the reference is used."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.horizon, int) or self.horizon < 2:
+            raise ValueError(f"MPCConfig.horizon must be an int >= 2, got {self.horizon!r}")
+        if not (self.dt > 0.0 and math.isfinite(self.dt)):
+            raise ValueError(f"MPCConfig.dt must be > 0 [s], got {self.dt!r}")
+        if self.control_period is not None and not (self.control_period > 0.0):
+            raise ValueError(f"MPCConfig.control_period must be > 0 [s] or None, got {self.control_period!r}")
+        for name in ("w_lat", "w_lon", "w_heading", "w_speed", "w_accel", "w_steer", "w_steer_rate",
+                     "terminal_factor"):
+            value = getattr(self, name)
+            if not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"MPCConfig.{name} must be a finite number >= 0, got {value!r}")
+        if self.w_accel <= 0.0 or self.w_steer + self.w_steer_rate <= 0.0:
+            raise ValueError(
+                "MPCConfig.w_accel and (w_steer + w_steer_rate) must be > 0 so the QP is strictly convex, "
+                f"got w_accel={self.w_accel!r}, w_steer={self.w_steer!r}, w_steer_rate={self.w_steer_rate!r}"
+            )
+        for name in ("eps_abs", "eps_rel"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"MPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"MPCConfig.max_iter must be an int >= 1, got {self.max_iter!r}")
+        if self.time_limit < 0.0:
+            raise ValueError(f"MPCConfig.time_limit must be >= 0 [s], got {self.time_limit!r}")
+
+    @property
+    def period(self) -> float:
+        """Effective control period [s]."""
+        return self.dt if self.control_period is None else float(self.control_period)
+
+
+@dataclass(frozen=True)
+class MPCSolution:
+    """Result of one :meth:`MPCTracker.solve`; apply ``accel``/``steer`` until the next solve."""
+
+    accel: float
+    """First acceleration to apply [m/s^2]."""
+    steer: float
+    """First steering angle to apply [rad]."""
+    inputs: FloatArray = field(repr=False)
+    """Planned inputs ``(H, 2)`` of ``[a, delta]``, ``inputs[k]`` held over ``[k dt, (k+1) dt)``."""
+    states: FloatArray = field(repr=False)
+    """Predicted states ``(H+1, 4)``, ``states[0]`` = the given state; heading continuous from it."""
+    status: str
+    """``'solved'``, ``'solved_inaccurate'``, or ``'fallback_shifted: <why>'`` / ``'fallback_brake: <why>'``."""
+    solve_ms: float
+    """Wall time of the call (assembly + solve) [ms]."""
+    iterations: int
+    """OSQP iterations (0 when OSQP was not run)."""
+
+    @property
+    def ok(self) -> bool:
+        """True if OSQP produced the inputs (not a fallback)."""
+        return not self.status.startswith("fallback")
+
+
+def _unwrap_near(psi: FloatArray, psi0: float) -> FloatArray:
+    """Headings made continuous (steps < pi), on the 2 pi branch whose first value is nearest ``psi0``."""
+    d = np.empty_like(psi)
+    d[0] = psi[0] + _TWO_PI * round((psi0 - psi[0]) / _TWO_PI)
+    steps = psi[1:] - psi[:-1]
+    d[1:] = steps - _TWO_PI * np.round(steps / _TWO_PI)
+    return np.cumsum(d)
+
+
+class MPCTracker:
+    """LTV-MPC on the kinematic bicycle; one instance per ego, set up once, then :meth:`solve` per period."""
+
+    def __init__(self, params: VehicleParams, config: MPCConfig | None = None) -> None:
+        self.params = params
+        self.config = config if config is not None else MPCConfig()
+        cfg = self.config
+        h = cfg.horizon
+        self._h = h
+        self._n = NX * (h + 1) + NU * h
+        self._iu0 = NX * (h + 1)  # index of u_0[0] in z
+        self._prev: tuple[FloatArray, FloatArray] | None = None  # last predicted states, inputs
+        self._fallback_age = 0  # consecutive fallbacks since the last good solve
+        self._build_problem()
+
+    # ------------------------------------------------------------------ set-up (once)
+    def _xi(self, k: int | NDArray[np.int_], i: int) -> NDArray[np.int_] | int:
+        return NX * k + i
+
+    def _ui(self, k: int | NDArray[np.int_], j: int) -> NDArray[np.int_] | int:
+        return self._iu0 + NU * k + j
+
+    def _build_problem(self) -> None:
+        cfg, prm, h = self.config, self.params, self._h
+        ks = np.arange(h)
+        k1 = np.arange(1, h + 1)
+
+        # ---- objective P (upper triangle). Fixed values except the (x, y) 2x2 blocks per stage.
+        p_rows: list[NDArray[np.int_]] = []
+        p_cols: list[NDArray[np.int_]] = []
+        p_vals: list[FloatArray] = []
+        stage_w = np.ones(h)
+        stage_w[-1] = cfg.terminal_factor
+        self._stage_w = stage_w
+        ix, iy = self._xi(k1, 0), self._xi(k1, 1)
+        # variable entries first, in a known order: (x,x), (x,y), (y,y) for k = 1..H
+        p_rows += [ix, ix, iy]
+        p_cols += [ix, iy, iy]
+        p_vals += [np.ones(h), np.ones(h), np.ones(h)]  # placeholders (non-zero: pattern tags)
+        n_var_p = 3 * h
+        p_rows += [self._xi(k1, 2), self._xi(k1, 3)]
+        p_cols += [self._xi(k1, 2), self._xi(k1, 3)]
+        p_vals += [2.0 * cfg.w_heading * stage_w, 2.0 * cfg.w_speed * stage_w]
+        ia, idl = self._ui(ks, 0), self._ui(ks, 1)
+        w_rate = cfg.w_steer_rate / cfg.dt**2  # penalty per squared steer increment [1/rad^2]
+        self._w_rate = w_rate
+        # steer: w_steer (d_k - d_ref)^2 + w_rate sum_k (d_k - d_{k-1})^2 with d_{-1} = prev_steer
+        diag_d = np.full(h, 2.0 * (cfg.w_steer + 2.0 * w_rate))
+        diag_d[-1] = 2.0 * (cfg.w_steer + w_rate)
+        p_rows += [ia, idl, idl[:-1]]
+        p_cols += [ia, idl, idl[1:]]
+        p_vals += [np.full(h, 2.0 * cfg.w_accel), diag_d, np.full(h - 1, -2.0 * w_rate)]
+        # x_0 is fixed by an equality; a tiny weight keeps P's diagonal populated (harmless, helps scaling).
+        i0 = np.arange(NX)
+        p_rows.append(i0)
+        p_cols.append(i0)
+        p_vals.append(np.full(NX, 1e-6))
+        rows, cols, vals = np.concatenate(p_rows), np.concatenate(p_cols), np.concatenate(p_vals)
+        P, p_perm = self._csc_with_map(rows, cols, self._n, self._n)
+        self._p_coo_vals = vals.copy()
+        self._p_perm = p_perm
+        self._p_var_pos = np.argsort(p_perm)[:n_var_p]  # CSC positions of the variable entries
+        self._Px = vals[p_perm].copy()
+
+        # ---- constraints A. Row blocks: x0 (4) | dynamics (4H) | input box (2H) | steer rate (H) | speed (H)
+        r_dyn0 = NX
+        r_box0 = r_dyn0 + NX * h
+        r_rate0 = r_box0 + NU * h
+        r_v0 = r_rate0 + h
+        m = r_v0 + h
+        self._m = m
+        self._rows = (r_dyn0, r_box0, r_rate0, r_v0)
+        a_rows: list[NDArray[np.int_]] = []
+        a_cols: list[NDArray[np.int_]] = []
+        a_vals: list[FloatArray] = []
+        # variable dynamics entries, (H, 11) in this order (row i of x_{k+1}, column of x_k / u_k):
+        # grouped by row so the affine offsets are three contiguous row sums (see solve)
+        self._jac_pattern = [  # (state row i, 'x' or 'u', column j)
+            (0, "x", 2), (0, "x", 3), (0, "u", 0), (0, "u", 1),
+            (1, "x", 2), (1, "x", 3), (1, "u", 0), (1, "u", 1),
+            (2, "x", 3), (2, "u", 0), (2, "u", 1),
+        ]
+        # column of [x, y, psi, v, a, delta] each Jacobian entry multiplies
+        self._jac_src = np.array([j if kind == "x" else NX + j for _, kind, j in self._jac_pattern])
+        var_r = np.empty((h, len(self._jac_pattern)), dtype=np.int64)
+        var_c = np.empty_like(var_r)
+        for e, (i, kind, j) in enumerate(self._jac_pattern):
+            var_r[:, e] = r_dyn0 + NX * ks + i
+            var_c[:, e] = self._xi(ks, j) if kind == "x" else self._ui(ks, j)
+        a_rows.append(var_r.ravel())
+        a_cols.append(var_c.ravel())
+        a_vals.append(np.ones(var_r.size))
+        n_var_a = var_r.size
+        # constant parts: x_0 identity; +I on x_{k+1}; -1 on x_k diagonal; -dt on v_k <- a_k
+        a_rows.append(np.arange(NX))
+        a_cols.append(np.arange(NX))
+        a_vals.append(np.ones(NX))
+        for i in range(NX):
+            a_rows += [r_dyn0 + NX * ks + i, r_dyn0 + NX * ks + i]
+            a_cols += [self._xi(ks + 1, i), self._xi(ks, i)]
+            a_vals += [np.ones(h), -np.ones(h)]
+        a_rows.append(r_dyn0 + NX * ks + 3)
+        a_cols.append(self._ui(ks, 0))
+        a_vals.append(np.full(h, -cfg.dt))
+        # input box
+        a_rows += [r_box0 + NU * ks, r_box0 + NU * ks + 1]
+        a_cols += [ia, idl]
+        a_vals += [np.ones(h), np.ones(h)]
+        # steer rate: row k = d_k - d_{k-1} (row 0 = d_0 alone, bounded around prev_steer)
+        a_rows += [r_rate0 + ks, r_rate0 + ks[1:]]
+        a_cols += [idl, idl[:-1]]
+        a_vals += [np.ones(h), -np.ones(h - 1)]
+        # speed v_1..v_H
+        a_rows.append(r_v0 + ks)
+        a_cols.append(self._xi(k1, 3))
+        a_vals.append(np.ones(h))
+        rows, cols, vals = np.concatenate(a_rows), np.concatenate(a_cols), np.concatenate(a_vals)
+        A, a_perm = self._csc_with_map(rows, cols, m, self._n)
+        self._a_var_pos = np.argsort(a_perm)[:n_var_a]
+        self._Ax = vals[a_perm].copy()
+
+        # ---- constant bounds
+        self._l = np.zeros(m)
+        self._u = np.zeros(m)
+        box_lo = np.tile([-prm.max_decel, -prm.max_steer], h)
+        box_hi = np.tile([prm.max_accel, prm.max_steer], h)
+        self._l[r_box0:r_rate0], self._u[r_box0:r_rate0] = box_lo, box_hi
+        dd = prm.max_steer_rate * cfg.dt
+        self._l[r_rate0 + 1:r_v0], self._u[r_rate0 + 1:r_v0] = -dd, dd
+        self._l[r_v0:] = 0.0
+        self._u[r_v0:] = prm.max_speed
+        self._q = np.zeros(self._n)
+        # linear-cost factors: q = factor * reference value
+        self._q_psi_v = -2.0 * np.column_stack([cfg.w_heading * stage_w, cfg.w_speed * stage_w])
+        self._q_u = np.array([-2.0 * cfg.w_accel, -2.0 * cfg.w_steer])
+        self._u_lo = np.array([-prm.max_decel, -prm.max_steer])
+        self._u_hi = np.array([prm.max_accel, prm.max_steer])
+
+        # Set up with a representative nominal (straight, half speed, slight steer) so every numeric entry
+        # is meaningful for OSQP's scaling; the first solve overwrites all of them.
+        nominal_x = np.zeros((h, NX))
+        nominal_x[:, 3] = 0.5 * prm.max_speed
+        nominal_x[:, 0] = nominal_x[:, 3] * cfg.dt * ks
+        nominal_u = np.zeros((h, NU))
+        nominal_u[:, 1] = 0.01
+        jac, _ = self._linearise(nominal_x, nominal_u)
+        self._Ax[self._a_var_pos] = -jac.ravel()
+        self._Px[self._p_var_pos] = self._pos_blocks(np.zeros(h)).ravel()
+        P.data[:] = self._Px
+        A.data[:] = self._Ax
+        settings: dict[str, object] = dict(
+            eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter, polishing=cfg.polish,
+            warm_starting=cfg.warm_start, check_termination=cfg.check_termination, verbose=False,
+        )
+        if cfg.time_limit > 0.0:  # OSQP rejects 0; its default is "no limit"
+            settings["time_limit"] = cfg.time_limit
+        self._solver = osqp.OSQP()
+        self._solver.setup(P, self._q, A, self._l, self._u, **settings)
+
+    @staticmethod
+    def _csc_with_map(rows: NDArray[np.int_], cols: NDArray[np.int_], m: int, n: int
+                      ) -> tuple[sp.csc_matrix, NDArray[np.int_]]:
+        """CSC matrix of the pattern and ``perm`` with ``csc.data == coo_values[perm]``.
+
+        The entries are tagged 1..nnz before conversion, so the tags read back from the CSC data are the
+        permutation; explicit zeros stay in the pattern (OSQP's update needs a fixed nnz).
+        """
+        tags = np.arange(1, rows.size + 1, dtype=float)
+        mat = sp.coo_matrix((tags, (rows, cols)), shape=(m, n)).tocsc()
+        mat.sort_indices()
+        if mat.nnz != rows.size:
+            raise AssertionError("duplicate entries in the MPC sparsity pattern")  # a bug in this module
+        perm = mat.data.astype(np.int64) - 1
+        return mat, perm
+
+    # ------------------------------------------------------------------ per call
+    def _linearise(self, xs: FloatArray, us: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Jacobian entries ``(H, 11)`` (order of ``_jac_pattern``) and exact next states ``(H, 4)``.
+
+        Discrete map of :func:`~tprl_sumo.planning.vehicle.step` without the stop clamp (the QP keeps
+        ``v >= 0``): ``s = v dt + a dt^2/2``, ``kappa = tan(delta)/L``, ``th = kappa s / 2``,
+        ``x+ = x + s g(th) cos(psi + th)``, ``y+ = y + s g(th) sin(psi + th)``, ``psi+ = psi + 2 th``,
+        ``v+ = v + a dt`` with ``g = sin(th)/th``.
+        """
+        dt, wb = self.config.dt, self.params.wheelbase
+        psi, v = xs[:, 2], xs[:, 3]
+        a, d = us[:, 0], us[:, 1]
+        s = v * dt + 0.5 * a * dt * dt
+        tan_d = np.tan(d)
+        kap = tan_d / wb
+        th = 0.5 * kap * s
+        th2 = th * th
+        if float(np.max(np.abs(th))) < 0.2:  # always, for the model cars: |th| <= 0.09 at max steer, 1 m/s
+            g = 1.0 - th2 * (1.0 / 6.0 - th2 / 120.0)  # sin(th)/th, error < 2e-8
+            dg = th * (th2 / 30.0 - 1.0 / 3.0)  # g'(th), error < 4e-7
+        else:
+            small = np.abs(th) < 1e-4
+            th_safe = np.where(small, 1.0, th)
+            g = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th_safe)
+            dg = np.where(small, -th / 3.0, (np.cos(th) - g) / th_safe)
+        mid = psi + th
+        c, sn = np.cos(mid), np.sin(mid)
+        sg = s * g
+        dth_x = s * (dg * c - g * sn)  # d x+ / d th
+        dth_y = s * (dg * sn + g * c)
+        ds_x = g * c + dth_x * 0.5 * kap  # d x+ / d s
+        ds_y = g * sn + dth_y * 0.5 * kap
+        dk_th = 0.5 * s * (1.0 + tan_d * tan_d) / wb  # d th / d delta
+        jac = np.empty((xs.shape[0], 11))
+        jac[:, 0] = -sg * sn  # x+/psi
+        jac[:, 1] = ds_x * dt  # x+/v
+        jac[:, 2] = ds_x * (0.5 * dt * dt)  # x+/a
+        jac[:, 3] = dth_x * dk_th  # x+/delta
+        jac[:, 4] = sg * c  # y+/psi
+        jac[:, 5] = ds_y * dt  # y+/v
+        jac[:, 6] = ds_y * (0.5 * dt * dt)  # y+/a
+        jac[:, 7] = dth_y * dk_th  # y+/delta
+        jac[:, 8] = kap * dt  # psi+/v
+        jac[:, 9] = kap * (0.5 * dt * dt)  # psi+/a
+        jac[:, 10] = 2.0 * dk_th  # psi+/delta
+        nxt = np.empty_like(xs)
+        nxt[:, 0] = xs[:, 0] + sg * c
+        nxt[:, 1] = xs[:, 1] + sg * sn
+        nxt[:, 2] = psi + 2.0 * th
+        nxt[:, 3] = v + a * dt
+        return jac, nxt
+
+    def _pos_blocks(self, psi_ref: FloatArray) -> FloatArray:
+        """P entries ``(3, H)`` = 2 R^T diag(w_lon, w_lat) R per stage: (x,x), (x,y), (y,y)."""
+        cfg = self.config
+        c, s = np.cos(psi_ref), np.sin(psi_ref)
+        w = 2.0 * self._stage_w
+        return np.stack([
+            w * (cfg.w_lon * c * c + cfg.w_lat * s * s),
+            w * ((cfg.w_lon - cfg.w_lat) * c * s),
+            w * (cfg.w_lon * s * s + cfg.w_lat * c * c),
+        ])
+
+    def reset(self) -> None:
+        """Forget the previous solution (new episode, teleport): the next solve linearises about the reference."""
+        self._prev = None
+        self._fallback_age = 0
+
+    def _reference_inputs(self, ref: FloatArray) -> FloatArray:
+        """Feed-forward ``[a, delta]`` ``(H, 2)`` implied by consecutive reference samples."""
+        prm, dt = self.params, self.config.dt
+        dp = ref[1:, :2] - ref[:-1, :2]
+        ds = np.hypot(dp[:, 0], dp[:, 1])
+        dpsi = ref[1:, 2] - ref[:-1, 2]
+        kap = np.where(ds > 1e-6, dpsi / np.maximum(ds, 1e-6), 0.0)
+        u = np.empty((self._h, NU))
+        # (np.minimum/np.maximum: np.clip costs ~5x more on tiny arrays)
+        u[:, 0] = np.minimum(np.maximum((ref[1:, 3] - ref[:-1, 3]) / dt, -prm.max_decel), prm.max_accel)
+        u[:, 1] = np.minimum(np.maximum(np.arctan(prm.wheelbase * kap), -prm.max_steer), prm.max_steer)
+        return u
+
+    def _shifted_previous(self, psi0: float) -> tuple[FloatArray, FloatArray] | None:
+        """Previous predicted states ``(H+1, 4)`` and inputs ``(H, 2)`` shifted by one control period."""
+        if self._prev is None:
+            return None
+        states, inputs = self._prev
+        h = self._h
+        shift = self.config.period / self.config.dt
+        # extend by one linearly extrapolated state (only a linearisation point: exactness not needed)
+        ext_s = np.concatenate([states, 2.0 * states[-1:] - states[-2:-1]])
+        ext_u = np.concatenate([inputs, inputs[-1:]])
+        if shift == 1.0:  # the usual case, control period = dt
+            xs, us = ext_s[1:], ext_u[1:]
+        else:
+            t = np.arange(h + 1) + shift
+            i0 = np.minimum(np.floor(t).astype(np.int64), h)
+            frac = (t - i0)[:, None]
+            i1 = np.minimum(i0 + 1, h + 1)
+            xs = (1.0 - frac) * ext_s[i0] + frac * ext_s[i1]
+            us = ext_u[i0[:h]]
+        # bring the headings to the branch of the current state
+        turns = round((psi0 - xs[0, 2]) / _TWO_PI)
+        if turns:
+            xs = xs.copy()
+            xs[:, 2] += _TWO_PI * turns
+        return xs, us
+
+    def solve(self, state: ArrayLike, reference: ArrayLike, prev_steer: float = 0.0) -> MPCSolution:
+        """Optimal inputs from ``state`` [x, y, psi, v] tracking ``reference`` ``(H+1, 4)``.
+
+        ``reference[k]`` is the desired rear-axle state at ``t0 + k dt`` (``reference[0]`` at now); its
+        headings are unwrapped relative to the state's, so references crossing +-pi are fine.
+        ``prev_steer`` [rad] is the steering angle applied right now (for the steer-rate limit).
+        Raises ``ValueError`` only for wrong shapes (a programming error); bad numbers give a fallback.
+        """
+        t_start = time.perf_counter()
+        cfg, prm, h = self.config, self.params, self._h
+        x0 = np.array(state, dtype=float).reshape(-1)
+        ref = np.array(reference, dtype=float)
+        if x0.shape != (NX,):
+            raise ValueError(f"state must have shape (4,) [x, y, psi, v], got {np.shape(state)!r}")
+        if ref.shape != (h + 1, NX):
+            raise ValueError(f"reference must have shape (H+1, 4) = ({h + 1}, 4), got {ref.shape!r}")
+        prev = float(prev_steer)
+        prev = min(max(prev, -prm.max_steer), prm.max_steer) if math.isfinite(prev) else 0.0
+        if not math.isfinite(float(x0.sum()) + float(ref.sum())):  # any nan/inf makes the sum non-finite
+            return self._fallback(x0, prev, "non-finite state or reference", t_start)
+        x0[3] = max(x0[3], 0.0)
+
+        # heading continuity: unwrap the reference, then put it on the state's branch
+        ref[:, 2] = _unwrap_near(ref[:, 2], x0[2])
+        u_ref = self._reference_inputs(ref)
+
+        # nominal trajectory for the linearisation
+        shifted = self._shifted_previous(x0[2]) if cfg.warm_start else None
+        if shifted is not None:
+            dev_p, dev_psi = cfg.max_nominal_dev
+            gap = shifted[0][0] - x0
+            if math.hypot(gap[0], gap[1]) > dev_p or abs(gap[2]) > dev_psi:
+                shifted = None
+        if shifted is not None:
+            xs_nom, us_nom = shifted
+            z_warm = np.concatenate([xs_nom.ravel(), us_nom.ravel()])
+        else:
+            xs_nom, us_nom = ref, u_ref
+            z_warm = None
+        jac, nxt = self._linearise(xs_nom[:h], us_nom)
+
+        # dynamics rows: x_{k+1} - A_k x_k - B_k u_k = f(xbar_k, ubar_k) - A_k xbar_k - B_k ubar_k
+        # (the identity part of A_k and the constant v+ = v + a dt row are folded in below)
+        xu = np.concatenate([xs_nom[:h], us_nom], axis=1)
+        off = nxt - xu[:, :NX]
+        off[:, :3] -= np.add.reduceat(jac * xu[:, self._jac_src], [0, 4, 8], axis=1)
+        off[:, 3] -= cfg.dt * us_nom[:, 0]
+        self._Ax[self._a_var_pos] = -jac.ravel()
+
+        r_dyn0, r_box0, r_rate0, r_v0 = self._rows
+        lo, hi = self._l, self._u
+        lo[:NX] = x0
+        hi[:NX] = x0
+        lo[r_dyn0:r_box0] = off.ravel()
+        hi[r_dyn0:r_box0] = lo[r_dyn0:r_box0]
+        dd0 = prm.max_steer_rate * cfg.period
+        lo[r_rate0] = prev - dd0
+        hi[r_rate0] = prev + dd0
+        # above max_speed (e.g. handed over fast), allow what comfortable braking can reach
+        hi[r_v0:] = np.maximum(prm.max_speed, x0[3] - prm.max_decel * cfg.dt * np.arange(1, h + 1))
+
+        # cost: stage k = 1..H on x_k, inputs on u_k
+        pr = ref[1:]
+        blocks = self._pos_blocks(pr[:, 2])
+        self._Px[self._p_var_pos] = blocks.ravel()
+        q = self._q
+        qx = q[NX:self._iu0].reshape(h, NX)  # views into q
+        qx[:, 0] = -(blocks[0] * pr[:, 0] + blocks[1] * pr[:, 1])
+        qx[:, 1] = -(blocks[1] * pr[:, 0] + blocks[2] * pr[:, 1])
+        np.multiply(self._q_psi_v, pr[:, 2:], out=qx[:, 2:])
+        np.multiply(self._q_u, u_ref, out=q[self._iu0:].reshape(h, NU))
+        q[self._iu0 + 1] -= 2.0 * self._w_rate * prev
+
+        solver = self._solver
+        solver.update(q=q, l=lo, u=hi, Px=self._Px, Ax=self._Ax)
+        if z_warm is not None:
+            solver.warm_start(x=z_warm)
+        try:
+            res = solver.solve(raise_error=False)
+        except Exception as exc:  # noqa: BLE001 - the control loop must never die on a solver error
+            return self._fallback(x0, prev, f"OSQP raised {type(exc).__name__}: {exc}", t_start)
+        status = str(res.info.status)
+        iters = int(res.info.iter)
+        z = res.x
+        if status not in ("solved", "solved inaccurate") or z is None or not np.all(np.isfinite(z)):
+            return self._fallback(x0, prev, f"OSQP status '{status}'", t_start, iters)
+        states = z[:self._iu0].reshape(h + 1, NX).copy()
+        inputs = z[self._iu0:].reshape(h, NU).copy()
+        # OSQP meets the constraints to eps: clip so the applied input is strictly within the limits
+        np.minimum(np.maximum(inputs, self._u_lo, out=inputs), self._u_hi, out=inputs)
+        inputs[0, 1] = min(max(inputs[0, 1], prev - dd0), prev + dd0)
+        states[0] = x0
+        self._prev = (states, inputs)
+        self._fallback_age = 0
+        return MPCSolution(
+            accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states,
+            status="solved" if status == "solved" else "solved_inaccurate",
+            solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters,
+        )
+
+    def _fallback(self, x0: FloatArray, prev: float, why: str, t_start: float, iters: int = 0) -> MPCSolution:
+        """Safe inputs when OSQP cannot be trusted: the rest of the previous plan if any, else braking.
+
+        The previous plan is consumed one period per consecutive fallback and used for at most half the
+        horizon (its tail is the least reliable); after that, or without a plan, the car brakes
+        comfortably while holding its steering (it keeps following the curve it is on).
+        """
+        prm, cfg, h = self.params, self.config, self._h
+        dd0 = prm.max_steer_rate * cfg.period
+        finite_state = bool(np.all(np.isfinite(x0)))
+        self._fallback_age += 1
+        shifted = None
+        if self._prev is not None and finite_state and self._fallback_age * cfg.period <= 0.5 * h * cfg.dt:
+            shifted = self._shifted_previous(float(x0[2]))
+        if shifted is not None:
+            inputs = shifted[1].copy()
+            kind = "fallback_shifted"
+            self._prev = (shifted[0], inputs.copy())
+        else:
+            self._prev = None
+            inputs = np.empty((h, NU))
+            inputs[:, 0] = -prm.max_decel
+            inputs[:, 1] = prev
+            kind = "fallback_brake"
+        inputs[0, 1] = min(max(inputs[0, 1], prev - dd0), prev + dd0)
+        np.clip(inputs[:, 1], -prm.max_steer, prm.max_steer, out=inputs[:, 1])
+        np.clip(inputs[:, 0], -prm.max_decel, prm.max_accel, out=inputs[:, 0])
+        if finite_state:
+            states = np.empty((h + 1, NX))
+            states[0] = x0
+            for k in range(h):
+                states[k + 1] = step(states[k], inputs[k, 0], inputs[k, 1], cfg.dt, prm)
+        else:
+            states = np.full((h + 1, NX), np.nan)
+        return MPCSolution(
+            accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states,
+            status=f"{kind}: {why}", solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters,
+        )
+
+
+# ---------------------------------------------------------------------- references
+
+
+class PolylinePath:
+    """A lane centre (or any path) as a polyline, sampled and projected by arc length.
+
+    Headings at the vertices bisect the adjacent segments and are interpolated linearly in arc length, so a
+    finely sampled curve gives a continuous tangent (a plain polyline's heading would jump at each vertex and
+    make the MPC's heading term chatter). Beyond either end the path continues straight.
+    """
+
+    def __init__(self, xy: ArrayLike) -> None:
+        pts = np.asarray(xy, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise ValueError(f"path_xy must have shape (n, 2), got {pts.shape!r}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("path_xy contains non-finite values")
+        keep = np.ones(len(pts), dtype=bool)
+        keep[1:] = np.hypot(*(pts[1:] - pts[:-1]).T) > 1e-9  # drop repeated points
+        pts = pts[keep]
+        if len(pts) < 2:
+            raise ValueError("path_xy needs at least 2 distinct points")
+        self.xy = pts
+        self.seg = pts[1:] - pts[:-1]
+        self.seg_len = np.hypot(self.seg[:, 0], self.seg[:, 1])
+        self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        seg_psi = np.unwrap(np.arctan2(self.seg[:, 1], self.seg[:, 0]))
+        vertex_psi = np.empty(len(pts))
+        vertex_psi[0], vertex_psi[-1] = seg_psi[0], seg_psi[-1]
+        vertex_psi[1:-1] = 0.5 * (seg_psi[:-1] + seg_psi[1:])
+        self.vertex_psi = vertex_psi
+
+    @property
+    def length(self) -> float:
+        """Total arc length [m]."""
+        return float(self.s[-1])
+
+    def sample(self, s: ArrayLike) -> FloatArray:
+        """Poses ``(..., 3)`` ``[x, y, psi]`` at arc lengths ``s`` [m] (extrapolated straight off the ends)."""
+        s_arr = np.asarray(s, dtype=float)
+        idx = np.clip(np.searchsorted(self.s, s_arr, side="right") - 1, 0, len(self.seg_len) - 1)
+        w = (s_arr - self.s[idx]) / self.seg_len[idx]  # unclipped on the end segments: straight extrapolation
+        out = np.empty(s_arr.shape + (3,))
+        out[..., 0] = self.xy[idx, 0] + w * self.seg[idx, 0]
+        out[..., 1] = self.xy[idx, 1] + w * self.seg[idx, 1]
+        wc = np.clip(w, 0.0, 1.0)
+        out[..., 2] = self.vertex_psi[idx] + wc * (self.vertex_psi[idx + 1] - self.vertex_psi[idx])
+        return out
+
+    def project(self, xy: ArrayLike) -> tuple[FloatArray | float, FloatArray | float]:
+        """Arc length ``s`` [m] of the closest path point and signed lateral offset ``d`` [m] (+ = left).
+
+        Points before the start or past the end project onto the straight extensions (``s < 0`` or
+        ``s > length``). Brute force over all segments: fine for lane-length polylines (hundreds of points).
+        """
+        p = np.asarray(xy, dtype=float)
+        scalar = p.ndim == 1
+        p2 = p.reshape(-1, 2)
+        rel = p2[:, None, :] - self.xy[None, :-1, :]  # (m, nseg, 2)
+        t = np.einsum("mkj,kj->mk", rel, self.seg) / (self.seg_len**2)
+        t[:, 1:] = np.maximum(t[:, 1:], 0.0)
+        t[:, :-1] = np.minimum(t[:, :-1], 1.0)
+        foot = self.xy[None, :-1, :] + t[..., None] * self.seg[None]
+        diff = p2[:, None, :] - foot
+        dist2 = np.einsum("mkj,mkj->mk", diff, diff)
+        k = np.argmin(dist2, axis=1)
+        rows = np.arange(len(p2))
+        s_out = self.s[k] + t[rows, k] * self.seg_len[k]
+        cross = self.seg[k, 0] * diff[rows, k, 1] - self.seg[k, 1] * diff[rows, k, 0]
+        d_out = np.sign(cross) * np.sqrt(dist2[rows, k])
+        if scalar:
+            return float(s_out[0]), float(d_out[0])
+        return s_out.reshape(p.shape[:-1]), d_out.reshape(p.shape[:-1])
+
+
+def reference_from_path(
+    path: PolylinePath | ArrayLike,
+    s0: float,
+    speed: float | ArrayLike,
+    dt: float,
+    horizon: int,
+) -> FloatArray:
+    """Lane-keeping reference ``(H+1, 4)`` from a lane centre and a speed profile.
+
+    ``s0`` [m] is where the reference starts on the path (typically the ego's projection,
+    :meth:`PolylinePath.project`); ``speed`` [m/s] is a constant or ``H+1`` values at the knots (e.g. a
+    car-following profile); positions advance by the trapezoidal integral of the speeds. Pass a
+    :class:`PolylinePath` built once per lane: building one from raw points costs O(n) per call.
+    """
+    pp = path if isinstance(path, PolylinePath) else PolylinePath(path)
+    v = np.broadcast_to(np.asarray(speed, dtype=float), (horizon + 1,)).copy()
+    v = np.maximum(v, 0.0)
+    s = np.empty(horizon + 1)
+    s[0] = s0
+    s[1:] = s0 + np.cumsum(0.5 * dt * (v[:-1] + v[1:]))
+    out = np.empty((horizon + 1, 4))
+    out[:, :3] = pp.sample(s)
+    out[:, 3] = v
+    return out
+
+
+def reference_from_trajectory(
+    t: ArrayLike,
+    traj: ArrayLike,
+    t0: float,
+    dt: float,
+    horizon: int,
+) -> FloatArray:
+    """Reference ``(H+1, 4)`` at times ``t0 + k dt`` from a time-stamped trajectory (e.g. the planner's).
+
+    ``t`` ``(n,)`` [s] increasing, ``traj`` ``(n, 4)`` ``[x, y, psi, v]``. Linear interpolation (heading along
+    the shorter way between samples); before ``t[0]`` the first sample is held; after ``t[-1]`` the last
+    sample is extrapolated straight along its heading at its speed (it holds still if that speed is 0).
+    """
+    tt = np.asarray(t, dtype=float)
+    tr = np.asarray(traj, dtype=float)
+    if tt.ndim != 1 or tr.shape != (len(tt), 4) or len(tt) < 1:
+        raise ValueError(f"need t (n,) and traj (n, 4) with n >= 1, got {tt.shape!r} and {tr.shape!r}")
+    tk = t0 + dt * np.arange(horizon + 1)
+    out = np.empty((horizon + 1, 4))
+    if len(tt) == 1:
+        i0 = np.zeros(horizon + 1, dtype=np.int64)
+        i1, w = i0, np.zeros(horizon + 1)
+    else:
+        i0 = np.clip(np.searchsorted(tt, tk, side="right") - 1, 0, len(tt) - 2)
+        i1 = i0 + 1
+        span = np.maximum(tt[i1] - tt[i0], 1e-12)
+        w = np.clip((tk - tt[i0]) / span, 0.0, 1.0)
+    a, b = tr[i0], tr[i1]
+    out[:, 0] = a[:, 0] + w * (b[:, 0] - a[:, 0])
+    out[:, 1] = a[:, 1] + w * (b[:, 1] - a[:, 1])
+    out[:, 2] = a[:, 2] + w * wrap_angle(b[:, 2] - a[:, 2])
+    out[:, 3] = a[:, 3] + w * (b[:, 3] - a[:, 3])
+    late = tk > tt[-1]
+    if np.any(late):
+        last = tr[-1]
+        extra = (tk[late] - tt[-1]) * max(last[3], 0.0)
+        out[late, 0] = last[0] + extra * math.cos(last[2])
+        out[late, 1] = last[1] + extra * math.sin(last[2])
+        out[late, 2] = last[2]
+        out[late, 3] = last[3]
+    out[:, 2] = np.unwrap(out[:, 2])
+    return out
+
+
+# ---------------------------------------------------------------------- benchmark
+
+
+def _arc_path(start_xy: tuple[float, float], psi0: float, pieces: list[tuple[float, float]],
+              ds: float = 0.01) -> FloatArray:
+    """Dense polyline ``(n, 2)`` of straight/arc pieces ``(length [m], curvature [1/m])`` from a start pose."""
+    x, y, psi = float(start_xy[0]), float(start_xy[1]), psi0
+    pts = [(x, y)]
+    for length, kappa in pieces:
+        n = max(1, int(math.ceil(length / ds)))
+        h = length / n
+        for _ in range(n):
+            half = 0.5 * kappa * h
+            chord = h * (math.sin(half) / half if half != 0.0 else 1.0)
+            x += chord * math.cos(psi + half)
+            y += chord * math.sin(psi + half)
+            psi += kappa * h
+            pts.append((x, y))
+    return np.asarray(pts)
+
+
+def _lane_change_trajectory(lateral: float, length: float, speed: float) -> tuple[FloatArray, FloatArray]:
+    """Time-stamped ``[x, y, psi, v]`` of a quintic lane change (zero lateral velocity and acceleration at
+    both ends) of ``lateral`` [m] over ``length`` [m], at constant ``speed`` [m/s] along the arc."""
+    xs = np.arange(-1.0, length + 4.0 + 1e-9, 0.005)
+    xi = np.clip(xs / length, 0.0, 1.0)
+    ys = lateral * (10 * xi**3 - 15 * xi**4 + 6 * xi**5)
+    path = PolylinePath(np.column_stack([xs, ys]))
+    traj = np.column_stack([path.xy, path.vertex_psi, np.full(len(path.xy), speed)])
+    return path.s / speed, traj
+
+
+def _closed_loop(tracker: MPCTracker, params: VehicleParams, path: PolylinePath, x_init: FloatArray,
+                 duration: float, sim_dt: float, reference: object) -> dict[str, object]:
+    """Simulate ``duration`` [s] with exact steps of ``sim_dt``, solving every ``config.period``.
+
+    ``reference(t, state) -> (H+1, 4)``. Lateral error = signed distance of the rear axle from ``path``.
+    The state handed to the MPC has its heading wrapped to [-pi, pi) as it would come from SUMO.
+    """
+    cfg = tracker.config
+    every = max(1, int(round(cfg.period / sim_dt)))
+    n_steps = int(round(duration / sim_dt))
+    x = x_init.copy()
+    accel = steer = 0.0
+    solve_ms: list[float] = []
+    ref_ms: list[float] = []
+    lat: list[float] = []
+    n_fallback = 0
+    max_rate = 0.0
+    max_abs_steer = 0.0
+    min_v = math.inf
+    max_v = 0.0
+    for i in range(n_steps):
+        if i % every == 0:
+            t = i * sim_dt
+            meas = x.copy()
+            meas[2] = wrap_angle(meas[2])
+            t_ref = time.perf_counter()
+            ref = reference(t, meas)  # type: ignore[operator]
+            ref_ms.append((time.perf_counter() - t_ref) * 1e3)
+            sol = tracker.solve(meas, ref, steer)
+            solve_ms.append(sol.solve_ms)
+            n_fallback += not sol.ok
+            max_rate = max(max_rate, abs(sol.steer - steer) / cfg.period)
+            accel, steer = sol.accel, sol.steer
+            max_abs_steer = max(max_abs_steer, abs(steer))
+        x = step(x, accel, steer, sim_dt, params)
+        min_v, max_v = min(min_v, x[3]), max(max_v, x[3])
+        lat.append(path.project(x[:2])[1])  # type: ignore[arg-type]
+    lat_arr = np.abs(np.asarray(lat))
+    return {
+        "solve_ms": solve_ms,
+        "ref_ms": ref_ms,
+        "lateral_rms_m": float(np.sqrt(np.mean(lat_arr**2))),
+        "lateral_max_m": float(lat_arr.max()),
+        "n_solves": len(solve_ms),
+        "n_fallbacks": n_fallback,
+        "max_steer_rate": max_rate,
+        "max_abs_steer": max_abs_steer,
+        "min_speed": float(min_v),
+        "max_speed": float(max_v),
+        "final_state": x,
+    }
+
+
+def bench_mpc(seed: int = 0, config: MPCConfig | None = None, params: VehicleParams | None = None,
+              sim_dt: float = 0.02) -> dict[str, object]:
+    """Closed-loop timing and tracking accuracy of :class:`MPCTracker` on the model-car scenarios.
+
+    Scenarios (0.5 m lanes, rear axle tracked): ``lane_change`` -- 0.5 m quintic lane change over 3 m at
+    0.556 m/s from a time-stamped trajectory; ``curve`` -- lane keeping on a 180 deg left curve of radius
+    2.5 m at 0.556 m/s (heading crosses +-pi); ``junction`` -- a 90 deg right turn of radius 1.2 m at
+    0.278 m/s. ``seed`` draws the initial offset (lateral +-1 cm, heading +-0.02 rad, speed +-5 %).
+    Simulation with exact :func:`step` at ``sim_dt`` [s], MPC every ``config.period``. Timings are the
+    wall time of :meth:`MPCTracker.solve` (assembly + OSQP); ``reference_ms`` is the sampling cost on top.
+    """
+    prm = params if params is not None else VehicleParams()
+    cfg = config if config is not None else MPCConfig()
+    rng = np.random.default_rng(seed)
+    h, dt = cfg.horizon, cfg.dt
+    v_fast, v_slow = 0.556, 0.278
+
+    def perturbed(pose: FloatArray, speed: float) -> FloatArray:
+        off = rng.uniform(-0.01, 0.01)
+        dpsi = rng.uniform(-0.02, 0.02)
+        return np.array([pose[0] - off * math.sin(pose[2]), pose[1] + off * math.cos(pose[2]),
+                         pose[2] + dpsi, speed * rng.uniform(0.95, 1.05)])
+
+    scenarios: dict[str, dict[str, object]] = {}
+
+    # (a) lane change from a time-stamped trajectory
+    t_lc, traj_lc = _lane_change_trajectory(0.5, 3.0, v_fast)
+    path_lc = PolylinePath(traj_lc[:, :2])
+    tracker = MPCTracker(prm, cfg)
+    scenarios["lane_change"] = _closed_loop(
+        tracker, prm, path_lc, perturbed(traj_lc[0], v_fast), duration=(path_lc.length - 2.0) / v_fast,
+        sim_dt=sim_dt, reference=lambda t, x: reference_from_trajectory(t_lc, traj_lc, t, dt, h))
+
+    # (b) curve, lane keeping: reference starts at the ego's projection on the lane centre
+    path_c = PolylinePath(_arc_path((0.0, 0.0), math.pi / 2, [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
+    tracker = MPCTracker(prm, cfg)
+    start_c = np.array([*path_c.sample(0.0), v_fast])
+    scenarios["curve"] = _closed_loop(
+        tracker, prm, path_c, perturbed(start_c, v_fast), duration=(path_c.length - 1.0) / v_fast, sim_dt=sim_dt,
+        reference=lambda t, x: reference_from_path(path_c, path_c.project(x[:2])[0], v_fast, dt, h))
+
+    # (c) 90 deg junction turn (right), slow
+    path_j = PolylinePath(_arc_path((0.0, 0.0), 0.0, [(1.0, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.5, 0.0)]))
+    tracker = MPCTracker(prm, cfg)
+    start_j = np.array([*path_j.sample(0.0), v_slow])
+    scenarios["junction"] = _closed_loop(
+        tracker, prm, path_j, perturbed(start_j, v_slow), duration=(path_j.length - 0.5) / v_slow, sim_dt=sim_dt,
+        reference=lambda t, x: reference_from_path(path_j, path_j.project(x[:2])[0], v_slow, dt, h))
+
+    all_ms = np.concatenate([np.asarray(sc["solve_ms"]) for sc in scenarios.values()])
+    all_ref = np.concatenate([np.asarray(sc["ref_ms"]) for sc in scenarios.values()])
+    per: dict[str, dict[str, float | int]] = {}
+    for name, sc in scenarios.items():
+        ms = np.asarray(sc["solve_ms"])
+        per[name] = {
+            "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max()),
+            "lateral_rms_m": sc["lateral_rms_m"], "lateral_max_m": sc["lateral_max_m"],  # type: ignore[dict-item]
+            "n_solves": sc["n_solves"], "n_fallbacks": sc["n_fallbacks"],  # type: ignore[dict-item]
+            "max_steer_rate": sc["max_steer_rate"], "max_abs_steer": sc["max_abs_steer"],  # type: ignore[dict-item]
+            "min_speed": sc["min_speed"], "max_speed": sc["max_speed"],  # type: ignore[dict-item]
+        }
+    # lateral figures over both required scenarios (lane change, curve) and over all three
+    lat_rms = [scenarios[k]["lateral_rms_m"] for k in scenarios]
+    return {
+        "median_ms": float(np.median(all_ms)),
+        "p95_ms": float(np.percentile(all_ms, 95)),
+        "max_ms": float(all_ms.max()),
+        "reference_median_ms": float(np.median(all_ref)),
+        "lateral_rms_m": float(np.sqrt(np.mean(np.square(lat_rms)))),
+        "lateral_max_m": float(max(sc["lateral_max_m"] for sc in scenarios.values())),  # type: ignore[type-var]
+        "lane_width_m": 0.5,
+        "n_solves": int(all_ms.size),
+        "n_fallbacks": int(sum(sc["n_fallbacks"] for sc in scenarios.values())),  # type: ignore[misc]
+        "horizon": h, "mpc_dt_s": dt, "control_period_s": cfg.period, "sim_dt_s": sim_dt, "seed": seed,
+        "scenarios": per,
+    }

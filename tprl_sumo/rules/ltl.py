@@ -20,8 +20,10 @@ Grammar (tightest binding first; see docs/rules.md)::
 from __future__ import annotations
 
 import difflib
+import functools
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 from typing import NamedTuple, Union
 
 import numpy as np
@@ -72,12 +74,42 @@ _KEYWORDS = {"true", "false", "X", "G", "F", "U"}
 
 
 class Formula:
-    """Base class of all formula nodes: immutable, hashable, compared structurally; ``str()`` is parseable."""
+    """Base class of all formula nodes: immutable, hashable, compared structurally; ``str()`` is parseable.
+
+    Each node caches its hash (children's hashes are cached too), so dict and memo lookups cost O(1) instead of a
+    walk over the tree; pickling rebuilds nodes through their constructor, so the cache never crosses processes.
+    """
 
     __slots__ = ()
 
     def __str__(self) -> str:
         return _format(self)
+
+    def _fields(self) -> tuple:
+        raise NotImplementedError  # every concrete node overrides this (see _node)
+
+    def __reduce__(self) -> tuple:
+        return (type(self), self._fields())
+
+    def __copy__(self) -> Formula:
+        return self  # immutable
+
+    def __deepcopy__(self, memo: dict) -> Formula:
+        return self
+
+
+def _node(cls: type) -> type:
+    """Make ``cls`` a frozen slotted dataclass whose hash is the cached ``_hash`` field."""
+    cls = dataclass(frozen=True, slots=True)(cls)
+    names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
+    cls._fields = lambda self: tuple(getattr(self, name) for name in names)
+    cls.__hash__ = lambda self: self._hash
+    return cls
+
+
+def _seal(node: Formula, *parts: object) -> None:
+    """Store the node's hash once, at construction."""
+    object.__setattr__(node, "_hash", hash((type(node).__name__, *parts)))
 
 
 def _check_child(owner: str, value: object) -> None:
@@ -85,11 +117,12 @@ def _check_child(owner: str, value: object) -> None:
         raise TypeError(f"{owner} needs Formula operands, got {value!r}")
 
 
-@dataclass(frozen=True, slots=True)
+@_node
 class Atom(Formula):
     """An atomic proposition, e.g. ``dense``; its truth at a step is read from the trace's mapping."""
 
     name: str
+    _hash: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # Only names the tokenizer would read back as one atom, so str() always round-trips.
@@ -98,128 +131,114 @@ class Atom(Formula):
                 f"atom name must match [A-Za-z_][A-Za-z0-9_]* and not be a keyword "
                 f"({', '.join(sorted(_KEYWORDS))}), got {self.name!r}"
             )
+        _seal(self, self.name)
 
 
-
-@dataclass(frozen=True, slots=True)
+@_node
 class Const(Formula):
     """The constants ``true`` and ``false``."""
 
     value: bool
+    _hash: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.value, bool):
             raise TypeError(f"Const needs a bool, got {self.value!r}")
+        _seal(self, self.value)
 
 
+class _Unary(Formula):
+    __slots__ = ()
 
-@dataclass(frozen=True, slots=True)
-class Not(Formula):
+    def __post_init__(self) -> None:
+        _check_child(type(self).__name__, self.arg)
+        _seal(self, self.arg)
+
+
+class _Binary(Formula):
+    __slots__ = ()
+
+    def __post_init__(self) -> None:
+        _check_child(type(self).__name__, self.left)
+        _check_child(type(self).__name__, self.right)
+        _seal(self, self.left, self.right)
+
+
+@_node
+class Not(_Unary):
     """``!arg``."""
 
     arg: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Not", self.arg)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class Next(Formula):
+@_node
+class Next(_Unary):
     """``X arg``: arg holds at the next step, which must exist (strong next)."""
 
     arg: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Next", self.arg)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class Globally(Formula):
+@_node
+class Globally(_Unary):
     """``G arg``: arg holds at every step from now to the end of the trace."""
 
     arg: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Globally", self.arg)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class Finally(Formula):
+@_node
+class Finally(_Unary):
     """``F arg``: arg holds at some step from now to the end of the trace."""
 
     arg: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Finally", self.arg)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class And(Formula):
+@_node
+class And(_Binary):
     """``left & right``."""
 
     left: Formula
     right: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("And", self.left)
-        _check_child("And", self.right)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class Or(Formula):
+@_node
+class Or(_Binary):
     """``left | right``."""
 
     left: Formula
     right: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Or", self.left)
-        _check_child("Or", self.right)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class Implies(Formula):
+@_node
+class Implies(_Binary):
     """``left -> right``."""
 
     left: Formula
     right: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Implies", self.left)
-        _check_child("Implies", self.right)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class Iff(Formula):
+@_node
+class Iff(_Binary):
     """``left <-> right``."""
 
     left: Formula
     right: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Iff", self.left)
-        _check_child("Iff", self.right)
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
-
-@dataclass(frozen=True, slots=True)
-class Until(Formula):
+@_node
+class Until(_Binary):
     """``left U right``: right holds at some step j >= now and left at every step before j (strong until)."""
 
     left: Formula
     right: Formula
-
-    def __post_init__(self) -> None:
-        _check_child("Until", self.left)
-        _check_child("Until", self.right)
-
+    _hash: int = field(init=False, repr=False, compare=False)
 
 
 TRUE = Const(True)
@@ -603,23 +622,34 @@ def _as_formula(formula: FormulaLike) -> Formula:
     raise TypeError(f"expected a Formula or a formula text, got {type(formula).__name__}: {formula!r}")
 
 
-def _postorder_unique(f: Formula) -> list[Formula]:
-    """Distinct subformulas of ``f``, children before parents (iterative; shared subtrees appear once)."""
-    order: list[Formula] = []
-    seen: set[Formula] = set()
-    stack: list[tuple[Formula, bool]] = [(f, False)]
+@functools.lru_cache(maxsize=1024)
+def _plan(formula: Formula) -> tuple[tuple[str, object, object], ...]:
+    """Evaluation program of ``formula``: distinct subformulas children-first, operands as program indices.
+
+    Built once per formula (iteratively, so depth is no concern); shared subtrees are evaluated once.
+    """
+    index: dict[Formula, int] = {}
+    program: list[tuple[str, object, object]] = []
+    stack: list[tuple[Formula, bool]] = [(formula, False)]
     while stack:
         node, expanded = stack.pop()
-        if expanded:
-            if node not in seen:
-                seen.add(node)
-                order.append(node)
+        if node in index:
             continue
-        if node in seen:
+        if not expanded:
+            stack.append((node, True))
+            stack.extend((child, False) for child in _children(node))
             continue
-        stack.append((node, True))
-        stack.extend((child, False) for child in _children(node))
-    return order
+        if isinstance(node, Atom):
+            op: tuple[str, object, object] = ("atom", node.name, None)
+        elif isinstance(node, Const):
+            op = ("const", node.value, None)
+        elif isinstance(node, _UNARY_TYPES):
+            op = (type(node).__name__, index[node.arg], None)
+        else:
+            op = (type(node).__name__, index[node.left], index[node.right])
+        index[node] = len(program)
+        program.append(op)
+    return tuple(program)
 
 
 def _next_index(mask: np.ndarray) -> np.ndarray:
@@ -632,48 +662,47 @@ def _next_index(mask: np.ndarray) -> np.ndarray:
 def _evaluate(formula: Formula, trace: Trace, start: int) -> np.ndarray:
     """Truth of ``formula`` at every position of the suffix ``trace[start:]`` (index 0 = step ``start``).
 
-    One backward-style vectorised pass per distinct subformula: O(|formula| * |trace|).
+    One vectorised pass over the trace per distinct subformula (the temporal ones are backward scans written as
+    reversed cumulative and/or/min): O(|formula| * |trace|).
     """
     n = len(trace) - start
-    values: dict[Formula, np.ndarray] = {}
-    for node in _postorder_unique(formula):
-        if isinstance(node, Atom):
-            out = np.empty(n, dtype=bool)
-            name = node.name
-            for i in range(n):
-                step = trace[start + i]
-                try:
-                    out[i] = bool(step[name])
-                except KeyError:
-                    raise MissingAtomError(name, start + i, f"(the formula {str(formula)!r} needs it)") from None
-        elif isinstance(node, Const):
-            out = np.full(n, node.value, dtype=bool)
-        elif isinstance(node, Not):
-            out = ~values[node.arg]
-        elif isinstance(node, And):
-            out = values[node.left] & values[node.right]
-        elif isinstance(node, Or):
-            out = values[node.left] | values[node.right]
-        elif isinstance(node, Implies):
-            out = ~values[node.left] | values[node.right]
-        elif isinstance(node, Iff):
-            out = values[node.left] == values[node.right]
-        elif isinstance(node, Next):
+    v: list[np.ndarray] = []
+    for op, x, y in _plan(formula):
+        if op == "atom":
+            try:
+                out = np.fromiter((bool(trace[i][x]) for i in range(start, start + n)), dtype=bool, count=n)
+            except KeyError:
+                missing = next(i for i in range(start, start + n) if x not in trace[i])
+                raise MissingAtomError(x, missing, f"(the formula {str(formula)!r} needs it)") from None
+        elif op == "const":
+            out = np.full(n, x, dtype=bool)
+        elif op == "Not":
+            out = ~v[x]
+        elif op == "And":
+            out = v[x] & v[y]
+        elif op == "Or":
+            out = v[x] | v[y]
+        elif op == "Implies":
+            out = ~v[x] | v[y]
+        elif op == "Iff":
+            out = v[x] == v[y]
+        elif op == "Next":
             out = np.zeros(n, dtype=bool)  # strong next: false at the last step
-            out[:-1] = values[node.arg][1:]
-        elif isinstance(node, Globally):
-            out = np.logical_and.accumulate(values[node.arg][::-1])[::-1]
-        elif isinstance(node, Finally):
-            out = np.logical_or.accumulate(values[node.arg][::-1])[::-1]
-        elif isinstance(node, Until):
-            # Holds at i iff the first j >= i with `right` comes no later than the first k >= i without `left`.
-            first_right = _next_index(values[node.right])
-            first_not_left = _next_index(~values[node.left])
+            out[:-1] = v[x][1:]
+        elif op == "Globally":
+            out = np.logical_and.accumulate(v[x][::-1])[::-1]
+        elif op == "Finally":
+            out = np.logical_or.accumulate(v[x][::-1])[::-1]
+        elif op == "Until":
+            # Holds at i iff the first j >= i with the right operand comes no later than the first k >= i
+            # where the left operand fails.
+            first_right = _next_index(v[y])
+            first_not_left = _next_index(~v[x])
             out = (first_right < n) & (first_right <= first_not_left)
-        else:  # pragma: no cover - all node types are handled above
-            raise TypeError(f"unknown formula node {node!r}")
-        values[node] = out
-    return values[formula]
+        else:  # pragma: no cover - _plan emits only the ops above
+            raise AssertionError(op)
+        v.append(out)
+    return v[-1]
 
 
 def truth_values(formula: FormulaLike, trace: Trace) -> np.ndarray:

@@ -63,8 +63,10 @@ class MPCConfig:
     dt: float = 0.1
     """Prediction step [s]; each predicted input is held this long."""
     control_period: float | None = None
-    """Time between :meth:`MPCTracker.solve` calls [s]; ``None`` = ``dt``. Sets the first steer-rate bound
-    and how far the previous solution is shifted for the warm start."""
+    """Time between :meth:`MPCTracker.solve` calls [s]; ``None`` = ``dt``. Sets how far the previous
+    solution is shifted for the warm start and, when shorter than ``dt``, the first steer-rate bound. When
+    longer than ``dt``, play out ``MPCSolution.input_at(t)`` between solves instead of holding the first
+    input."""
     w_lat: float = 400.0
     """Lateral (cross-reference) position error [1/m^2]."""
     w_lon: float = 40.0
@@ -148,6 +150,17 @@ class MPCSolution:
     """Wall time of the call (assembly + solve) [ms]."""
     iterations: int
     """OSQP iterations (0 when OSQP was not run)."""
+    dt: float = 0.1
+    """Prediction step of ``inputs`` [s]."""
+
+    def input_at(self, t: float) -> tuple[float, float]:
+        """Planned ``(a, delta)`` at ``t`` [s] after the solve (the last one held beyond the horizon).
+
+        Use it when the control period is longer than ``dt``: playing out the sequence is what the
+        prediction assumed; holding the first input for longer is not.
+        """
+        k = min(max(int(t / self.dt + 1e-9), 0), len(self.inputs) - 1)
+        return float(self.inputs[k, 0]), float(self.inputs[k, 1])
 
     @property
     def ok(self) -> bool:
@@ -187,6 +200,7 @@ class MPCTracker:
         return self._iu0 + NU * k + j
 
     def _build_problem(self) -> None:
+        """Sparsity patterns, index maps into the CSC data, constant entries and bounds; OSQP setup."""
         cfg, prm, h = self.config, self.params, self._h
         ks = np.arange(h)
         k1 = np.arange(1, h + 1)
@@ -216,15 +230,8 @@ class MPCTracker:
         p_rows += [ia, idl, idl[:-1]]
         p_cols += [ia, idl, idl[1:]]
         p_vals += [np.full(h, 2.0 * cfg.w_accel), diag_d, np.full(h - 1, -2.0 * w_rate)]
-        # x_0 is fixed by an equality; a tiny weight keeps P's diagonal populated (harmless, helps scaling).
-        i0 = np.arange(NX)
-        p_rows.append(i0)
-        p_cols.append(i0)
-        p_vals.append(np.full(NX, 1e-6))
         rows, cols, vals = np.concatenate(p_rows), np.concatenate(p_cols), np.concatenate(p_vals)
         P, p_perm = self._csc_with_map(rows, cols, self._n, self._n)
-        self._p_coo_vals = vals.copy()
-        self._p_perm = p_perm
         self._p_var_pos = np.argsort(p_perm)[:n_var_p]  # CSC positions of the variable entries
         self._Px = vals[p_perm].copy()
 
@@ -234,7 +241,6 @@ class MPCTracker:
         r_rate0 = r_box0 + NU * h
         r_v0 = r_rate0 + h
         m = r_v0 + h
-        self._m = m
         self._rows = (r_dyn0, r_box0, r_rate0, r_v0)
         a_rows: list[NDArray[np.int_]] = []
         a_cols: list[NDArray[np.int_]] = []
@@ -402,6 +408,14 @@ class MPCTracker:
             w * (cfg.w_lon * s * s + cfg.w_lat * c * c),
         ])
 
+    def _first_rate_bound(self) -> float:
+        """Largest steer change from ``prev_steer`` to the first input [rad].
+
+        The first input is held for ``min(control_period, dt)`` before the steering next changes (the next
+        solve, or ``inputs[1]`` when the sequence is played out), so that is the time the rate applies over.
+        """
+        return self.params.max_steer_rate * min(self.config.period, self.config.dt)
+
     def reset(self) -> None:
         """Forget the previous solution (new episode, teleport): the next solve linearises about the reference."""
         self._prev = None
@@ -484,7 +498,8 @@ class MPCTracker:
             z_warm = np.concatenate([xs_nom.ravel(), us_nom.ravel()])
         else:
             xs_nom, us_nom = ref, u_ref
-            z_warm = None
+            # OSQP's own warm start would be the last solution, possibly far away (reset, teleport)
+            z_warm = np.concatenate([ref.ravel(), u_ref.ravel()]) if cfg.warm_start else None
         jac, nxt = self._linearise(xs_nom[:h], us_nom)
 
         # dynamics rows: x_{k+1} - A_k x_k - B_k u_k = f(xbar_k, ubar_k) - A_k xbar_k - B_k ubar_k
@@ -501,7 +516,7 @@ class MPCTracker:
         hi[:NX] = x0
         lo[r_dyn0:r_box0] = off.ravel()
         hi[r_dyn0:r_box0] = lo[r_dyn0:r_box0]
-        dd0 = prm.max_steer_rate * cfg.period
+        dd0 = self._first_rate_bound()
         lo[r_rate0] = prev - dd0
         hi[r_rate0] = prev + dd0
         # above max_speed (e.g. handed over fast), allow what comfortable braking can reach
@@ -537,13 +552,17 @@ class MPCTracker:
         # OSQP meets the constraints to eps: clip so the applied input is strictly within the limits
         np.minimum(np.maximum(inputs, self._u_lo, out=inputs), self._u_hi, out=inputs)
         inputs[0, 1] = min(max(inputs[0, 1], prev - dd0), prev + dd0)
+        # exact speed limit while the first input is held (v = v0 + a T is linear: a plain bound on a)
+        hold = min(cfg.period, cfg.dt)
+        inputs[0, 0] = min(inputs[0, 0], max(-prm.max_decel, (prm.max_speed - x0[3]) / hold))
         states[0] = x0
+        np.maximum(states[:, 3], 0.0, out=states[:, 3])  # v >= 0 holds to OSQP's tolerance; make it exact
         self._prev = (states, inputs)
         self._fallback_age = 0
         return MPCSolution(
             accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states,
             status="solved" if status == "solved" else "solved_inaccurate",
-            solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters,
+            solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters, dt=cfg.dt,
         )
 
     def _fallback(self, x0: FloatArray, prev: float, why: str, t_start: float, iters: int = 0) -> MPCSolution:
@@ -554,7 +573,7 @@ class MPCTracker:
         comfortably while holding its steering (it keeps following the curve it is on).
         """
         prm, cfg, h = self.params, self.config, self._h
-        dd0 = prm.max_steer_rate * cfg.period
+        dd0 = self._first_rate_bound()
         finite_state = bool(np.all(np.isfinite(x0)))
         self._fallback_age += 1
         shifted = None
@@ -583,6 +602,7 @@ class MPCTracker:
         return MPCSolution(
             accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states,
             status=f"{kind}: {why}", solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters,
+            dt=cfg.dt,
         )
 
 
@@ -801,11 +821,13 @@ def _closed_loop(tracker: MPCTracker, params: VehicleParams, path: PolylinePath,
         min_v, max_v = min(min_v, x[3]), max(max_v, x[3])
         lat.append(path.project(x[:2])[1])  # type: ignore[arg-type]
     lat_arr = np.abs(np.asarray(lat))
+    settle = min(len(lat_arr) - 1, int(round(2.0 / sim_dt)))  # after the initial offset has been corrected
     return {
         "solve_ms": solve_ms,
         "ref_ms": ref_ms,
         "lateral_rms_m": float(np.sqrt(np.mean(lat_arr**2))),
         "lateral_max_m": float(lat_arr.max()),
+        "lateral_max_after_2s_m": float(lat_arr[settle:].max()),
         "n_solves": len(solve_ms),
         "n_fallbacks": n_fallback,
         "max_steer_rate": max_rate,
@@ -873,11 +895,12 @@ def bench_mpc(seed: int = 0, config: MPCConfig | None = None, params: VehiclePar
         per[name] = {
             "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max()),
             "lateral_rms_m": sc["lateral_rms_m"], "lateral_max_m": sc["lateral_max_m"],  # type: ignore[dict-item]
+            "lateral_max_after_2s_m": sc["lateral_max_after_2s_m"],  # type: ignore[dict-item]
             "n_solves": sc["n_solves"], "n_fallbacks": sc["n_fallbacks"],  # type: ignore[dict-item]
             "max_steer_rate": sc["max_steer_rate"], "max_abs_steer": sc["max_abs_steer"],  # type: ignore[dict-item]
             "min_speed": sc["min_speed"], "max_speed": sc["max_speed"],  # type: ignore[dict-item]
         }
-    # lateral figures over both required scenarios (lane change, curve) and over all three
+    # lateral figures over all scenarios (rms of the per-scenario rms: each scenario weighs the same)
     lat_rms = [scenarios[k]["lateral_rms_m"] for k in scenarios]
     return {
         "median_ms": float(np.median(all_ms)),
@@ -886,6 +909,8 @@ def bench_mpc(seed: int = 0, config: MPCConfig | None = None, params: VehiclePar
         "reference_median_ms": float(np.median(all_ref)),
         "lateral_rms_m": float(np.sqrt(np.mean(np.square(lat_rms)))),
         "lateral_max_m": float(max(sc["lateral_max_m"] for sc in scenarios.values())),  # type: ignore[type-var]
+        "lateral_max_after_2s_m": float(max(sc["lateral_max_after_2s_m"]  # type: ignore[type-var]
+                                            for sc in scenarios.values())),
         "lane_width_m": 0.5,
         "n_solves": int(all_ms.size),
         "n_fallbacks": int(sum(sc["n_fallbacks"] for sc in scenarios.values())),  # type: ignore[misc]

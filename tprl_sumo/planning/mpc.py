@@ -655,26 +655,39 @@ class PolylinePath:
         out[..., 2] = self.vertex_psi[idx] + wc * (self.vertex_psi[idx + 1] - self.vertex_psi[idx])
         return out
 
-    def project(self, xy: ArrayLike) -> tuple[FloatArray | float, FloatArray | float]:
+    def project(self, xy: ArrayLike, s_hint: float | None = None, window: float = 1.0
+                ) -> tuple[FloatArray | float, FloatArray | float]:
         """Arc length ``s`` [m] of the closest path point and signed lateral offset ``d`` [m] (+ = left).
 
         Points before the start or past the end project onto the straight extensions (``s < 0`` or
-        ``s > length``). Brute force over all segments: fine for lane-length polylines (hundreds of points).
+        ``s > length``). Without ``s_hint`` all segments are searched (O(n)); with it only those within
+        ``window`` [m] of ``s_hint`` (e.g. last step's ``s``): cheaper on long, finely sampled paths, and
+        it cannot jump to another part of a path that comes back close to itself (loops, hairpins).
         """
         p = np.asarray(xy, dtype=float)
         scalar = p.ndim == 1
         p2 = p.reshape(-1, 2)
-        rel = p2[:, None, :] - self.xy[None, :-1, :]  # (m, nseg, 2)
-        t = np.einsum("mkj,kj->mk", rel, self.seg) / (self.seg_len**2)
-        t[:, 1:] = np.maximum(t[:, 1:], 0.0)
+        n_seg = len(self.seg_len)
+        lo, hi = 0, n_seg
+        if s_hint is not None:
+            lo = int(np.clip(np.searchsorted(self.s, s_hint - window, side="right") - 1, 0, n_seg - 1))
+            hi = int(np.clip(np.searchsorted(self.s, s_hint + window, side="left"), lo + 1, n_seg))
+        a, seg, seg_len = self.xy[lo:hi], self.seg[lo:hi], self.seg_len[lo:hi]
+        rel = p2[:, None, :] - a[None, :, :]  # (m, nseg, 2)
+        t = np.einsum("mkj,kj->mk", rel, seg) / (seg_len**2)
+        if lo > 0:
+            t[:, 0] = np.maximum(t[:, 0], 0.0)
+        t[:, 1:] = np.maximum(t[:, 1:], 0.0)  # only the path's first and last segments extend
         t[:, :-1] = np.minimum(t[:, :-1], 1.0)
-        foot = self.xy[None, :-1, :] + t[..., None] * self.seg[None]
+        if hi < n_seg:
+            t[:, -1] = np.minimum(t[:, -1], 1.0)
+        foot = a[None, :, :] + t[..., None] * seg[None]
         diff = p2[:, None, :] - foot
         dist2 = np.einsum("mkj,mkj->mk", diff, diff)
         k = np.argmin(dist2, axis=1)
         rows = np.arange(len(p2))
-        s_out = self.s[k] + t[rows, k] * self.seg_len[k]
-        cross = self.seg[k, 0] * diff[rows, k, 1] - self.seg[k, 1] * diff[rows, k, 0]
+        s_out = self.s[lo + k] + t[rows, k] * seg_len[k]
+        cross = seg[k, 0] * diff[rows, k, 1] - seg[k, 1] * diff[rows, k, 0]
         d_out = np.sign(cross) * np.sqrt(dist2[rows, k])
         if scalar:
             return float(s_out[0]), float(d_out[0])

@@ -50,19 +50,25 @@ def leader(world: World, vid: str, lane: int | None = None, horizon: float = 10.
 
 
 class LaneKeepOverride:
-    """Drive along the current lane centre at the IDM speed behind the leader, or at a fixed `speed` [m/s]."""
+    """Drive along the current lane centre at the IDM speed behind the leader, or at a fixed `speed` [m/s].
+
+    The driver integrates its own Frenet state (s, d) of the vehicle centre: arc length at offset d advances
+    the reference by v dt / (1 - kappa d), so the speed along an inner or outer lane is the commanded one.
+    """
 
     name = "override"
 
     def __init__(self, speed: float | None = None) -> None:
         self.speed = speed
         self._v: dict[str, float] = {}
+        self._s: dict[str, float] = {}
         self._d: dict[str, float] = {}
 
     def attach(self, world: World, vid: str) -> None:
         take_control(world, vid)
         st = world.states[vid]
         self._v[vid] = st.speed
+        self._s[vid] = st.s
         self._d[vid] = st.geometry.lane_centre_d(st.lane)
 
     def control(self, world: World, vid: str) -> Pose:
@@ -80,7 +86,9 @@ class LaneKeepOverride:
             v_new = max(0.0, v + a * dt)
         self._v[vid] = v_new
         frame = st.geometry.frame
-        s_next = st.s + 0.5 * (v + v_new) * dt
-        half = 0.5 * spec.length
-        x, y, psi = frame.pose_at(s_next + half, self._d[vid])  # front bumper on the lane centre
-        return Pose(x, y, psi, v_new)
+        d = self._d[vid]
+        stretch = 1.0 - frame.curvature_at(self._s[vid]) * d
+        self._s[vid] = frame.wrap(self._s[vid] + 0.5 * (v + v_new) * dt / max(stretch, 0.2))
+        x, y, psi = frame.pose_at(self._s[vid], d)
+        half = 0.5 * spec.length  # SUMO takes the front bumper; the body is rigid along the lane heading
+        return Pose(x + half * math.cos(psi), y + half * math.sin(psi), psi, v_new)

@@ -43,11 +43,15 @@ class FrenetFrame:
         self.s_nodes = np.concatenate([[0.0], np.cumsum(self._seg_len)])
         self.length = float(self.s_nodes[-1])
         self._heading_seg = np.arctan2(self._dir[:, 1], self._dir[:, 0])
+        # curvature per segment [1/m]: heading change over a +-0.2 m window (robust to short segments)
+        mid = self.s_nodes[:-1] + 0.5 * self._seg_len
+        self._kappa_seg = np.asarray(self.curvature(mid, window=0.4), dtype=float)
         # plain-Python copies for the scalar fast path (one vehicle per call, every simulation step)
         self._py = (
             self._a[:, 0].tolist(), self._a[:, 1].tolist(), self._dir[:, 0].tolist(), self._dir[:, 1].tolist(),
             self._seg_len.tolist(), self.s_nodes.tolist(),
         )
+        self._kappa_py = self._kappa_seg.tolist()
 
     # ------------------------------------------------------------------ queries
     def wrap(self, s: np.ndarray | float) -> np.ndarray | float:
@@ -116,6 +120,12 @@ class FrenetFrame:
         t = s - s0[j]
         cx, cy = ux[j], uy[j]
         return ax[j] + cx * t - cy * d, ay[j] + cy * t + cx * d, math.atan2(cy, cx)
+
+    def curvature_at(self, s: float) -> float:
+        """Scalar signed curvature at s [1/m] (precomputed per segment; left turn > 0)."""
+        s0 = self._py[5]
+        j = bisect.bisect_right(s0, s % self.length if self.closed else s) - 1
+        return self._kappa_py[0 if j < 0 else (len(self._kappa_py) - 1 if j >= len(self._kappa_py) else j)]
 
     def _segment(self, s: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(self.s_nodes, s, side="right") - 1, 0, len(self._a) - 1)

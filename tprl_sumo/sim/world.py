@@ -201,6 +201,7 @@ class World:
             pose = driver.control(self, vid)
             st.overridden = pose is not None
             if pose is not None:
+                self._pending[vid] = pose
                 tv.moveToXY(vid, "", -1, pose.x, pose.y, 90.0 - math.degrees(pose.psi), MOVE_EXACT_ON_ROUTE)
                 tv.setPreviousSpeed(vid, max(pose.speed, 0.0))
         self.session.step()
@@ -222,6 +223,8 @@ class World:
                 self._read(st, first=True)
                 if vid in self.drivers:
                     self.drivers[vid].attach(self, vid)
+                elif not st.spec.sumo_lane_changes:
+                    tv.setLaneChangeMode(vid, 0)  # SUMO keeps this target in its lane
         for vid in sim.getArrivedIDList():
             if vid in self.states:
                 self.states[vid].present = False
@@ -238,8 +241,13 @@ class World:
         st.psi = math.radians(90.0 - tv.getAngle(vid))
         h = 0.5 * st.spec.length
         st.x, st.y = fx - h * math.cos(st.psi), fy - h * math.sin(st.psi)
-        st.speed = tv.getSpeed(vid)
-        st.accel = tv.getAcceleration(vid)
+        pose = self._pending.pop(vid, None)
+        if pose is not None:  # overridden: the speed is ours (SUMO's is the implied one, in its lane units)
+            st.accel = (pose.speed - st.speed) / self.scenario.step_length
+            st.speed = pose.speed
+        else:
+            st.speed = tv.getSpeed(vid)
+            st.accel = tv.getAcceleration(vid)
         st.lane_id = tv.getLaneID(vid)
         st.route_index = tv.getRouteIndex(vid)
         n_lap = len(st.spec.route)

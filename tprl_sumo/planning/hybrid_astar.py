@@ -1,0 +1,880 @@
+"""Time-dependent hybrid A* for lane changes on a road corridor.
+
+Plans from the ego's current rear-axle state into the commanded lane, against the road boundary and against
+every other vehicle's predicted footprint over time (each sample of a candidate motion is stamped with its
+time and tested against the prediction at that time), in the spirit of Folkers et al. (2020).
+
+Search
+    Nodes are rear-axle poses with speed and time. Children come from forward-only constant-curvature arcs
+    (precomputed once in the body frame for a table of curvatures; per node a handful is picked around the
+    local lane curvature, so the same offsets work on straights, on the oval's curves and through junction
+    turns) combined with three speed choices (accelerate, keep, brake). All primitives of a node are checked in
+    one numpy broadcast: ego covering circles against the road's lateral range (projection onto the route in a
+    small window around each sample's expected arc length) and against each obstacle's oriented box at the
+    sample's time, plus the longitudinal gap rules below. The closed set is keyed by (x, y, heading, speed)
+    bins.
+
+Analytic expansion
+    From the start node and then every few expansions, a batch of quintic lateral profiles d(s) onto the target
+    lane centre (several lengths x several speed profiles) is generated in Frenet coordinates on a smoothed
+    reference and checked exactly like the primitives; the first acceptable one closes the search. On an empty
+    road the very first shot succeeds.
+
+Lane-change geometry (why ~3 m)
+    ``lane_change_length = 3.0`` [m] is the nominal length of a full-lane (0.5 m) quintic change: peak lateral
+    acceleration ~ 5.77 * 0.5 / 3^2 * v^2 = 0.1 m/s^2 at 0.556 m/s, and 3 m at 0.556 m/s take 5.4 s, i.e.
+    about N = 300 simulation steps of 0.02 s as in the paper (one trajectory per high-level action period).
+    Shorter shots (down to 0.55 x) are used when the leader is close.
+
+Gap rules (the speed profile respects the leader)
+    Whenever the ego's lateral band (covering circles' d range) overlaps the lane band of another vehicle that
+    drives along the route:
+    - ahead of the ego: bumper gap >= front_min_gap + front_time_gap * v + max(v - v_other, 0)^2 / (2 decel);
+    - behind the ego and not in the start lane: gap >= rear_min_gap + rear_time_gap * v_other
+      + max(v_other - v, 0)^2 / (2 decel).
+    So the ego never closes in on the leader (start lane, while it still overlaps it) or on the vehicle ahead in
+    the target lane closer than a safe gap, and may slow down to their speed to satisfy it.
+
+Units: metres, seconds, radians; times are absolute simulation times.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
+from tprl_sumo.planning.vehicle import VehicleParams
+
+__all__ = [
+    "Corridor",
+    "ObstaclePrediction",
+    "predict_along_frame",
+    "PlannerConfig",
+    "Trajectory",
+    "PlanResult",
+    "HybridAStar",
+    "bench_planner",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+# ============================================================================================== configuration
+@dataclass
+class PlannerConfig:
+    """Hybrid A* settings (defaults tuned for the 1:8 model cars: 0.5 m lanes, 0.28-0.56 m/s)."""
+
+    time_budget_ms: float = 50.0
+    """Wall-clock budget per plan [ms]; on expiry the plan fails with reason 'timeout'."""
+    clock_every: int = 4
+    """Check the clock every this many expansions."""
+    heading_bins: int = 72
+    """Heading bins of the closed set (72 = 5 deg)."""
+    xy_cell: float = 0.1
+    """Position cell of the closed set [m] (a primitive always leaves its cell)."""
+    speed_cell: float = 0.1
+    """Speed cell of the closed set [m/s]."""
+    primitive_length: float = 0.3
+    """Arc length of one motion primitive [m]."""
+    primitive_samples: int = 4
+    """Collision-checked samples per primitive (end included, start excluded)."""
+    curvature_offsets: tuple[float, ...] = (0.0, 0.15, -0.15, 0.35, -0.35, 0.7, -0.7)
+    """Primitive curvatures relative to the local lane curvature [1/m] (clipped to the steering limit)."""
+    curvature_table: int = 81
+    """Size of the precomputed curvature table (primitives snap to it)."""
+    n_circles: int = 3
+    """Covering circles of the ego footprint (odd: the middle one is the body centre)."""
+    safety_margin: float = 0.05
+    """Clearance between the ego's covering circles and other vehicles' boxes [m]; also absorbs the motion
+    between collision-checked samples."""
+    road_margin: float = 0.0
+    """Clearance between the ego's covering circles and the road boundary [m] (circles already bulge ~2.5 cm
+    beyond the body sides)."""
+    horizon: float = 15.0
+    """Latest arrival in the goal region after the plan's start time [s]."""
+    obstacle_dt: float = 0.05
+    """Time step of the internal obstacle-pose table [s] (poses are interpolated linearly in between)."""
+    lane_change_length: float = 3.0
+    """Nominal length of a full-lane lateral shift [m] (shorter for partial shifts, ~ sqrt)."""
+    shot_length_factors: tuple[float, ...] = (1.0, 0.75, 1.35, 0.55, 1.8)
+    """Analytic-expansion lengths relative to the nominal one."""
+    shot_min_length: float = 0.6
+    """Shortest analytic expansion [m]."""
+    shot_ds: float = 0.05
+    """Sample spacing of an analytic expansion along the route [m] (at its longest length)."""
+    shot_every: int = 3
+    """Try an analytic expansion every this many expansions (and at the start node)."""
+    goal_d_tol: float = 0.05
+    """Goal: |d - target lane centre| [m]."""
+    goal_heading_tol: float = 0.1
+    """Goal: |heading - lane heading| [rad]."""
+    goal_s_min: float = 1.0
+    """Goal: at least this far ahead of the start along the route [m]."""
+    goal_s_max: float = 8.0
+    """Goal: at most this far ahead of the start along the route [m]."""
+    accel: float = 0.3
+    """Comfortable acceleration of the speed profile [m/s^2] (clipped to the vehicle's max_accel)."""
+    decel: float = 0.5
+    """Comfortable deceleration of the speed profile [m/s^2] (clipped to the vehicle's max_decel)."""
+    min_speed: float = 0.1
+    """Lowest planned speed [m/s] (a lane change never stops)."""
+    front_min_gap: float = 0.15
+    """Front gap rule: standstill bumper gap [m]."""
+    front_time_gap: float = 0.3
+    """Front gap rule: time headway [s]."""
+    rear_min_gap: float = 0.1
+    """Rear gap rule (cutting in ahead of a vehicle in another lane): bumper gap [m]."""
+    rear_time_gap: float = 0.2
+    """Rear gap rule: time headway of the follower [s]."""
+    curvature_limit_factor: float = 1.0
+    """Fraction of the steering-limited curvature tan(max_steer) / wheelbase the plan may use."""
+    w_speed: float = 1.0
+    """Cost per second of travel, per unit of relative speed deficit below the desired speed."""
+    w_curvature: float = 0.5
+    """Cost per metre of travel and unit of curvature deviation from the lane [s m]."""
+    w_curvature_change: float = 0.3
+    """Cost per unit of curvature change between primitives [s m]."""
+    w_lateral: float = 1.0
+    """Heuristic cost per lane width of remaining lateral offset [s]."""
+    w_heading: float = 0.5
+    """Heuristic cost per radian of heading misalignment [s]."""
+    heuristic_weight: float = 1.5
+    """Inflation of the heuristic (> 1: greedier, faster, bounded sub-optimality)."""
+    w_shot_length: float = 1.0
+    """Shot selection: cost per unit |log(length / nominal length)|."""
+    w_shot_speed: float = 2.0
+    """Shot selection: cost per unit of mean relative speed deficit."""
+    output_dt: float = 0.05
+    """Time step of the returned trajectory [s]."""
+    max_nodes: int = 20000
+    """Hard cap on generated nodes (memory guard); exceeding it fails with 'no path'."""
+
+    def __post_init__(self) -> None:
+        if self.n_circles < 1 or self.n_circles % 2 == 0:
+            raise ValueError(f"PlannerConfig.n_circles must be odd and >= 1, got {self.n_circles!r}")
+        if self.primitive_samples < 1 or self.primitive_length <= 0:
+            raise ValueError("PlannerConfig.primitive_samples must be >= 1 and primitive_length > 0, got "
+                             f"{self.primitive_samples!r}, {self.primitive_length!r}")
+        if self.goal_s_max <= self.goal_s_min:
+            raise ValueError(f"PlannerConfig.goal_s_max ({self.goal_s_max!r}) must exceed goal_s_min "
+                             f"({self.goal_s_min!r})")
+        if self.time_budget_ms <= 0 or self.horizon <= 0 or self.obstacle_dt <= 0 or self.output_dt <= 0:
+            raise ValueError("PlannerConfig time_budget_ms, horizon, obstacle_dt and output_dt must be > 0")
+
+
+# ============================================================================================== results
+@dataclass
+class Trajectory:
+    """Time-parameterised ego trajectory (REAR-AXLE convention), uniformly sampled every `PlannerConfig.output_dt`.
+
+    Attributes: t [s, absolute], x, y [m], psi [rad, continuous/unwrapped], v [m/s], kappa [1/m] path curvature
+    (feed-forward steering = atan(wheelbase * kappa)), s, d [m] route coordinates of the rear axle.
+    """
+
+    t: FloatArray
+    x: FloatArray
+    y: FloatArray
+    psi: FloatArray
+    v: FloatArray
+    kappa: FloatArray
+    s: FloatArray
+    d: FloatArray
+
+    @property
+    def duration(self) -> float:
+        """End time minus start time [s]."""
+        return float(self.t[-1] - self.t[0])
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def states(self) -> FloatArray:
+        """(T, 4) array of [x, y, psi, v]."""
+        return np.stack([self.x, self.y, self.psi, self.v], axis=1)
+
+    def sample(self, t: np.ndarray | float) -> FloatArray:
+        """States [x, y, psi, v] (..., 4) at times t [s] (linear interpolation, held outside the time range)."""
+        t = np.asarray(t, dtype=float)
+        return np.stack([np.interp(t, self.t, a) for a in (self.x, self.y, self.psi, self.v)], axis=-1)
+
+
+@dataclass
+class PlanResult:
+    """Outcome of one plan.
+
+    reason: 'ok' | 'no lane on that side' | 'off road' (start footprint outside the road) | 'unsafe' (start state
+    already collides or violates a gap rule) | 'no path' (search space exhausted) | 'timeout' (budget spent).
+    """
+
+    ok: bool
+    reason: str
+    trajectory: Trajectory | None = None
+    expansions: int = 0
+    plan_ms: float = 0.0
+    shots: int = 0
+    detail: str = ""
+
+
+# ============================================================================================== internals
+@dataclass
+class _ObstacleTable:
+    """Obstacle poses and route coordinates on a uniform time grid (K, n_obs), built once per plan."""
+
+    t0: float
+    dt: float
+    K: int
+    x: FloatArray
+    y: FloatArray
+    c: FloatArray
+    sn: FloatArray
+    s: FloatArray  # unwrapped route coordinate of the centre [m]
+    v: FloatArray  # speed along the route [m/s]
+    lane: np.ndarray  # lane index (int); meaningful where `along`
+    along: np.ndarray  # drives along the route (gap rules apply)
+    hx: FloatArray  # (n,) half length [m]
+    hy: FloatArray  # (n,) half width [m]
+    half_len: FloatArray  # (n,) half length [m] (for bumper gaps)
+    reach2: FloatArray  # (n,) squared centre distance beyond which the bodies cannot touch [m^2]
+    tab: FloatArray = field(init=False)  # (K, n, 6) packed x, y, cos, sin, s, v for one gather per check
+
+    def __post_init__(self) -> None:
+        self.tab = np.stack([self.x, self.y, self.c, self.sn, self.s, self.v], axis=-1)
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[1]
+
+
+@dataclass
+class _Search:
+    """Per-plan state shared by the search helpers."""
+
+    obs: _ObstacleTable
+    t0: float
+    s_start: float
+    start_lane: int
+    d_goal: float
+    v_des: float
+    v_hi: float
+    v_follow: float
+    t_max: float
+    deadline: float
+    # node storage (lists are faster than numpy for append-heavy use)
+    nx: list = field(default_factory=list)
+    ny: list = field(default_factory=list)
+    npsi: list = field(default_factory=list)
+    nv: list = field(default_factory=list)
+    nt: list = field(default_factory=list)
+    ns: list = field(default_factory=list)
+    nd: list = field(default_factory=list)
+    ng: list = field(default_factory=list)
+    nk: list = field(default_factory=list)
+    parent: list = field(default_factory=list)
+
+
+class HybridAStar:
+    """Time-dependent hybrid A* lane-change planner (see the module docstring).
+
+    Args:
+        corridor: the route's road (build once per route).
+        params: ego vehicle parameters (`tprl_sumo.planning.vehicle.VehicleParams` or any object with the
+            same attribute names).
+        config: planner settings.
+    """
+
+    def __init__(self, corridor: Corridor, params: VehicleParams | None = None,
+                 config: PlannerConfig | None = None) -> None:
+        self.corridor = corridor
+        self.params = params if params is not None else VehicleParams()
+        self.config = config if config is not None else PlannerConfig()
+        p, cfg = self.params, self.config
+        rear_oh = getattr(p, "rear_overhang", None)
+        self._rear_oh = float((p.length - p.wheelbase) / 2.0 if rear_oh is None else rear_oh)
+        n = cfg.n_circles
+        seg = p.length / n
+        self._circ_lon = -self._rear_oh + seg * (np.arange(n) + 0.5)  # body-frame x of circle centres [m]
+        self._radius = math.hypot(seg / 2.0, p.width / 2.0)
+        self._centre_lon = p.length / 2.0 - self._rear_oh
+        self._kmax = math.tan(p.max_steer) / p.wheelbase * cfg.curvature_limit_factor
+        self._accel = min(cfg.accel, p.max_accel)
+        self._decel = min(cfg.decel, p.max_decel)
+        # ---- primitive table in the body frame (rear axle at the origin, heading +x)
+        self._ktab = np.linspace(-self._kmax, self._kmax, cfg.curvature_table)
+        m = cfg.primitive_samples
+        self._u = cfg.primitive_length * np.arange(1, m + 1) / m  # arc length of each sample [m]
+        k = self._ktab[:, None]
+        u = self._u[None, :]
+        th = k * u
+        small = np.abs(k) < 1e-9
+        ksafe = np.where(small, 1.0, k)
+        bx = np.where(small, u, np.sin(th) / ksafe)
+        by = np.where(small, 0.0, (1.0 - np.cos(th)) / ksafe)
+        self._pb = np.stack([bx, by, th], axis=-1)  # (n_tab, m, 3)
+        cl = self._circ_lon[None, None, :]
+        self._cb = np.stack([bx[..., None] + np.cos(th)[..., None] * cl,
+                             by[..., None] + np.sin(th)[..., None] * cl], axis=-1)  # (n_tab, m, C, 2)
+        # expected progress of each checked point along the path [m] (for projection hints)
+        self._along = self._u[:, None] + self._circ_lon[None, :]  # (m, C)
+        self._cell = cfg.xy_cell
+        self._hbin = 2.0 * math.pi / cfg.heading_bins
+
+    # ------------------------------------------------------------------------------------------ public API
+    def plan(
+        self,
+        start_state: np.ndarray,
+        t0: float,
+        target_lane: int,
+        obstacles: list[ObstaclePrediction],
+        leader_speed: float | None = None,
+        desired_speed: float = 0.556,
+    ) -> PlanResult:
+        """Plan a lane change from `start_state` [x, y, psi, v] (rear axle) at time `t0` [s] into `target_lane`.
+
+        `obstacles`: predicted motion of the other vehicles (include the leader). `leader_speed` [m/s]: speed of
+        the vehicle ahead in the ego's lane (None if there is none): the slow speed profile tracks it.
+        `desired_speed` [m/s]: cruise speed; the plan never exceeds max(desired_speed, start speed) nor the
+        vehicle's max_speed.
+        """
+        clock0 = time.perf_counter()
+        cfg, cor = self.config, self.corridor
+        if not (0 <= int(target_lane) < cor.n_lanes):
+            return PlanResult(False, "no lane on that side", plan_ms=self._ms(clock0),
+                              detail=f"target_lane={target_lane!r}, road has lanes 0..{cor.n_lanes - 1}")
+        x0, y0, psi0, v0 = (float(a) for a in np.asarray(start_state, dtype=float)[:4])
+        v0 = max(v0, 0.0)
+        s0, d0, _ = cor.project(np.array([x0]), np.array([y0]), np.array([psi0]))
+        s0, d0 = float(s0[0]), float(d0[0])
+        start_lane = int(cor.lane_index(d0))
+        v_des = float(min(max(desired_speed, cfg.min_speed), self.params.max_speed))
+        v_hi = float(min(max(v_des, v0), self.params.max_speed))
+        v_follow = float(leader_speed) if leader_speed is not None else 0.5 * v_des
+        v_follow = float(np.clip(v_follow, cfg.min_speed, v_hi))
+        obs = self._obstacle_table(obstacles, t0, x0, y0, s0, v_hi)
+        S = _Search(obs=obs, t0=t0, s_start=s0, start_lane=start_lane, d_goal=cor.lane_centre_d(int(target_lane)),
+                    v_des=v_des, v_hi=v_hi, v_follow=v_follow, t_max=t0 + cfg.horizon,
+                    deadline=clock0 + cfg.time_budget_ms * 1e-3)
+        # ---- start state checks
+        circ0 = self._circles_world(x0, y0, psi0)  # (C, 2)
+        cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, 0.4, 0.4)
+        if not np.all(cor.inside(cs, cd, self._radius, 0.0)):
+            return PlanResult(False, "off road", plan_ms=self._ms(clock0),
+                              detail=f"start footprint outside d in [{cor.d_min}, {cor.d_max}] (d={d0:.3f})")
+        ok0 = self._dynamic_ok(S, circ0[None, None], cs[None, None, self._mid], 
+                               (cd.min() - self._radius) * np.ones((1, 1)), (cd.max() + self._radius) * np.ones((1, 1)),
+                               np.full((1, 1), t0), np.full((1, 1), v0))
+        if not bool(ok0[0]):
+            return PlanResult(False, "unsafe", plan_ms=self._ms(clock0),
+                              detail="start state collides with or is too close to another vehicle")
+        # ---- search
+        return self._search(S, x0, y0, psi0, v0, s0, d0, clock0)
+
+    # ------------------------------------------------------------------------------------------ helpers
+    @property
+    def _mid(self) -> int:
+        return self.config.n_circles // 2
+
+    @staticmethod
+    def _ms(clock0: float) -> float:
+        return (time.perf_counter() - clock0) * 1e3
+
+    def _circles_world(self, x: float, y: float, psi: float) -> FloatArray:
+        c, s = math.cos(psi), math.sin(psi)
+        return np.stack([x + c * self._circ_lon, y + s * self._circ_lon], axis=-1)
+
+    def _obstacle_table(self, obstacles: list[ObstaclePrediction], t0: float, x0: float, y0: float, s0: float,
+                        v_hi: float) -> _ObstacleTable:
+        """Resample the predictions on a uniform time grid and drop vehicles the ego cannot reach."""
+        cfg, cor = self.config, self.corridor
+        dt = cfg.obstacle_dt
+        K = int(math.ceil(cfg.horizon / dt)) + 3
+        tg = t0 + dt * np.arange(K)
+        reach_extra = self.params.length + 2.5  # ego front + obstacle half diagonal + largest gap rule [m]
+        cols: dict[str, list] = {k: [] for k in ("x", "y", "c", "sn", "s", "v", "lane", "along", "hx", "hy")}
+        for ob in obstacles:
+            xy, psi = ob.pose_at(tg)
+            dist = np.hypot(xy[:, 0] - x0, xy[:, 1] - y0)
+            if np.all(dist > v_hi * (tg - t0) + reach_extra) or np.all(dist > cfg.goal_s_max * 2.0 + reach_extra):
+                continue
+            if ob.s is not None and len(ob.times) > 1:
+                s_raw = np.interp(tg, ob.times, ob.s)
+                slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
+                s_raw = s_raw + slope * np.maximum(tg - ob.times[-1], 0.0)
+                d_g = np.interp(tg, ob.times, ob.d)
+                aligned = np.ones(K, dtype=bool)
+            else:
+                s_raw, d_g, aligned = self._project_track(xy, psi, s0)
+            s_un = np.unwrap(s_raw, period=cor.length) if cor.closed else s_raw
+            v_g = np.gradient(s_un, dt) if K > 1 else np.zeros(K)
+            head_err = np.abs(np.angle(np.exp(1j * (psi - cor.ref_heading(s_un)))))
+            along = aligned & (head_err < 0.8) & (d_g > cor.d_min - 0.2) & (d_g < cor.d_max + 0.2)
+            cols["x"].append(xy[:, 0])
+            cols["y"].append(xy[:, 1])
+            cols["c"].append(np.cos(psi))
+            cols["sn"].append(np.sin(psi))
+            cols["s"].append(s_un)
+            cols["v"].append(v_g)
+            cols["lane"].append(np.asarray(cor.lane_index(d_g), dtype=np.int64))
+            cols["along"].append(along)
+            cols["hx"].append(0.5 * ob.length)
+            cols["hy"].append(0.5 * ob.width)
+        if not cols["x"]:
+            z = np.zeros((K, 0))
+            e = np.zeros(0)
+            return _ObstacleTable(t0, dt, K, z, z, z, z, z, z, z.astype(np.int64), z.astype(bool), e, e, e, e)
+        st = {k: np.stack(v, axis=1) for k, v in cols.items() if k not in ("hx", "hy")}
+        hx = np.asarray(cols["hx"])
+        hy = np.asarray(cols["hy"])
+        # bodies cannot touch beyond: ego centre-to-farthest-circle + radius + margin + obstacle half diagonal
+        ego_r = abs(self._circ_lon[-1] - self._centre_lon) + self._radius + cfg.safety_margin
+        reach2 = (ego_r + np.hypot(hx, hy) + 1e-3) ** 2
+        return _ObstacleTable(t0, dt, K, st["x"], st["y"], st["c"], st["sn"], st["s"], st["v"], st["lane"],
+                              st["along"], hx, hy, hx.copy(), reach2)
+
+    def _project_track(self, xy: FloatArray, psi: FloatArray, s_ego: float) -> tuple[FloatArray, FloatArray,
+                                                                                     np.ndarray]:
+        """Route coordinates of a predicted track given only in Cartesian form.
+
+        The first pose is projected globally onto direction-compatible segments, choosing among equally close
+        branches (a lap that drives the same road twice) the one nearest to the ego's s; the rest follow with
+        windows around the travelled distance.
+        """
+        cor = self.corridor
+        s_a, d_a, al = cor.project(xy[:1, 0], xy[:1, 1], psi[:1])
+        # alternative branches: segments as close as the best one
+        seg_head = np.arctan2(cor._u[:, 1], cor._u[:, 0])
+        rx = xy[0, 0] - cor._a[:, 0]
+        ry = xy[0, 1] - cor._a[:, 1]
+        t = np.clip(rx * cor._u[:, 0] + ry * cor._u[:, 1], 0.0, cor._seg_len)
+        dist = np.hypot(rx - t * cor._u[:, 0], ry - t * cor._u[:, 1])
+        ok = np.abs(np.angle(np.exp(1j * (psi[0] - seg_head)))) < 1.0
+        if ok.any():
+            best = dist[ok].min()
+            cand = np.nonzero(ok & (dist < best + 0.05))[0]
+            s_c = (cand + t[cand] / cor._seg_len[cand]) * cor.ds
+            s_first = float(s_c[np.argmin(np.abs(cor.gap(s_ego, s_c)))])
+        else:
+            s_first = float(s_a[0])
+        step = np.hypot(np.diff(xy[:, 0]), np.diff(xy[:, 1]))
+        travelled = np.concatenate([[0.0], np.cumsum(step)])
+        sub = np.unique(np.concatenate([np.arange(0, len(xy), 5), [len(xy) - 1]]))
+        D = float(travelled[-1])
+        s_sub, d_sub = cor.project_near(xy[sub, 0], xy[sub, 1], s_first + travelled[sub],
+                                        back=0.5 + 0.4 * D, ahead=0.5 + 0.8 * D)
+        s_sub = np.unwrap(s_sub, period=cor.length) if cor.closed else s_sub
+        idx = np.arange(len(xy))
+        s_out = np.interp(idx, sub, s_sub)
+        d_out = np.interp(idx, sub, d_sub)
+        return s_out, d_out, np.full(len(xy), bool(al[0]))
+
+    def _dynamic_ok(self, S: _Search, circ: FloatArray, cs: FloatArray, lo: FloatArray, hi: FloatArray,
+                    times: FloatArray, v: FloatArray) -> np.ndarray:
+        """Time-dependent checks of sampled ego poses; returns a bool array of the leading shape.
+
+        circ (..., m, C, 2) covering-circle centres; cs (..., m) body-centre route s; lo, hi (..., m) lateral band
+        of the footprint [m]; times (..., m) [s]; v (..., m) ego speed [m/s]. All broadcast against each other.
+        A candidate is rejected if any sample (axis -1 of `times`) collides with any obstacle box (+ safety
+        margin) or breaks a gap rule.
+        """
+        ob = S.obs
+        shape = np.broadcast_shapes(circ.shape[:-2], cs.shape, lo.shape, hi.shape, times.shape, v.shape)
+        if ob.n == 0:
+            return np.ones(shape[:-1], dtype=bool)
+        cfg, cor = self.config, self.corridor
+        f = (times - ob.t0) / ob.dt
+        k = np.minimum(np.maximum(f.astype(np.int64), 0), ob.K - 2)
+        w = (f - k)[..., None, None]
+        a0 = ob.tab[k]  # (..., m, n, 6)
+        pose = a0 + (ob.tab[k + 1] - a0) * w
+        ox, oy, oc, osn, o_s, vo = (pose[..., j] for j in range(6))
+        # --- broad phase on body centres, then covering circles vs oriented boxes for the near pairs
+        mid = circ[..., self._mid, :]
+        ddx = mid[..., 0][..., None] - ox
+        ddy = mid[..., 1][..., None] - oy
+        near = ddx * ddx + ddy * ddy < ob.reach2
+        bad = np.zeros(shape, dtype=bool)
+        if near.any():
+            near = np.broadcast_to(near, shape + (ob.n,))
+            idx = np.nonzero(near)
+            cb = np.broadcast_to(circ, shape + circ.shape[-2:])[idx[:-1]]  # (P, C, 2)
+            px, py = ox[idx][:, None], oy[idx][:, None]
+            pc, ps = oc[idx][:, None], osn[idx][:, None]
+            dx = cb[..., 0] - px
+            dy = cb[..., 1] - py
+            qx = np.abs(dx * pc + dy * ps) - ob.hx[idx[-1]][:, None]
+            qy = np.abs(dy * pc - dx * ps) - ob.hy[idx[-1]][:, None]
+            sd = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
+            hit = np.any(sd < self._radius + cfg.safety_margin, axis=1)
+            if hit.any():
+                flat = np.ravel_multi_index(tuple(i[hit] for i in idx[:-1]), shape)
+                bad.ravel()[flat] = True
+        # --- gap rules along the route (only vehicles that drive along it)
+        lane = ob.lane[k]
+        blo = lane * cor.lane_width - 0.5 * cor.lane_width
+        over = ob.along[k] & (lo[..., None] < blo + cor.lane_width) & (hi[..., None] > blo)
+        if over.any():
+            ds = cor.gap(cs[..., None], o_s)
+            ve = v[..., None]
+            half = 0.5 * self.params.length + ob.half_len
+            cf = np.maximum(ve - vo, 0.0)
+            cr = np.maximum(vo - ve, 0.0)
+            inv2b = 0.5 / self._decel
+            req_f = cfg.front_min_gap + cfg.front_time_gap * ve + cf * cf * inv2b
+            req_r = cfg.rear_min_gap + cfg.rear_time_gap * vo + cr * cr * inv2b
+            viol = over & np.where(ds >= 0.0, ds - half < req_f, (lane != S.start_lane) & (-ds - half < req_r))
+            bad |= np.any(viol, axis=-1)
+        return ~np.any(bad, axis=-1)
+
+    # ------------------------------------------------------------------------------------------ speed
+    def _speed_options(self, v0: float, S: _Search) -> FloatArray:
+        """End speeds of the three speed choices over one primitive (accelerate, keep, brake), deduplicated."""
+        L = self.config.primitive_length
+        lo_phys = math.sqrt(max(v0 * v0 - 2.0 * self._decel * L, 0.0))
+        lo = max(self.config.min_speed, lo_phys)
+        hi = S.v_hi
+        opts = [math.sqrt(v0 * v0 + 2.0 * self._accel * L), v0, lo_phys]
+        out: list[float] = []
+        for o in opts:
+            o = min(max(o, lo), hi) if v0 <= hi else min(max(o, lo), max(hi, lo))
+            if all(abs(o - e) > 1e-3 for e in out):
+                out.append(o)
+        return np.asarray(out)
+
+    def _profile(self, v0: float, a: float, v_target: float, arc: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Speed [m/s] and elapsed time [s] along cumulative arc lengths `arc` (..., n) for constant acceleration
+        `a` [m/s^2] from `v0` until `v_target` is reached, then constant."""
+        v = np.sqrt(np.maximum(v0 * v0 + 2.0 * a * arc, 0.0))
+        v = np.minimum(v, v_target) if a > 0 else np.maximum(v, v_target)
+        dl = np.diff(arc, axis=-1)
+        vm = 0.5 * (v[..., 1:] + v[..., :-1])
+        dt = dl / np.maximum(vm, 1e-6)
+        t = np.concatenate([np.zeros(arc.shape[:-1] + (1,)), np.cumsum(dt, axis=-1)], axis=-1)
+        return v, t
+
+    # ------------------------------------------------------------------------------------------ search
+    def _key(self, x: float, y: float, psi: float, v: float) -> tuple[int, int, int, int]:
+        return (int(math.floor(x / self._cell)), int(math.floor(y / self._cell)),
+                int(math.floor((psi % (2.0 * math.pi)) / self._hbin)), int(round(v / self.config.speed_cell)))
+
+    def _lane_kappa(self, s: float, d: float) -> float:
+        k = float(self.corridor.ref_curvature(s))
+        return k / max(1.0 - k * d, 0.2)
+
+    def _heuristic(self, S: _Search, s: float, d: float, psi: float) -> float:
+        cfg, cor = self.config, self.corridor
+        s_rel = float(cor.gap(S.s_start, s)) if cor.closed else s - S.s_start
+        dd = abs(d - S.d_goal)
+        lat_len = cfg.lane_change_length * math.sqrt(dd / cor.lane_width) * 0.5
+        rem = max(cfg.goal_s_min - s_rel, lat_len, 0.0)
+        dpsi = abs(math.remainder(psi - float(cor.ref_heading(s)), 2.0 * math.pi))
+        return (rem / S.v_hi + cfg.w_lateral * dd / cor.lane_width + cfg.w_heading * dpsi) * cfg.heuristic_weight
+
+    def _s_rel(self, S: _Search, s: float) -> float:
+        cor = self.corridor
+        if cor.closed:
+            r = (s - S.s_start) % cor.length
+            return r - cor.length if r > cor.length - 1.0 else r  # slightly behind the start -> negative
+        return s - S.s_start
+
+    def _is_goal(self, S: _Search, s: float, d: float, psi: float) -> bool:
+        cfg = self.config
+        if abs(d - S.d_goal) > cfg.goal_d_tol:
+            return False
+        if abs(math.remainder(psi - float(self.corridor.ref_heading(s)), 2.0 * math.pi)) > cfg.goal_heading_tol:
+            return False
+        r = self._s_rel(S, s)
+        return cfg.goal_s_min <= r <= cfg.goal_s_max
+
+    def _search(self, S: _Search, x0: float, y0: float, psi0: float, v0: float, s0: float, d0: float,
+                clock0: float) -> PlanResult:
+        cfg = self.config
+        k_lane0 = self._lane_kappa(s0, d0)
+        self._add_node(S, x0, y0, psi0, v0, S.t0, s0, d0, 0.0, k_lane0, -1)
+        open_heap: list[tuple[float, int]] = [(self._heuristic(S, s0, d0, psi0), 0)]
+        best_g: dict[tuple[int, int, int, int], float] = {self._key(x0, y0, psi0, v0): 0.0}
+        closed: set[tuple[int, int, int, int]] = set()
+        expansions = 0
+        shots = 0
+        while open_heap:
+            if expansions % cfg.clock_every == 0 and time.perf_counter() > S.deadline:
+                return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
+                                  detail=f"budget {cfg.time_budget_ms} ms spent after {expansions} expansions")
+            _, i = heapq.heappop(open_heap)
+            key = self._key(S.nx[i], S.ny[i], S.npsi[i], S.nv[i])
+            if key in closed:
+                continue
+            closed.add(key)
+            if i > 0 and self._is_goal(S, S.ns[i], S.nd[i], S.npsi[i]):
+                traj = self._reconstruct(S, i, None)
+                return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
+            if expansions % cfg.shot_every == 0:
+                shots += 1
+                shot = self._analytic(S, i)
+                if shot is not None:
+                    traj = self._reconstruct(S, i, shot)
+                    return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
+                if time.perf_counter() > S.deadline:
+                    return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0),
+                                      shots=shots, detail=f"budget {cfg.time_budget_ms} ms spent")
+            expansions += 1
+            for child in self._expand(S, i):
+                cx, cy, cpsi, cv, ct, cs, cd, cg, ck = child
+                ckey = self._key(cx, cy, cpsi, cv)
+                if ckey in closed or best_g.get(ckey, math.inf) <= cg:
+                    continue
+                best_g[ckey] = cg
+                j = self._add_node(S, cx, cy, cpsi, cv, ct, cs, cd, cg, ck, i)
+                heapq.heappush(open_heap, (cg + self._heuristic(S, cs, cd, cpsi), j))
+            if len(S.nx) > cfg.max_nodes:
+                break
+        return PlanResult(False, "no path", expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
+                          detail="no collision-free lane change within the goal region and horizon")
+
+    @staticmethod
+    def _add_node(S: _Search, x: float, y: float, psi: float, v: float, t: float, s: float, d: float, g: float,
+                  k: float, parent: int) -> int:
+        S.nx.append(x)
+        S.ny.append(y)
+        S.npsi.append(psi)
+        S.nv.append(v)
+        S.nt.append(t)
+        S.ns.append(s)
+        S.nd.append(d)
+        S.ng.append(g)
+        S.nk.append(k)
+        S.parent.append(parent)
+        return len(S.nx) - 1
+
+    def _select_primitives(self, s: float, d: float) -> np.ndarray:
+        k_lane = self._lane_kappa(s, d)
+        ks = np.clip(k_lane + np.asarray(self.config.curvature_offsets), -self._kmax, self._kmax)
+        idx = np.searchsorted(self._ktab, ks)
+        idx = np.clip(idx, 1, len(self._ktab) - 1)
+        left = self._ktab[idx - 1]
+        idx = np.where(np.abs(ks - left) <= np.abs(self._ktab[idx] - ks), idx - 1, idx)
+        return np.unique(idx)
+
+    def _expand(self, S: _Search, i: int) -> list[tuple]:
+        """Children of node i: all (curvature, speed) primitives that pass every check, in one broadcast."""
+        cfg, cor = self.config, self.corridor
+        x, y, psi, v0, t, s, d = S.nx[i], S.ny[i], S.npsi[i], S.nv[i], S.nt[i], S.ns[i], S.nd[i]
+        sel = self._select_primitives(s, d)
+        c, sn = math.cos(psi), math.sin(psi)
+        cb = self._cb[sel]  # (G, m, C, 2)
+        pb = self._pb[sel]  # (G, m, 3)
+        circ = np.empty_like(cb)
+        circ[..., 0] = x + c * cb[..., 0] - sn * cb[..., 1]
+        circ[..., 1] = y + sn * cb[..., 0] + c * cb[..., 1]
+        ex = x + c * pb[:, -1, 0] - sn * pb[:, -1, 1]
+        ey = y + sn * pb[:, -1, 0] + c * pb[:, -1, 1]
+        # projection of every circle and of the end rear axle, hinted by the expected progress
+        k_ref = float(cor.ref_curvature(s))
+        ratio = min(max(1.0 / max(1.0 - k_ref * d, 1e-3), 0.5), 2.5) * math.cos(
+            min(abs(math.remainder(psi - float(cor.ref_heading(s)), 2.0 * math.pi)), 1.2))
+        G = len(sel)
+        px = np.concatenate([circ[..., 0].ravel(), ex])
+        py = np.concatenate([circ[..., 1].ravel(), ey])
+        hint = np.concatenate([np.broadcast_to(s + ratio * self._along, (G,) + self._along.shape).ravel(),
+                               np.full(G, s + ratio * cfg.primitive_length)])
+        ps, pd = cor.project_near(px, py, hint, 0.35, 0.35)
+        n_c = G * self._along.size
+        cs_all = ps[:n_c].reshape(G, cfg.primitive_samples, cfg.n_circles)
+        cd_all = pd[:n_c].reshape(G, cfg.primitive_samples, cfg.n_circles)
+        es, ed = ps[n_c:], pd[n_c:]
+        geo = np.all(cor.inside(cs_all, cd_all, self._radius, cfg.road_margin), axis=(1, 2))
+        s_rel_end = np.array([self._s_rel(S, float(q)) for q in es])
+        geo &= s_rel_end <= cfg.goal_s_max
+        if not geo.any():
+            return []
+        gi = np.nonzero(geo)[0]
+        circ, cs_all, cd_all = circ[gi], cs_all[gi], cd_all[gi]
+        lo = cd_all.min(axis=-1) - self._radius
+        hi = cd_all.max(axis=-1) + self._radius
+        cs_mid = cs_all[..., self._mid]
+        v1 = self._speed_options(v0, S)  # (V,)
+        L = cfg.primitive_length
+        u = self._u[None, :]
+        vv = np.sqrt(np.maximum(v0 * v0 + (v1[:, None] ** 2 - v0 * v0) * u / L, 0.0))  # (V, m)
+        tt = t + 2.0 * u / np.maximum(v0 + vv, 1e-6)
+        ok_t = tt[:, -1] <= S.t_max
+        ok = self._dynamic_ok(S, circ[:, None], cs_mid[:, None], lo[:, None], hi[:, None], tt[None], vv[None])
+        ok &= ok_t[None, :]
+        out = []
+        k_lane = self._lane_kappa(s, d)
+        k_parent = S.nk[i]
+        for a, b in zip(*np.nonzero(ok)):
+            g_idx = gi[a]
+            kap = float(self._ktab[sel[g_idx]])
+            dt = float(tt[b, -1] - t)
+            vavg = L / max(dt, 1e-9)
+            cost = dt * (1.0 + cfg.w_speed * max(S.v_des - vavg, 0.0) / S.v_des)
+            cost += cfg.w_curvature * abs(kap - k_lane) * L + cfg.w_curvature_change * abs(kap - k_parent)
+            out.append((float(ex[g_idx]), float(ey[g_idx]), psi + float(pb[g_idx, -1, 2]), float(v1[b]),
+                        float(tt[b, -1]), float(es[g_idx]), float(ed[g_idx]), S.ng[i] + cost, kap))
+        return out
+
+    # ------------------------------------------------------------------------------------------ analytic shot
+    def _analytic(self, S: _Search, i: int) -> dict | None:
+        """Quintic lateral profiles from node i onto the target lane centre; the best valid one or None."""
+        cfg, cor = self.config, self.corridor
+        x, y, psi, v0, t, s0, d0 = S.nx[i], S.ny[i], S.npsi[i], S.nv[i], S.nt[i], S.ns[i], S.nd[i]
+        ref_xy0, th0, kr = cor.ref_pose(np.array(s0))
+        th0, kr = float(th0), float(kr)
+        dpsi = math.remainder(psi - th0, 2.0 * math.pi)
+        if abs(dpsi) > 1.0:
+            return None
+        one_m = 1.0 - kr * d0
+        if one_m <= 0.05:
+            return None
+        dd0 = one_m * math.tan(dpsi)
+        kn = S.nk[i]
+        cosd = math.cos(dpsi)
+        ddd0 = -kr * dd0 * math.tan(dpsi) + one_m / cosd ** 2 * (kn * one_m / cosd - kr)
+        delta = S.d_goal - d0
+        L_nom = max(cfg.lane_change_length * math.sqrt(abs(delta) / cor.lane_width), cfg.shot_min_length)
+        s_rel0 = self._s_rel(S, s0)
+        lengths = []
+        for f in cfg.shot_length_factors:
+            Lf = max(L_nom * f, cfg.shot_min_length, cfg.goal_s_min - s_rel0)
+            if s_rel0 + Lf <= cfg.goal_s_max and all(abs(Lf - e) > 0.05 for e in lengths):
+                lengths.append(Lf)
+        if not lengths:
+            return None
+        Ls = np.asarray(lengths)  # (nL,)
+        n = max(int(math.ceil(Ls.max() / cfg.shot_ds)), 8) + 1
+        tau = np.linspace(0.0, 1.0, n)[None, :]
+        u = tau * Ls[:, None]  # (nL, n)
+        # quintic d(u) with d(0)=d0, d'(0)=dd0, d''(0)=ddd0, d(L)=d_goal, d'(L)=d''(L)=0
+        Lc = Ls[:, None]
+        c0, c1, c2 = d0, dd0, 0.5 * ddd0
+        h = S.d_goal - (c0 + c1 * Lc + c2 * Lc ** 2)
+        hp = -(c1 + 2 * c2 * Lc)
+        hpp = -2 * c2
+        c3 = (10 * h - 4 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 3
+        c4 = (-15 * h + 7 * hp * Lc - hpp * Lc ** 2) / Lc ** 4
+        c5 = (6 * h - 3 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 5
+        dq = c0 + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
+        sq = s0 + u
+        pts = cor.offset_xy(sq, dq)  # (nL, n, 2)
+        e0 = np.array([x, y]) - cor.offset_xy(np.array(s0), np.array(d0))
+        blend = 1.0 - tau * tau * tau * (10 - 15 * tau + 6 * tau * tau)  # 1 -> 0 smoothstep
+        pts = pts + blend[..., None] * e0
+        seg = np.diff(pts, axis=1)
+        dl = np.hypot(seg[..., 0], seg[..., 1])
+        th = np.unwrap(np.arctan2(seg[..., 1], seg[..., 0]), axis=1)
+        th += 2.0 * np.pi * np.round((psi - th[:, :1]) / (2.0 * np.pi))
+        kap = np.diff(th, axis=1) / np.maximum(0.5 * (dl[:, 1:] + dl[:, :-1]), 1e-9)
+        k_first = (th[:, 0] - psi) / np.maximum(0.5 * dl[:, 0], 1e-9)
+        geo = np.all(np.abs(kap) <= self._kmax, axis=1) & (np.abs(k_first) <= 1.5 * self._kmax)
+        heading = np.empty((len(Ls), n))
+        heading[:, 0] = psi
+        heading[:, 1:-1] = 0.5 * (th[:, 1:] + th[:, :-1])
+        heading[:, -1] = th[:, -1]
+        # footprint circles and road check (points 1..n-1; point 0 is node i, already checked)
+        cpsi, spsi = np.cos(heading), np.sin(heading)
+        circ = np.stack([pts[..., 0, None] + cpsi[..., None] * self._circ_lon,
+                         pts[..., 1, None] + spsi[..., None] * self._circ_lon], axis=-1)[:, 1:]  # (nL, n-1, C, 2)
+        kref = cor.ref_curvature(sq[:, 1:])
+        ratio = np.clip(1.0 / np.maximum(1.0 - kref * dq[:, 1:], 1e-3), 0.5, 2.5)
+        hint = sq[:, 1:, None] + ratio[..., None] * self._circ_lon
+        cs, cd = cor.project_near(circ[..., 0], circ[..., 1], hint, 0.35, 0.35)
+        geo &= np.all(cor.inside(cs, cd, self._radius, cfg.road_margin), axis=(1, 2))
+        if not geo.any():
+            return None
+        gi = np.nonzero(geo)[0]
+        arc = np.concatenate([np.zeros((len(Ls), 1)), np.cumsum(dl, axis=1)], axis=1)[gi]  # (G, n)
+        # speed profiles: cruise toward desired, keep, slow to the follow speed, slow further
+        profiles: list[tuple[float, float]] = []
+        a_cr = self._accel if v0 < S.v_des else -self._decel
+        profiles.append((a_cr, S.v_des))
+        if v0 >= cfg.min_speed:
+            profiles.append((0.0, v0))
+        vf = min(S.v_follow, v0)
+        profiles.append((-self._decel, max(vf, cfg.min_speed)))
+        profiles.append((-self._decel, max(0.5 * vf, cfg.min_speed)))
+        vs, ts = [], []
+        seen: list[tuple[float, float]] = []
+        for a, vt in profiles:
+            if any(abs(a - a2) < 1e-9 and abs(vt - v2) < 1e-3 for a2, v2 in seen):
+                continue
+            seen.append((a, vt))
+            vp, tp = self._profile(v0, a, vt, arc)
+            vs.append(vp)
+            ts.append(tp)
+        V = np.stack(vs, axis=1)  # (G, P, n)
+        T = t + np.stack(ts, axis=1)
+        lo = cd.min(axis=-1)[gi] - self._radius
+        hi = cd.max(axis=-1)[gi] + self._radius
+        ok = self._dynamic_ok(S, circ[gi][:, None], cs[gi][:, None, :, self._mid], lo[:, None], hi[:, None],
+                              T[..., 1:], V[..., 1:])
+        ok &= T[..., -1] <= S.t_max
+        if not ok.any():
+            return None
+        # choose the acceptable shot closest to the nominal length and the desired speed
+        Lsel = Ls[gi][:, None]
+        deficit = np.mean(np.maximum(S.v_des - V, 0.0), axis=-1) / S.v_des
+        cost = cfg.w_shot_length * np.abs(np.log(Lsel / L_nom)) + cfg.w_shot_speed * deficit
+        cost = np.where(ok, cost, np.inf)
+        a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
+        g = gi[a]
+        kap_pts = np.concatenate([[kn], kap[g], [0.0]])  # per point (curvature of the incoming segment pair)
+        return {"x": pts[g, :, 0], "y": pts[g, :, 1], "psi": heading[g], "v": V[a, b], "t": T[a, b],
+                "kappa": kap_pts, "s": cor.wrap(sq[g]), "d": dq[g]}
+
+    # ------------------------------------------------------------------------------------------ output
+    def _reconstruct(self, S: _Search, i: int, shot: dict | None) -> Trajectory:
+        """Dense, uniformly timed trajectory from the node chain ending at i (plus the shot)."""
+        cfg = self.config
+        chain = []
+        j = i
+        while j >= 0:
+            chain.append(j)
+            j = S.parent[j]
+        chain.reverse()
+        r = chain[0]
+        cols: dict[str, list] = {k: [np.array([v])] for k, v in (
+            ("t", S.nt[r]), ("x", S.nx[r]), ("y", S.ny[r]), ("psi", S.npsi[r]), ("v", S.nv[r]),
+            ("kappa", S.nk[chain[1]] if len(chain) > 1 else (shot["kappa"][1] if shot else 0.0)),
+            ("s", S.ns[r]), ("d", S.nd[r]))}
+        L = cfg.primitive_length
+        for a, b in zip(chain[:-1], chain[1:]):
+            kap = S.nk[b]
+            j = int(np.argmin(np.abs(self._ktab - kap)))
+            pb = self._pb[j]
+            x, y, psi, v0, t = S.nx[a], S.ny[a], S.npsi[a], S.nv[a], S.nt[a]
+            c, sn = math.cos(psi), math.sin(psi)
+            v1 = S.nv[b]
+            vv = np.sqrt(np.maximum(v0 * v0 + (v1 * v1 - v0 * v0) * self._u / L, 0.0))
+            cols["t"].append(t + 2.0 * self._u / np.maximum(v0 + vv, 1e-6))
+            cols["x"].append(x + c * pb[:, 0] - sn * pb[:, 1])
+            cols["y"].append(y + sn * pb[:, 0] + c * pb[:, 1])
+            cols["psi"].append(psi + pb[:, 2])
+            cols["v"].append(vv)
+            cols["kappa"].append(np.full(len(self._u), kap))
+            s_a, d_a = S.ns[a], S.nd[a]
+            s_b, d_b = S.ns[b], S.nd[b]
+            w = self._u / L
+            ds = float(self.corridor.gap(s_a, s_b)) if self.corridor.closed else s_b - s_a
+            cols["s"].append(self.corridor.wrap(s_a + w * ds))
+            cols["d"].append(d_a + w * (d_b - d_a))
+        if shot is not None:
+            for k in cols:
+                cols[k].append(np.asarray(shot[k])[1:])
+        arr = {k: np.concatenate(v) for k, v in cols.items()}
+        t_raw = arr["t"]
+        keep = np.concatenate([[True], np.diff(t_raw) > 1e-9])
+        arr = {k: v[keep] for k, v in arr.items()}
+        t_raw = arr["t"]
+        t_out = np.arange(t_raw[0], t_raw[-1], cfg.output_dt)
+        if t_raw[-1] - t_out[-1] > 1e-6:
+            t_out = np.append(t_out, t_raw[-1])
+        s_un = np.unwrap(arr["s"], period=self.corridor.length) if self.corridor.closed else arr["s"]
+        out = {k: np.interp(t_out, t_raw, arr[k]) for k in ("x", "y", "psi", "v", "d")}
+        kap_out = arr["kappa"][np.clip(np.searchsorted(t_raw, t_out, side="left"), 0, len(t_raw) - 1)]
+        return Trajectory(t=t_out, x=out["x"], y=out["y"], psi=out["psi"], v=out["v"], kappa=kap_out,
+                          s=np.asarray(self.corridor.wrap(np.interp(t_out, t_raw, s_un))), d=out["d"])

@@ -19,7 +19,8 @@ the reference's frame, plus ``w_accel (a - a_ref)^2 + w_steer (delta - delta_ref
 offset), plus ``w_steer_rate (delta_k - delta_{k-1})^2 / dt^2`` including the step from the steer applied now.
 
 Constraints: ``|delta| <= max_steer``, ``|delta_k - delta_{k-1}| <= max_steer_rate * dt`` (the first step
-from ``prev_steer`` uses the control period), ``-max_decel <= a <= max_accel``, ``0 <= v <= max_speed``.
+from ``prev_steer`` over ``min(control_period, dt)``), ``-max_decel <= a <= max_accel``,
+``0 <= v <= max_speed``.
 The speed upper bound is relaxed to what braking can reach when the car starts above ``max_speed``, so the QP
 is feasible for every finite state; non-finite input or a solver failure returns a safe fallback (the
 shifted previous plan, else braking) with a status that says so -- :meth:`MPCTracker.solve` does not raise

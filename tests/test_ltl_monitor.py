@@ -193,6 +193,14 @@ def test_until_verdicts() -> None:
     assert verdicts == [U, U] and m.finish() is V  # strong until
 
 
+def test_documented_late_detection() -> None:
+    """docs/rules.md: a contradiction between temporal subformulas is found only when it surfaces (sound, late)."""
+    m = RuleMonitor("G a & F !a")
+    assert [m.step({"a": True}) for _ in range(3)] == [U, U, U]
+    assert str(m.residual) == "F !a & G a"
+    assert m.finish() is V
+
+
 def test_liveness_residuals_stay_finite() -> None:
     rnd = random.Random(1)
     for text in ("G(a -> F b)", "G(a -> X X b) & F c", "G(a U (b | X c))"):

@@ -201,7 +201,11 @@ def test_printer_parentheses(f: Formula, text: str) -> None:
             9,
             "column 9: expected a binary operator or ')', got end of input (the '(' at column 2 is not closed)",
         ),
-        ("((a)", 5, "column 5: expected a binary operator or ')', got end of input (the '(' at column 1 is not closed)"),
+        (
+            "((a)",
+            5,
+            "column 5: expected a binary operator or ')', got end of input (the '(' at column 1 is not closed)",
+        ),
         ("(a b)", 4, "column 4: expected a binary operator or ')', got atom 'b'"),
         ("a)", 2, "column 2: expected a binary operator or end of input, got ')' (no '(' to match)"),
         ("G(a) b", 6, "column 6: expected a binary operator or end of input, got atom 'b'"),
@@ -310,3 +314,21 @@ def test_atoms_and_operator_queries() -> None:
     assert is_propositional(parse("a <-> (b | !c)"))
     for text in ("X a", "G a", "F a", "a U b", "!(a & X b)"):
         assert has_future_operators(parse(text)) and not is_propositional(parse(text))
+
+
+def test_pickled_formula_works_in_a_process_with_another_hash_seed() -> None:
+    """Cached hashes must not travel: string hashes differ between processes (PYTHONHASHSEED)."""
+    import os
+    import subprocess
+    import sys
+
+    text = "G(!dense -> rightmost_lane) & F(a U b)"
+    code = (
+        "import pickle, sys; from tprl_sumo.rules import parse; "
+        f"sys.stdout.buffer.write(pickle.dumps(parse({text!r})))"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    blob = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True).stdout
+    loaded = pickle.loads(blob)
+    assert loaded == parse(text) and hash(loaded) == hash(parse(text))
+    assert {parse(text): "ok"}[loaded] == "ok"

@@ -19,10 +19,10 @@ Grammar (tightest binding first; see docs/rules.md)::
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import functools
 from collections.abc import Iterable, Mapping, Sequence
-import dataclasses
 from dataclasses import dataclass, field
 from typing import NamedTuple, Union
 
@@ -85,11 +85,9 @@ class Formula:
     def __str__(self) -> str:
         return _format(self)
 
-    def _fields(self) -> tuple:
-        raise NotImplementedError  # every concrete node overrides this (see _node)
-
     def __reduce__(self) -> tuple:
-        return (type(self), self._fields())
+        # Rebuild through the constructor: the cached hash is recomputed in the receiving process.
+        return (type(self), tuple(getattr(self, f.name) for f in dataclasses.fields(self) if f.init))
 
     def __copy__(self) -> Formula:
         return self  # immutable
@@ -101,9 +99,7 @@ class Formula:
 def _node(cls: type) -> type:
     """Make ``cls`` a frozen slotted dataclass whose hash is the cached ``_hash`` field."""
     cls = dataclass(frozen=True, slots=True)(cls)
-    names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
-    cls._fields = lambda self: tuple(getattr(self, name) for name in names)
-    cls.__hash__ = lambda self: self._hash
+    cls.__hash__ = lambda self: self._hash  # replaces the generated (recursive) hash
     return cls
 
 

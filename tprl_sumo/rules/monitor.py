@@ -7,8 +7,8 @@ still-pending obligation with LTLf semantics (the episode is the whole trace).
 
 Two evaluation paths, chosen automatically:
 
-* ``G(f)`` with ``f`` propositional (both paper rules): ``f`` is compiled to one Python lambda; a step is violated
-  exactly when ``f`` is false at it (about 0.5 µs per step).
+* ``G(f)`` with ``f`` propositional (both paper rules): ``f`` is compiled to one generated Python function; a step
+  is violated exactly when ``f`` is false at it (about 0.5 µs per step).
 * anything else: LTLf formula progression (Bacchus & Kabanza 1998, with the last-step distinction of LTLf) over
   simplified residual formulas; every (residual, labels) transition is memoised, so after warm-up a step is a
   tuple build plus one dict lookup (about 1 µs).
@@ -36,7 +36,6 @@ from .ltl import (
     Const,
     Finally,
     Formula,
-    FormulaError,
     Globally,
     Iff,
     Implies,
@@ -372,15 +371,7 @@ class RuleMonitor:
         elif not isinstance(formula, Formula):
             raise TypeError(f"RuleMonitor needs a Formula or a formula text, got {type(formula).__name__}")
         elif known_atoms is not None:
-            unknown = sorted(atoms(formula) - frozenset(known_atoms))
-            if unknown:
-                raise FormulaError(
-                    f"column 1: unknown atom {unknown[0]!r}; known atoms: {', '.join(sorted(known_atoms))}",
-                    1,
-                    "a known atom",
-                    f"atom {unknown[0]!r}",
-                    str(formula),
-                )
+            parse(str(formula), known_atoms)  # same FormulaError (column in the printed text) as for a text rule
         weight = float(weight)
         if not math.isfinite(weight):
             raise ValueError(f"weight must be a finite number, got {weight!r}")

@@ -73,9 +73,18 @@ def cmd_scenario_check(args: argparse.Namespace) -> int:
     return 2 if bad else 0
 
 
-def _driver_factory(name: str, scenario) -> Callable | None:
+def _driver_factory(name: str, policy: str | None) -> Callable | None:
+    if policy is not None:
+        from tprl_sumo.planning.driver import PlannerDriver
+        from tprl_sumo.planning.policies import make_policy
+
+        return lambda vid: PlannerDriver(policy=make_policy(policy))
     if name == "sumo":
         return None
+    if name == "planner":
+        from tprl_sumo.planning.driver import PlannerDriver
+
+        return lambda vid: PlannerDriver()
     if name == "override":
         from tprl_sumo.sim.drivers import LaneKeepOverride
 
@@ -90,14 +99,18 @@ def cmd_scenario_run(args: argparse.Namespace) -> int:
 
     sc = scenario.load(args.file)
     record = prepare_record_dir(args.record) if args.record else None
+    if args.policy is not None and args.ego_driver not in ("planner", None):
+        raise UserError(f"--policy {args.policy} drives the egos with the planner; it cannot be combined with "
+                        f"--ego-driver {args.ego_driver}")
+    driver = "planner" if args.policy else (args.ego_driver or "sumo")
     summary = run_scenario(
         sc,
-        _driver_factory(args.ego_driver, sc),
+        _driver_factory(driver, args.policy),
         duration=args.duration,
         seed=args.seed,
         record_dir=record,
         progress=not args.json and not args.no_progress,
-        driver_name=args.ego_driver,
+        driver_name=driver if not args.policy else f"planner+{args.policy}",
     )
     if args.json:
         _print_json(summary)
@@ -116,6 +129,11 @@ def _format_summary(s: dict) -> str:
     for vid, v in s["vehicles"].items():
         lines.append(f"  {vid:<12} {v['role']:<6} laps {v['laps']:>3}  distance {v['distance_m']:8.2f} m  "
                      f"mean speed {v['mean_speed_mps']:.3f} m/s")
+        if "driver" in v:
+            d = v["driver"]
+            lines.append(f"  {'':<12} commands accepted {d['commands_accepted']} refused {d['commands_refused']} "
+                         f"{d['refusals'] or ''}  lane changes {d['lane_changes_completed']}  "
+                         f"emergency brakes {d['emergency_brakes']}")
     lines.append(f"  collisions {s['collisions']}  teleports {s['teleports']}  "
                  f"episode complete {'yes' if s['episode_complete'] else 'no'}")
     return "\n".join(lines)
@@ -175,8 +193,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_scenario_check)
     r = sc_sub.add_parser("run", help="run a scenario headless and print a summary")
     r.add_argument("file")
-    r.add_argument("--ego-driver", choices=["sumo", "override"], default="sumo",
-                   help="sumo: SUMO drives the egos; override: our lane-keeping override sets their pose")
+    r.add_argument("--ego-driver", choices=["sumo", "override", "planner"], default=None,
+                   help="sumo (default): SUMO drives the egos; override: a scripted lane-keeping override; "
+                        "planner: hybrid A* + MPC + emergency brake, never changing lanes unless a policy asks")
+    r.add_argument("--policy", choices=["rule", "keep"], default=None,
+                   help="high-level policy of the planner: rule = the hand-crafted reference, keep = never change")
     r.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds to run [s]")
     r.add_argument("--seed", type=_seed, default=None)
     r.add_argument("--record", type=Path, default=None, help="write a recording (steps.csv, fcd.xml) to DIR")

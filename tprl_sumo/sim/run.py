@@ -60,6 +60,9 @@ def run_scenario(
                     break
         wall = time.perf_counter() - wall0
         summary = summarize(world, wall, driver_name)
+        for vid, drv in (drivers or {}).items():
+            if hasattr(drv, "stats"):
+                summary["vehicles"][vid]["driver"] = drv.stats()
         if recorder:
             recorder.write(world, {"summary": summary})
         return summary

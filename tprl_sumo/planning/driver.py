@@ -1,0 +1,378 @@
+"""The ego driver: the low level of the paper's hierarchy, overriding the ego in SUMO.
+
+Modes: lane keeping (reference = the lane centre with a car-following speed profile: the ego follows the slower
+vehicle ahead at its speed) or executing a lane change (reference = the hybrid A* trajectory). An LTV-MPC tracks
+the reference every `mpc_every` simulation steps and its input sequence is played out in between; the kinematic
+bicycle integrates our own state every step; the emergency brake checks every step and overrides the MPC with
+full braking. The pose goes to SUMO (front bumper) so SUMO traffic reacts.
+
+The high level talks to it through `command(0 | 1 | 2)` (stay / change left / change right), which returns
+accepted or refused with a reason; completion of a lane change is reported in `events`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Protocol
+
+import numpy as np
+
+from tprl_sumo.planning.hybrid_astar import HybridAStar, PlannerConfig, PlanResult, Trajectory
+from tprl_sumo.planning.mpc import MPCConfig, MPCSolution, MPCTracker
+from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
+from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig, Neighbour
+from tprl_sumo.planning.vehicle import VehicleParams, step as bicycle_step
+from tprl_sumo.scenario import VehicleSpec
+from tprl_sumo.sim.drivers import idm_accel, take_control
+from tprl_sumo.sim.observation import relative_to
+from tprl_sumo.sim.route import RouteGeometry
+from tprl_sumo.sim.world import Pose, World
+
+__all__ = ["Command", "CommandResult", "DriverConfig", "PlannerDriver", "Policy", "DriverEvent", "params_from_spec"]
+
+
+class Command(IntEnum):
+    """High-level actions (the RL action space)."""
+
+    STAY = 0
+    LEFT = 1
+    RIGHT = 2
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    accepted: bool
+    reason: str  # 'accepted' | 'stay' | 'trajectory executing' | 'no lane on that side' | 'unsafe' | planner reason
+
+
+@dataclass(frozen=True)
+class DriverEvent:
+    """Something the driver did, for traces and replays."""
+
+    time: float
+    kind: str  # 'command_accepted' | 'command_refused' | 'lane_change_completed' | 'emergency_brake'
+    detail: str = ""
+
+
+class Policy(Protocol):
+    """Chooses a high-level command from the world (the rule-based reference, `keep`, or a learned policy)."""
+
+    def act(self, world: World, vid: str, driver: "PlannerDriver") -> int: ...
+
+
+@dataclass
+class DriverConfig:
+    """Settings of the ego driver (planner, MPC and brake settings in their own sections)."""
+
+    mpc_every: int = 5  # simulation steps per MPC solve (0.1 s at 0.02 s steps)
+    follow_headway: float = 1.0  # [s] car following time gap
+    follow_min_gap: float = 0.15  # [m] car following standstill gap
+    sensing_range: float = 10.0  # [m] vehicles farther along the route are ignored
+    prediction_horizon: float = 12.0  # [s] constant-velocity predictions given to the planner
+    prediction_dt: float = 0.1  # [s]
+    alongside_margin: float = 0.05  # [m] quick 'unsafe' check: a vehicle overlapping the target lane alongside
+    completion_d_tol: float = 0.06  # [m] lane change complete when this close to the target lane centre ...
+    completion_heading_tol: float = 0.08  # [rad] ... and this aligned with the lane
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(time_budget_ms=150.0))
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    brake: EmergencyBrakeConfig = field(default_factory=EmergencyBrakeConfig)
+
+
+def params_from_spec(spec: VehicleSpec) -> VehicleParams:
+    """The vehicle model's parameters from a scenario vehicle."""
+    return VehicleParams(
+        length=spec.length, width=spec.width, wheelbase=spec.wheelbase, max_steer=spec.max_steer,
+        max_steer_rate=spec.max_steer_rate, max_accel=spec.max_accel, max_decel=spec.max_decel,
+        emergency_decel=spec.emergency_decel, max_speed=max(1.0, 1.5 * spec.desired_speed),
+    )
+
+
+_CORRIDORS: dict[int, Corridor] = {}
+
+
+def corridor_for(geometry: RouteGeometry) -> Corridor:
+    """One planning corridor per route geometry (its lookups are precomputed once)."""
+    key = id(geometry)
+    if key not in _CORRIDORS:
+        _CORRIDORS[key] = Corridor(frame=geometry.frame, lane_width=geometry.lane_width, n_lanes=geometry.n_lanes)
+    return _CORRIDORS[key]
+
+
+class PlannerDriver:
+    """Hybrid A* + MPC + emergency brake for one ego (use one instance per ego).
+
+    Args:
+        config: driver settings.
+        policy: optional high-level policy asked every step for a command (e.g. the rule-based one).
+    """
+
+    name = "planner"
+
+    def __init__(self, config: DriverConfig | None = None, policy: Policy | None = None) -> None:
+        self.config = config or DriverConfig()
+        self.policy = policy
+        self.world: World | None = None
+        self.vid = ""
+        self.events: list[DriverEvent] = []
+        self.brake = EmergencyBrake(self.config.brake)
+        self.trajectory: Trajectory | None = None
+        self.target_lane = 0
+        self.lane = 0
+        self.last_plan: PlanResult | None = None
+        self.commands_accepted = 0
+        self.commands_refused = 0
+        self.refusals: dict[str, int] = {}
+        self.lane_changes_completed = 0
+        self.plan_ms: list[float] = []
+        self.mpc_ms: list[float] = []
+        self.last_refusal_time: float | None = None
+
+    # ----------------------------------------------------------------------------------------------- setup
+    def attach(self, world: World, vid: str) -> None:
+        take_control(world, vid)
+        self.world, self.vid = world, vid
+        st = world.states[vid]
+        self.spec = st.spec
+        self.params = params_from_spec(st.spec)
+        self.geometry = st.geometry
+        self.frame = st.geometry.frame
+        self.corridor = corridor_for(st.geometry)
+        self.planner = HybridAStar(self.corridor, self.params, self.config.planner)
+        self.mpc = MPCTracker(self.params, self.config.mpc)
+        self.dt = world.step_length
+        rear_back = 0.5 * self.params.length - self.params.rear_overhang  # centre -> rear axle distance
+        self._rear_back = rear_back
+        self.state = np.array(
+            [st.x - rear_back * math.cos(st.psi), st.y - rear_back * math.sin(st.psi), st.psi, st.speed], dtype=float
+        )
+        self.steer = 0.0
+        self.accel = 0.0
+        self.lane = self.target_lane = st.lane
+        self.trajectory = None
+        self._solution: MPCSolution | None = None
+        self._solve_step = 0
+        self._steps = 0
+        self._s_rear = self.frame.project_point(self.state[0], self.state[1], st.s)[0]
+
+    # ------------------------------------------------------------------------------------------ interface
+    @property
+    def executing(self) -> bool:
+        """A lane-change trajectory is executing (new commands are refused)."""
+        return self.trajectory is not None
+
+    def command(self, action: int) -> CommandResult:
+        """Stay (0), change left (1) or right (2): accepted, or refused with the reason."""
+        if self.world is None:
+            raise RuntimeError("PlannerDriver.command before the ego departed (attach not called)")
+        if action == Command.STAY:
+            return CommandResult(True, "stay")
+        if action not in (Command.LEFT, Command.RIGHT):
+            raise ValueError(f"command must be 0 (stay), 1 (left) or 2 (right), got {action!r}")
+        if self.executing:
+            return self._refuse("trajectory executing")
+        target = self.lane + (1 if action == Command.LEFT else -1)
+        if not 0 <= target < self.geometry.n_lanes:
+            return self._refuse("no lane on that side")
+        now = self.world.time
+        others = self._others()
+        if self._alongside(others, target):
+            return self._refuse("unsafe")
+        obstacles = self._predictions(others, now)
+        lead_speed = self._leader_speed(others, self.lane)
+        res = self.planner.plan(self.state.copy(), now, target, obstacles, lead_speed, self.spec.desired_speed)
+        self.last_plan = res
+        self.plan_ms.append(res.plan_ms)
+        if not res.ok or res.trajectory is None:
+            return self._refuse(res.reason)
+        self.trajectory = res.trajectory
+        self.target_lane = target
+        self._solution = None  # re-solve against the new reference at the next step
+        self.commands_accepted += 1
+        self.events.append(DriverEvent(now, "command_accepted", Command(action).name.lower()))
+        return CommandResult(True, "accepted")
+
+    def _refuse(self, reason: str) -> CommandResult:
+        self.commands_refused += 1
+        self.refusals[reason] = self.refusals.get(reason, 0) + 1
+        assert self.world is not None
+        self.last_refusal_time = self.world.time
+        self.events.append(DriverEvent(self.world.time, "command_refused", reason))
+        return CommandResult(False, reason)
+
+    def stats(self) -> dict:
+        """Counters for run summaries (JSON-serialisable)."""
+        return {
+            "commands_accepted": self.commands_accepted,
+            "commands_refused": self.commands_refused,
+            "refusals": dict(self.refusals),
+            "lane_changes_completed": self.lane_changes_completed,
+            "emergency_brakes": self.brake.activations,
+            "plan_ms_median": float(np.median(self.plan_ms)) if self.plan_ms else None,
+            "mpc_ms_median": float(np.median(self.mpc_ms)) if self.mpc_ms else None,
+        }
+
+    # --------------------------------------------------------------------------------------------- control
+    def control(self, world: World, vid: str) -> Pose:
+        if self.policy is not None:
+            action = self.policy.act(world, vid, self)
+            if action:
+                self.command(action)
+        st = world.states[vid]
+        now = world.time
+        others = self._others()
+        cfg = self.config
+        # lane-change completion
+        s_rear, d_rear = self.frame.project_point(self.state[0], self.state[1], self._s_rear)
+        self._s_rear = s_rear
+        if self.trajectory is not None:
+            d_goal = self.geometry.lane_centre_d(self.target_lane)
+            aligned = abs(_wrap(self.state[2] - self.frame.pose_at(s_rear)[2])) < cfg.completion_heading_tol
+            if now >= self.trajectory.t[-1] - 1e-9 or (
+                abs(st.d - d_goal) < cfg.completion_d_tol and aligned and now >= self.trajectory.t[-1] - 1.0
+            ):
+                self.trajectory = None
+                self.lane = self.target_lane
+                self.lane_changes_completed += 1
+                self.events.append(DriverEvent(now, "lane_change_completed", f"lane {self.lane}"))
+                self._solution = None
+        # MPC at its own rate
+        if self._solution is None or self._steps - self._solve_step >= cfg.mpc_every:
+            ref = self._reference(now, s_rear, others)
+            sol = self.mpc.solve(self.state, ref, self.steer)
+            self.mpc_ms.append(sol.solve_ms)
+            self._solution, self._solve_step = sol, self._steps
+        a, delta = self._solution.input_at((self._steps - self._solve_step) * self.dt)
+        # emergency brake (independent of the plan)
+        d_lo = d_hi = st.d
+        if self.trajectory is not None:
+            k = np.searchsorted(self.trajectory.t, [now, now + cfg.brake.corridor_horizon])
+            seg = self.trajectory.d[k[0] : max(k[1], k[0] + 1)]
+            if len(seg):
+                d_lo, d_hi = min(d_lo, float(seg.min())), max(d_hi, float(seg.max()))
+        neigh = [Neighbour(o.id, r_s, o.d, o.speed, o.spec.length, o.spec.width) for o, r_s, _ in others]
+        reason = self.brake.threat(st.speed, self.params.emergency_decel, self.params.length, self.params.width,
+                                   d_lo, d_hi, neigh, self.dt)
+        was = self.brake.active
+        if self.brake.update(now, reason):
+            a = -self.params.emergency_decel
+            delta = self.steer
+            if not was:
+                self.events.append(DriverEvent(now, "emergency_brake", reason))
+        # steering rate limit, then integrate our own state
+        max_d = self.params.max_steer_rate * self.dt
+        delta = min(max(delta, self.steer - max_d), self.steer + max_d)
+        self.steer, self.accel = delta, a
+        self.state = np.asarray(bicycle_step(self.state, a, delta, self.dt, self.params), dtype=float)
+        if self.state[3] < 0.0:
+            self.state[3] = 0.0
+        self._steps += 1
+        x, y, psi, v = self.state
+        front = self.params.length - self.params.rear_overhang  # rear axle -> front bumper
+        return Pose(x + front * math.cos(psi), y + front * math.sin(psi), psi, v)
+
+    # ------------------------------------------------------------------------------------------ internals
+    def _others(self) -> list[tuple]:
+        """(state, r_s, r_d) of the other present vehicles within sensing range on the ego's road."""
+        assert self.world is not None
+        me = self.world.states[self.vid]
+        out = []
+        for o in self.world.others(self.vid):
+            rel = relative_to(me, o)
+            if rel is not None and abs(rel[0]) <= self.config.sensing_range:
+                out.append((o, rel[0], rel[1]))
+        return out
+
+    def _alongside(self, others: list[tuple], lane: int) -> bool:
+        """A vehicle in `lane` overlapping the ego longitudinally (with a margin): no lane change possible."""
+        lo, hi = self.geometry.lane_bounds(lane)
+        for o, r_s, _ in others:
+            half_w = 0.5 * o.spec.width
+            if o.d + half_w < lo or o.d - half_w > hi:
+                continue
+            if abs(r_s) < 0.5 * (self.params.length + o.spec.length) + self.config.alongside_margin:
+                return True
+        return False
+
+    def _predictions(self, others: list[tuple], now: float) -> list[ObstaclePrediction]:
+        cfg = self.config
+        me_s = self.world.states[self.vid].s
+        return [
+            predict_along_frame(self.frame, me_s + r_s, o.d, o.speed, now, cfg.prediction_horizon, cfg.prediction_dt,
+                                o.spec.length, o.spec.width, o.id)
+            for o, r_s, _ in others
+        ]
+
+    def _leader(self, others: list[tuple], lane: int):
+        lo, hi = self.geometry.lane_bounds(lane)
+        best = None
+        for o, r_s, _ in others:
+            if r_s <= 0 or not (lo - 0.5 * o.spec.width < o.d < hi + 0.5 * o.spec.width):
+                continue
+            if best is None or r_s < best[1]:
+                best = (o, r_s)
+        return best
+
+    def _leader_speed(self, others: list[tuple], lane: int) -> float | None:
+        lead = self._leader(others, lane)
+        return None if lead is None else lead[0].speed
+
+    def _reference(self, now: float, s_rear: float, others: list[tuple]) -> np.ndarray:
+        """(H+1, 4) MPC reference [x, y, psi, v] at the MPC's time step."""
+        mcfg = self.mpc.config
+        H, dt = mcfg.horizon, mcfg.dt
+        if self.trajectory is not None:
+            times = now + dt * np.arange(H + 1)
+            ref = self.trajectory.sample(times)
+            past = times > self.trajectory.t[-1]
+            if past.any():  # continue along the target lane centre at the final speed
+                tail = self._lane_ref(float(self.trajectory.s[-1]), self.target_lane, float(self.trajectory.v[-1]),
+                                      int(past.sum()), dt, offset=dt * (times[past][0] - self.trajectory.t[-1]) / dt)
+                ref[past] = tail
+            return ref
+        # lane keeping: car-following (IDM) speed profile on the lane centre, the leader at constant speed
+        v = float(self.state[3])
+        lead = self._leader(others, self.lane)
+        gap = None
+        if lead is not None:
+            o, r_s = lead
+            gap, v_lead = r_s - 0.5 * (self.params.length + o.spec.length), o.speed
+        p = self.params
+        d = self.geometry.lane_centre_d(self.lane)
+        frame = self.frame
+        v_ref = np.empty(H + 1)
+        s_rel = np.empty(H + 1)
+        v_ref[0], s_rel[0] = v, 0.0
+        for k in range(H):
+            if gap is None:
+                acc = idm_accel(v, self.spec.desired_speed, None, 0.0, p.max_accel, p.max_decel,
+                                t_headway=self.config.follow_headway, s0=self.config.follow_min_gap)
+            else:
+                acc = idm_accel(v, self.spec.desired_speed, gap, v - v_lead, p.max_accel, p.max_decel,
+                                t_headway=self.config.follow_headway, s0=self.config.follow_min_gap)
+            acc = min(max(acc, -p.max_decel), p.max_accel)
+            v_new = min(max(v + acc * dt, 0.0), self.spec.desired_speed)
+            ds = 0.5 * (v + v_new) * dt
+            if gap is not None:
+                gap += v_lead * dt - ds
+            v = v_new
+            # metres driven at offset d advance the reference line by ds / (1 - kappa d)
+            stretch = max(1.0 - frame.curvature_at(s_rear + s_rel[k]) * d, 0.2)
+            v_ref[k + 1], s_rel[k + 1] = v, s_rel[k] + ds / stretch
+        s_ref = s_rear + s_rel
+        xy = self.frame.xy(s_ref, np.full(H + 1, d))
+        psi = np.unwrap(np.asarray(self.frame.heading(s_ref + 0.05), dtype=float))
+        return np.column_stack([xy, psi, v_ref])
+
+    def _lane_ref(self, s0: float, lane: int, v: float, n: int, dt: float, offset: float = 1.0) -> np.ndarray:
+        d = self.geometry.lane_centre_d(lane)
+        stretch = max(1.0 - self.frame.curvature_at(s0) * d, 0.2)
+        s = s0 + v * dt * (np.arange(n) + offset) / stretch
+        xy = self.frame.xy(s, np.full(n, d))
+        psi = np.asarray(self.frame.heading(s + 0.05), dtype=float)
+        return np.column_stack([xy, psi, np.full(n, v)])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi

@@ -1,0 +1,98 @@
+"""Emergency brake: an independent last-resort check every simulation step.
+
+It looks at every vehicle ahead whose footprint overlaps the lateral corridor the ego occupies now or will
+occupy over the next `corridor_horizon` seconds of its plan, and fires when either
+- the bumper gap is below `min_gap` [m], or
+- the time to collision (gap / closing speed) is below `ttc` [s], or
+- braking with `emergency_decel` (after one step of reaction) no longer stops the ego within the gap plus the
+  leader's own braking distance at `other_decel`.
+While it fires, full braking overrides the MPC; it releases when no condition holds for `release_steps` steps.
+Every activation (rising edge) is counted and its time recorded: a test metric of the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+__all__ = ["EmergencyBrakeConfig", "EmergencyBrake", "Neighbour"]
+
+
+@dataclass(frozen=True)
+class EmergencyBrakeConfig:
+    """Trigger thresholds of the emergency brake."""
+
+    min_gap: float = 0.05  # [m] bumper gap that always triggers
+    ttc: float = 1.0  # [s] time-to-collision threshold
+    other_decel: float = 2.0  # [m/s^2] braking assumed for the vehicle ahead (its worst case)
+    lateral_margin: float = 0.03  # [m] added to both half-widths in the overlap test
+    corridor_horizon: float = 1.0  # [s] how far ahead in the plan the ego's lateral corridor reaches
+    release_steps: int = 5  # steps without a trigger before the brake lets go
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """Another vehicle in the ego's route frame: r_s = its centre minus the ego's along s [m], d its offset [m]."""
+
+    vid: str
+    r_s: float
+    d: float
+    speed: float
+    length: float
+    width: float
+
+
+@dataclass
+class EmergencyBrake:
+    """Stateful trigger with activation counting (rising edges)."""
+
+    config: EmergencyBrakeConfig = field(default_factory=EmergencyBrakeConfig)
+    active: bool = False
+    activations: int = 0
+    activation_times: list[float] = field(default_factory=list)
+    reason: str = ""
+    _quiet: int = 0
+
+    def reset(self) -> None:
+        self.active = False
+        self.activations = 0
+        self.activation_times = []
+        self.reason = ""
+        self._quiet = 0
+
+    def threat(self, speed: float, decel: float, length: float, width: float, d_lo: float, d_hi: float,
+               neighbours: list[Neighbour], dt: float) -> str:
+        """Why braking is needed now ('' if it is not). d_lo..d_hi is the ego centre's lateral corridor [m]."""
+        c = self.config
+        for o in neighbours:
+            if o.r_s <= 0.0:
+                continue
+            half_w = 0.5 * (width + o.width) + c.lateral_margin
+            if o.d + half_w < d_lo or o.d - half_w > d_hi:
+                continue
+            gap = o.r_s - 0.5 * (length + o.length)
+            if gap < c.min_gap:
+                return f"gap {gap:.3f} m to {o.vid}"
+            closing = speed - o.speed
+            if closing > 1e-6 and gap / closing < c.ttc:
+                return f"ttc {gap / closing:.2f} s to {o.vid}"
+            stop_ego = speed * dt + speed * speed / (2.0 * decel)
+            stop_other = o.speed * o.speed / (2.0 * c.other_decel)
+            if stop_ego > gap - c.min_gap + stop_other:
+                return f"cannot stop behind {o.vid} (gap {gap:.3f} m)"
+        return ""
+
+    def update(self, now: float, reason: str) -> bool:
+        """Feed this step's threat; returns whether the brake is active."""
+        if reason:
+            self._quiet = 0
+            self.reason = reason
+            if not self.active:
+                self.active = True
+                self.activations += 1
+                self.activation_times.append(now)
+        elif self.active:
+            self._quiet += 1
+            if self._quiet >= self.config.release_steps:
+                self.active = False
+                self.reason = ""
+        return self.active

@@ -50,6 +50,7 @@ from numpy.typing import NDArray
 
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
 from tprl_sumo.planning.vehicle import VehicleParams
+from tprl_sumo.sim.frenet import FrenetFrame
 
 __all__ = [
     "Corridor",
@@ -59,10 +60,12 @@ __all__ = [
     "Trajectory",
     "PlanResult",
     "HybridAStar",
+    "validate_trajectory",
     "bench_planner",
 ]
 
 FloatArray = NDArray[np.float64]
+_TWO_PI = 2.0 * math.pi
 
 
 # ============================================================================================== configuration
@@ -106,7 +109,7 @@ class PlannerConfig:
     """Analytic-expansion lengths relative to the nominal one."""
     shot_min_length: float = 0.6
     """Shortest analytic expansion [m]."""
-    shot_ds: float = 0.05
+    shot_ds: float = 0.075
     """Sample spacing of an analytic expansion along the route [m] (at its longest length)."""
     shot_every: int = 3
     """Try an analytic expansion every this many expansions (and at the start node)."""
@@ -224,31 +227,23 @@ class PlanResult:
 # ============================================================================================== internals
 @dataclass
 class _ObstacleTable:
-    """Obstacle poses and route coordinates on a uniform time grid (K, n_obs), built once per plan."""
+    """Obstacle poses and route coordinates on a uniform time grid, built once per plan.
+
+    tab (K, n, 7): centre x, y [m], cos, sin of heading, unwrapped route s of the centre [m], speed along the
+    route [m/s], low edge of its lane band [m] (+1e6 for vehicles not driving along the route: no gap rules).
+    """
 
     t0: float
     dt: float
     K: int
-    x: FloatArray
-    y: FloatArray
-    c: FloatArray
-    sn: FloatArray
-    s: FloatArray  # unwrapped route coordinate of the centre [m]
-    v: FloatArray  # speed along the route [m/s]
-    lane: np.ndarray  # lane index (int); meaningful where `along`
-    along: np.ndarray  # drives along the route (gap rules apply)
+    tab: FloatArray
     hx: FloatArray  # (n,) half length [m]
     hy: FloatArray  # (n,) half width [m]
-    half_len: FloatArray  # (n,) half length [m] (for bumper gaps)
     reach2: FloatArray  # (n,) squared centre distance beyond which the bodies cannot touch [m^2]
-    tab: FloatArray = field(init=False)  # (K, n, 6) packed x, y, cos, sin, s, v for one gather per check
-
-    def __post_init__(self) -> None:
-        self.tab = np.stack([self.x, self.y, self.c, self.sn, self.s, self.v], axis=-1)
 
     @property
     def n(self) -> int:
-        return self.x.shape[1]
+        return self.tab.shape[1]
 
 
 @dataclass
@@ -259,6 +254,7 @@ class _Search:
     t0: float
     s_start: float
     start_lane: int
+    start_blo: float
     d_goal: float
     v_des: float
     v_hi: float
@@ -319,8 +315,18 @@ class HybridAStar:
         cl = self._circ_lon[None, None, :]
         self._cb = np.stack([bx[..., None] + np.cos(th)[..., None] * cl,
                              by[..., None] + np.sin(th)[..., None] * cl], axis=-1)  # (n_tab, m, C, 2)
+        # flat copies for the expansion (row gathers of a few table entries are cheap)
+        self._cbx = np.ascontiguousarray(self._cb[..., 0].reshape(len(self._ktab), -1))  # (n_tab, m*C)
+        self._cby = np.ascontiguousarray(self._cb[..., 1].reshape(len(self._ktab), -1))
+        self._pbx_end = self._pb[:, -1, 0].copy()
+        self._pby_end = self._pb[:, -1, 1].copy()
+        self._th_end = self._pb[:, -1, 2].tolist()
+        self._ktab_list = self._ktab.tolist()
+        self._kstep = float(self._ktab[1] - self._ktab[0])
+        self._u_frac = self._u / cfg.primitive_length
         # expected progress of each checked point along the path [m] (for projection hints)
         self._along = self._u[:, None] + self._circ_lon[None, :]  # (m, C)
+        self._along_flat = self._along.ravel()
         self._cell = cfg.xy_cell
         self._hbin = 2.0 * math.pi / cfg.heading_bins
 
@@ -356,7 +362,8 @@ class HybridAStar:
         v_follow = float(leader_speed) if leader_speed is not None else 0.5 * v_des
         v_follow = float(np.clip(v_follow, cfg.min_speed, v_hi))
         obs = self._obstacle_table(obstacles, t0, x0, y0, s0, v_hi)
-        S = _Search(obs=obs, t0=t0, s_start=s0, start_lane=start_lane, d_goal=cor.lane_centre_d(int(target_lane)),
+        S = _Search(obs=obs, t0=t0, s_start=s0, start_lane=start_lane,
+                    start_blo=(start_lane - 0.5) * cor.lane_width, d_goal=cor.lane_centre_d(int(target_lane)),
                     v_des=v_des, v_hi=v_hi, v_follow=v_follow, t_max=t0 + cfg.horizon,
                     deadline=clock0 + cfg.time_budget_ms * 1e-3)
         # ---- start state checks
@@ -395,7 +402,9 @@ class HybridAStar:
         K = int(math.ceil(cfg.horizon / dt)) + 3
         tg = t0 + dt * np.arange(K)
         reach_extra = self.params.length + 2.5  # ego front + obstacle half diagonal + largest gap rule [m]
-        cols: dict[str, list] = {k: [] for k in ("x", "y", "c", "sn", "s", "v", "lane", "along", "hx", "hy")}
+        cols: list[FloatArray] = []
+        hx: list[float] = []
+        hy: list[float] = []
         for ob in obstacles:
             xy, psi = ob.pose_at(tg)
             dist = np.hypot(xy[:, 0] - x0, xy[:, 1] - y0)
@@ -410,31 +419,20 @@ class HybridAStar:
             else:
                 s_raw, d_g, aligned = self._project_track(xy, psi, s0)
             s_un = np.unwrap(s_raw, period=cor.length) if cor.closed else s_raw
-            v_g = np.gradient(s_un, dt) if K > 1 else np.zeros(K)
+            v_g = np.gradient(s_un, dt)
             head_err = np.abs(np.angle(np.exp(1j * (psi - cor.ref_heading(s_un)))))
             along = aligned & (head_err < 0.8) & (d_g > cor.d_min - 0.2) & (d_g < cor.d_max + 0.2)
-            cols["x"].append(xy[:, 0])
-            cols["y"].append(xy[:, 1])
-            cols["c"].append(np.cos(psi))
-            cols["sn"].append(np.sin(psi))
-            cols["s"].append(s_un)
-            cols["v"].append(v_g)
-            cols["lane"].append(np.asarray(cor.lane_index(d_g), dtype=np.int64))
-            cols["along"].append(along)
-            cols["hx"].append(0.5 * ob.length)
-            cols["hy"].append(0.5 * ob.width)
-        if not cols["x"]:
-            z = np.zeros((K, 0))
-            e = np.zeros(0)
-            return _ObstacleTable(t0, dt, K, z, z, z, z, z, z, z.astype(np.int64), z.astype(bool), e, e, e, e)
-        st = {k: np.stack(v, axis=1) for k, v in cols.items() if k not in ("hx", "hy")}
-        hx = np.asarray(cols["hx"])
-        hy = np.asarray(cols["hy"])
+            blo = np.asarray(cor.lane_index(d_g), dtype=float) * cor.lane_width - 0.5 * cor.lane_width
+            blo = np.where(along, blo, 1e6)
+            cols.append(np.stack([xy[:, 0], xy[:, 1], np.cos(psi), np.sin(psi), s_un, v_g, blo], axis=-1))
+            hx.append(0.5 * ob.length)
+            hy.append(0.5 * ob.width)
+        hxa, hya = np.asarray(hx), np.asarray(hy)
+        tab = np.stack(cols, axis=1) if cols else np.zeros((K, 0, 7))
         # bodies cannot touch beyond: ego centre-to-farthest-circle + radius + margin + obstacle half diagonal
         ego_r = abs(self._circ_lon[-1] - self._centre_lon) + self._radius + cfg.safety_margin
-        reach2 = (ego_r + np.hypot(hx, hy) + 1e-3) ** 2
-        return _ObstacleTable(t0, dt, K, st["x"], st["y"], st["c"], st["sn"], st["s"], st["v"], st["lane"],
-                              st["along"], hx, hy, hx.copy(), reach2)
+        reach2 = (ego_r + np.hypot(hxa, hya) + 1e-3) ** 2
+        return _ObstacleTable(t0, dt, K, tab, hxa, hya, reach2)
 
     def _project_track(self, xy: FloatArray, psi: FloatArray, s_ego: float) -> tuple[FloatArray, FloatArray,
                                                                                      np.ndarray]:
@@ -486,12 +484,14 @@ class HybridAStar:
         if ob.n == 0:
             return np.ones(shape[:-1], dtype=bool)
         cfg, cor = self.config, self.corridor
-        f = (times - ob.t0) / ob.dt
-        k = np.minimum(np.maximum(f.astype(np.int64), 0), ob.K - 2)
-        w = (f - k)[..., None, None]
-        a0 = ob.tab[k]  # (..., m, n, 6)
-        pose = a0 + (ob.tab[k + 1] - a0) * w
-        ox, oy, oc, osn, o_s, vo = (pose[..., j] for j in range(6))
+        f = (times - ob.t0) * (1.0 / ob.dt)
+        k = f.astype(np.int64)
+        np.clip(k, 0, ob.K - 2, out=k)
+        w = (f - k)[..., None]
+        a0 = ob.tab.take(k, axis=0)  # (..., m, n, 7)
+        a1 = ob.tab.take(k + 1, axis=0)
+        ox = a0[..., 0] + (a1[..., 0] - a0[..., 0]) * w
+        oy = a0[..., 1] + (a1[..., 1] - a0[..., 1]) * w
         # --- broad phase on body centres, then covering circles vs oriented boxes for the near pairs
         mid = circ[..., self._mid, :]
         ddx = mid[..., 0][..., None] - ox
@@ -499,11 +499,16 @@ class HybridAStar:
         near = ddx * ddx + ddy * ddy < ob.reach2
         bad = np.zeros(shape, dtype=bool)
         if near.any():
-            near = np.broadcast_to(near, shape + (ob.n,))
-            idx = np.nonzero(near)
+            full = shape + (ob.n,)
+            idx = np.nonzero(np.broadcast_to(near, full))
             cb = np.broadcast_to(circ, shape + circ.shape[-2:])[idx[:-1]]  # (P, C, 2)
-            px, py = ox[idx][:, None], oy[idx][:, None]
-            pc, ps = oc[idx][:, None], osn[idx][:, None]
+            px, py = np.broadcast_to(ox, full)[idx][:, None], np.broadcast_to(oy, full)[idx][:, None]
+            wk = np.broadcast_to(w[..., 0], shape)[idx[:-1]]
+            ka = np.broadcast_to(k, shape)[idx[:-1]]
+            c0 = ob.tab[ka, idx[-1], 2]
+            s0 = ob.tab[ka, idx[-1], 3]
+            pc = (c0 + (ob.tab[ka + 1, idx[-1], 2] - c0) * wk)[:, None]
+            ps = (s0 + (ob.tab[ka + 1, idx[-1], 3] - s0) * wk)[:, None]
             dx = cb[..., 0] - px
             dy = cb[..., 1] - py
             qx = np.abs(dx * pc + dy * ps) - ob.hx[idx[-1]][:, None]
@@ -514,19 +519,21 @@ class HybridAStar:
                 flat = np.ravel_multi_index(tuple(i[hit] for i in idx[:-1]), shape)
                 bad.ravel()[flat] = True
         # --- gap rules along the route (only vehicles that drive along it)
-        lane = ob.lane[k]
-        blo = lane * cor.lane_width - 0.5 * cor.lane_width
-        over = ob.along[k] & (lo[..., None] < blo + cor.lane_width) & (hi[..., None] > blo)
+        blo = a0[..., 6]
+        over = (lo[..., None] < blo + cor.lane_width) & (hi[..., None] > blo)
         if over.any():
+            o_s = a0[..., 4] + (a1[..., 4] - a0[..., 4]) * w
+            vo = a0[..., 5] + (a1[..., 5] - a0[..., 5]) * w
             ds = cor.gap(cs[..., None], o_s)
             ve = v[..., None]
-            half = 0.5 * self.params.length + ob.half_len
+            half = 0.5 * self.params.length + ob.hx
             cf = np.maximum(ve - vo, 0.0)
             cr = np.maximum(vo - ve, 0.0)
             inv2b = 0.5 / self._decel
             req_f = cfg.front_min_gap + cfg.front_time_gap * ve + cf * cf * inv2b
             req_r = cfg.rear_min_gap + cfg.rear_time_gap * vo + cr * cr * inv2b
-            viol = over & np.where(ds >= 0.0, ds - half < req_f, (lane != S.start_lane) & (-ds - half < req_r))
+            other_lane = np.abs(blo - S.start_blo) > 1e-6
+            viol = over & np.where(ds >= 0.0, ds - half < req_f, other_lane & (-ds - half < req_r))
             bad |= np.any(viol, axis=-1)
         return ~np.any(bad, axis=-1)
 
@@ -559,42 +566,42 @@ class HybridAStar:
     # ------------------------------------------------------------------------------------------ search
     def _key(self, x: float, y: float, psi: float, v: float) -> tuple[int, int, int, int]:
         return (int(math.floor(x / self._cell)), int(math.floor(y / self._cell)),
-                int(math.floor((psi % (2.0 * math.pi)) / self._hbin)), int(round(v / self.config.speed_cell)))
+                int((psi % _TWO_PI) / self._hbin), int(round(v / self.config.speed_cell)))
 
     def _lane_kappa(self, s: float, d: float) -> float:
-        k = float(self.corridor.ref_curvature(s))
+        """Curvature of the line at constant offset d [1/m]."""
+        k = self.corridor.ref_scalar(s)[1]
         return k / max(1.0 - k * d, 0.2)
 
-    def _heuristic(self, S: _Search, s: float, d: float, psi: float) -> float:
-        cfg, cor = self.config, self.corridor
-        s_rel = float(cor.gap(S.s_start, s)) if cor.closed else s - S.s_start
-        dd = abs(d - S.d_goal)
-        lat_len = cfg.lane_change_length * math.sqrt(dd / cor.lane_width) * 0.5
-        rem = max(cfg.goal_s_min - s_rel, lat_len, 0.0)
-        dpsi = abs(math.remainder(psi - float(cor.ref_heading(s)), 2.0 * math.pi))
-        return (rem / S.v_hi + cfg.w_lateral * dd / cor.lane_width + cfg.w_heading * dpsi) * cfg.heuristic_weight
-
     def _s_rel(self, S: _Search, s: float) -> float:
+        """Distance along the route from the start [m] (slightly behind the start -> negative on a loop)."""
         cor = self.corridor
         if cor.closed:
             r = (s - S.s_start) % cor.length
-            return r - cor.length if r > cor.length - 1.0 else r  # slightly behind the start -> negative
+            return r - cor.length if r > cor.length - 1.0 else r
         return s - S.s_start
+
+    def _heuristic(self, S: _Search, s: float, d: float, psi: float) -> float:
+        cfg, cor = self.config, self.corridor
+        th = cor.ref_scalar(s)[0]
+        dd = abs(d - S.d_goal)
+        lat_len = 0.5 * cfg.lane_change_length * math.sqrt(dd / cor.lane_width)
+        rem = max(cfg.goal_s_min - self._s_rel(S, s), lat_len, 0.0)
+        dpsi = abs(math.remainder(psi - th, _TWO_PI))
+        return (rem / S.v_hi + cfg.w_lateral * dd / cor.lane_width + cfg.w_heading * dpsi) * cfg.heuristic_weight
 
     def _is_goal(self, S: _Search, s: float, d: float, psi: float) -> bool:
         cfg = self.config
         if abs(d - S.d_goal) > cfg.goal_d_tol:
             return False
-        if abs(math.remainder(psi - float(self.corridor.ref_heading(s)), 2.0 * math.pi)) > cfg.goal_heading_tol:
+        if abs(math.remainder(psi - self.corridor.ref_scalar(s)[0], _TWO_PI)) > cfg.goal_heading_tol:
             return False
-        r = self._s_rel(S, s)
-        return cfg.goal_s_min <= r <= cfg.goal_s_max
+        return cfg.goal_s_min <= self._s_rel(S, s) <= cfg.goal_s_max
 
     def _search(self, S: _Search, x0: float, y0: float, psi0: float, v0: float, s0: float, d0: float,
                 clock0: float) -> PlanResult:
         cfg = self.config
-        k_lane0 = self._lane_kappa(s0, d0)
-        self._add_node(S, x0, y0, psi0, v0, S.t0, s0, d0, 0.0, k_lane0, -1)
+        self._add_node(S, x0, y0, psi0, v0, S.t0, s0, d0, 0.0, self._lane_kappa(s0, d0), -1)
         open_heap: list[tuple[float, int]] = [(self._heuristic(S, s0, d0, psi0), 0)]
         best_g: dict[tuple[int, int, int, int], float] = {self._key(x0, y0, psi0, v0): 0.0}
         closed: set[tuple[int, int, int, int]] = set()
@@ -614,7 +621,7 @@ class HybridAStar:
                 return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
             if expansions % cfg.shot_every == 0:
                 shots += 1
-                shot = self._analytic(S, i)
+                shot = self._analytic(S, i, full=(i == 0))
                 if shot is not None:
                     traj = self._reconstruct(S, i, shot)
                     return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
@@ -650,86 +657,94 @@ class HybridAStar:
         S.parent.append(parent)
         return len(S.nx) - 1
 
-    def _select_primitives(self, s: float, d: float) -> np.ndarray:
-        k_lane = self._lane_kappa(s, d)
-        ks = np.clip(k_lane + np.asarray(self.config.curvature_offsets), -self._kmax, self._kmax)
-        idx = np.searchsorted(self._ktab, ks)
-        idx = np.clip(idx, 1, len(self._ktab) - 1)
-        left = self._ktab[idx - 1]
-        idx = np.where(np.abs(ks - left) <= np.abs(self._ktab[idx] - ks), idx - 1, idx)
-        return np.unique(idx)
+    def _select_primitives(self, k_lane: float) -> list[int]:
+        """Table indices of the curvatures lane curvature + offsets (clipped, snapped, unique)."""
+        kmax, step, top = self._kmax, self._kstep, len(self._ktab) - 1
+        out = set()
+        for o in self.config.curvature_offsets:
+            k = min(max(k_lane + o, -kmax), kmax)
+            out.add(min(max(int(round((k + kmax) / step)), 0), top))
+        return sorted(out)
 
     def _expand(self, S: _Search, i: int) -> list[tuple]:
         """Children of node i: all (curvature, speed) primitives that pass every check, in one broadcast."""
         cfg, cor = self.config, self.corridor
         x, y, psi, v0, t, s, d = S.nx[i], S.ny[i], S.npsi[i], S.nv[i], S.nt[i], S.ns[i], S.nd[i]
-        sel = self._select_primitives(s, d)
-        c, sn = math.cos(psi), math.sin(psi)
-        cb = self._cb[sel]  # (G, m, C, 2)
-        pb = self._pb[sel]  # (G, m, 3)
-        circ = np.empty_like(cb)
-        circ[..., 0] = x + c * cb[..., 0] - sn * cb[..., 1]
-        circ[..., 1] = y + sn * cb[..., 0] + c * cb[..., 1]
-        ex = x + c * pb[:, -1, 0] - sn * pb[:, -1, 1]
-        ey = y + sn * pb[:, -1, 0] + c * pb[:, -1, 1]
-        # projection of every circle and of the end rear axle, hinted by the expected progress
-        k_ref = float(cor.ref_curvature(s))
-        ratio = min(max(1.0 / max(1.0 - k_ref * d, 1e-3), 0.5), 2.5) * math.cos(
-            min(abs(math.remainder(psi - float(cor.ref_heading(s)), 2.0 * math.pi)), 1.2))
+        th_ref, k_ref = cor.ref_scalar(s)
+        k_lane = k_ref / max(1.0 - k_ref * d, 0.2)
+        sel = self._select_primitives(k_lane)
         G = len(sel)
-        px = np.concatenate([circ[..., 0].ravel(), ex])
-        py = np.concatenate([circ[..., 1].ravel(), ey])
-        hint = np.concatenate([np.broadcast_to(s + ratio * self._along, (G,) + self._along.shape).ravel(),
-                               np.full(G, s + ratio * cfg.primitive_length)])
-        ps, pd = cor.project_near(px, py, hint, 0.35, 0.35)
-        n_c = G * self._along.size
-        cs_all = ps[:n_c].reshape(G, cfg.primitive_samples, cfg.n_circles)
-        cd_all = pd[:n_c].reshape(G, cfg.primitive_samples, cfg.n_circles)
+        c, sn = math.cos(psi), math.sin(psi)
+        cbx, cby = self._cbx[sel], self._cby[sel]  # (G, m*C)
+        cx = x + c * cbx - sn * cby
+        cy = y + sn * cbx + c * cby
+        ebx, eby = self._pbx_end[sel], self._pby_end[sel]
+        ex = x + c * ebx - sn * eby
+        ey = y + sn * ebx + c * eby
+        # projection of every circle and of the end rear axle, hinted by the expected progress along the route
+        ratio = min(max(1.0 / max(1.0 - k_ref * d, 1e-3), 0.5), 2.5) * math.cos(
+            min(abs(math.remainder(psi - th_ref, _TWO_PI)), 1.2))
+        hint_c = s + ratio * self._along_flat
+        hint = np.concatenate([np.tile(hint_c, G), np.full(G, s + ratio * cfg.primitive_length)])
+        ps, pd = cor.project_near(np.concatenate([cx.ravel(), ex]), np.concatenate([cy.ravel(), ey]), hint)
+        n_c = cx.size
+        cd_all = pd[:n_c].reshape(G, -1)
         es, ed = ps[n_c:], pd[n_c:]
-        geo = np.all(cor.inside(cs_all, cd_all, self._radius, cfg.road_margin), axis=(1, 2))
-        s_rel_end = np.array([self._s_rel(S, float(q)) for q in es])
-        geo &= s_rel_end <= cfg.goal_s_max
+        r = self._radius
+        geo = ((cd_all.min(axis=1) - r >= cor.d_min + cfg.road_margin)
+               & (cd_all.max(axis=1) + r <= cor.d_max - cfg.road_margin))
+        if cor.closed:
+            rel = np.mod(es - S.s_start, cor.length)
+            rel = np.where(rel > cor.length - 1.0, rel - cor.length, rel)
+        else:
+            cs_flat = ps[:n_c].reshape(G, -1)
+            geo &= (cs_flat.min(axis=1) >= 0.0) & (cs_flat.max(axis=1) <= cor.length)
+            rel = es - S.s_start
+        geo &= rel <= cfg.goal_s_max
         if not geo.any():
             return []
         gi = np.nonzero(geo)[0]
-        circ, cs_all, cd_all = circ[gi], cs_all[gi], cd_all[gi]
-        lo = cd_all.min(axis=-1) - self._radius
-        hi = cd_all.max(axis=-1) + self._radius
-        cs_mid = cs_all[..., self._mid]
+        m, C = cfg.primitive_samples, cfg.n_circles
+        circ = np.stack([cx[gi], cy[gi]], axis=-1).reshape(len(gi), 1, m, C, 2)
+        cd3 = cd_all[gi].reshape(len(gi), 1, m, C)
+        cs_mid = ps[:n_c].reshape(G, m, C)[gi, :, self._mid][:, None]
+        lo = cd3.min(axis=-1) - r
+        hi = cd3.max(axis=-1) + r
         v1 = self._speed_options(v0, S)  # (V,)
         L = cfg.primitive_length
-        u = self._u[None, :]
-        vv = np.sqrt(np.maximum(v0 * v0 + (v1[:, None] ** 2 - v0 * v0) * u / L, 0.0))  # (V, m)
-        tt = t + 2.0 * u / np.maximum(v0 + vv, 1e-6)
-        ok_t = tt[:, -1] <= S.t_max
-        ok = self._dynamic_ok(S, circ[:, None], cs_mid[:, None], lo[:, None], hi[:, None], tt[None], vv[None])
-        ok &= ok_t[None, :]
+        vv = np.sqrt(np.maximum(v0 * v0 + (v1[:, None] ** 2 - v0 * v0) * self._u_frac, 0.0))  # (V, m)
+        tt = t + 2.0 * self._u / np.maximum(v0 + vv, 1e-6)
+        ok = self._dynamic_ok(S, circ, cs_mid, lo, hi, tt[None], vv[None])
+        ok &= (tt[:, -1] <= S.t_max)[None, :]
         out = []
-        k_lane = self._lane_kappa(s, d)
         k_parent = S.nk[i]
+        g0 = S.ng[i]
+        t_end = tt[:, -1].tolist()
+        v1l = v1.tolist()
         for a, b in zip(*np.nonzero(ok)):
-            g_idx = gi[a]
-            kap = float(self._ktab[sel[g_idx]])
-            dt = float(tt[b, -1] - t)
+            j = sel[gi[a]]
+            kap = self._ktab_list[j]
+            dt = t_end[b] - t
             vavg = L / max(dt, 1e-9)
             cost = dt * (1.0 + cfg.w_speed * max(S.v_des - vavg, 0.0) / S.v_des)
             cost += cfg.w_curvature * abs(kap - k_lane) * L + cfg.w_curvature_change * abs(kap - k_parent)
-            out.append((float(ex[g_idx]), float(ey[g_idx]), psi + float(pb[g_idx, -1, 2]), float(v1[b]),
-                        float(tt[b, -1]), float(es[g_idx]), float(ed[g_idx]), S.ng[i] + cost, kap))
+            ga = gi[a]
+            out.append((float(ex[ga]), float(ey[ga]), psi + self._th_end[j], v1l[b], t_end[b], float(es[ga]),
+                        float(ed[ga]), g0 + cost, kap))
         return out
 
     # ------------------------------------------------------------------------------------------ analytic shot
-    def _analytic(self, S: _Search, i: int) -> dict | None:
-        """Quintic lateral profiles from node i onto the target lane centre; the best valid one or None."""
+    def _analytic(self, S: _Search, i: int, full: bool = True) -> dict | None:
+        """Quintic lateral profiles from node i onto the target lane centre; the best valid one or None.
+
+        `full`: try every length factor (start node); otherwise the first three.
+        """
         cfg, cor = self.config, self.corridor
         x, y, psi, v0, t, s0, d0 = S.nx[i], S.ny[i], S.npsi[i], S.nv[i], S.nt[i], S.ns[i], S.nd[i]
-        ref_xy0, th0, kr = cor.ref_pose(np.array(s0))
-        th0, kr = float(th0), float(kr)
-        dpsi = math.remainder(psi - th0, 2.0 * math.pi)
-        if abs(dpsi) > 1.0:
-            return None
+        th0, kr = cor.ref_scalar(s0)
+        dpsi = math.remainder(psi - th0, _TWO_PI)
         one_m = 1.0 - kr * d0
-        if one_m <= 0.05:
+        if abs(dpsi) > 1.0 or one_m <= 0.05:
             return None
         dd0 = one_m * math.tan(dpsi)
         kn = S.nk[i]
@@ -738,9 +753,10 @@ class HybridAStar:
         delta = S.d_goal - d0
         L_nom = max(cfg.lane_change_length * math.sqrt(abs(delta) / cor.lane_width), cfg.shot_min_length)
         s_rel0 = self._s_rel(S, s0)
-        lengths = []
-        for f in cfg.shot_length_factors:
-            Lf = max(L_nom * f, cfg.shot_min_length, cfg.goal_s_min - s_rel0)
+        lengths: list[float] = []
+        factors = cfg.shot_length_factors if full else cfg.shot_length_factors[:3]
+        for fac in factors:
+            Lf = max(L_nom * fac, cfg.shot_min_length, cfg.goal_s_min - s_rel0)
             if s_rel0 + Lf <= cfg.goal_s_max and all(abs(Lf - e) > 0.05 for e in lengths):
                 lengths.append(Lf)
         if not lengths:
@@ -749,82 +765,88 @@ class HybridAStar:
         n = max(int(math.ceil(Ls.max() / cfg.shot_ds)), 8) + 1
         tau = np.linspace(0.0, 1.0, n)[None, :]
         u = tau * Ls[:, None]  # (nL, n)
-        # quintic d(u) with d(0)=d0, d'(0)=dd0, d''(0)=ddd0, d(L)=d_goal, d'(L)=d''(L)=0
+        # quintic d(u): d(0)=d0, d'(0)=dd0, d''(0)=ddd0, d(L)=d_goal, d'(L)=d''(L)=0
         Lc = Ls[:, None]
-        c0, c1, c2 = d0, dd0, 0.5 * ddd0
-        h = S.d_goal - (c0 + c1 * Lc + c2 * Lc ** 2)
+        c1, c2 = dd0, 0.5 * ddd0
+        h = S.d_goal - (d0 + c1 * Lc + c2 * Lc ** 2)
         hp = -(c1 + 2 * c2 * Lc)
         hpp = -2 * c2
         c3 = (10 * h - 4 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 3
         c4 = (-15 * h + 7 * hp * Lc - hpp * Lc ** 2) / Lc ** 4
         c5 = (6 * h - 3 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 5
-        dq = c0 + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
+        dq = d0 + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
         sq = s0 + u
         pts = cor.offset_xy(sq, dq)  # (nL, n, 2)
+        # the smoothed reference differs from the route by < 2 cm: blend that offset out along the shot
         e0 = np.array([x, y]) - cor.offset_xy(np.array(s0), np.array(d0))
-        blend = 1.0 - tau * tau * tau * (10 - 15 * tau + 6 * tau * tau)  # 1 -> 0 smoothstep
+        blend = 1.0 - tau * tau * tau * (10 - 15 * tau + 6 * tau * tau)
         pts = pts + blend[..., None] * e0
         seg = np.diff(pts, axis=1)
         dl = np.hypot(seg[..., 0], seg[..., 1])
         th = np.unwrap(np.arctan2(seg[..., 1], seg[..., 0]), axis=1)
-        th += 2.0 * np.pi * np.round((psi - th[:, :1]) / (2.0 * np.pi))
+        th += _TWO_PI * np.round((psi - th[:, :1]) / _TWO_PI)
         kap = np.diff(th, axis=1) / np.maximum(0.5 * (dl[:, 1:] + dl[:, :-1]), 1e-9)
         k_first = (th[:, 0] - psi) / np.maximum(0.5 * dl[:, 0], 1e-9)
         geo = np.all(np.abs(kap) <= self._kmax, axis=1) & (np.abs(k_first) <= 1.5 * self._kmax)
+        if not geo.any():
+            return None
+        gi = np.nonzero(geo)[0]
+        Ls, pts, dl, th, kap, sq, dq = Ls[gi], pts[gi], dl[gi], th[gi], kap[gi], sq[gi], dq[gi]
         heading = np.empty((len(Ls), n))
         heading[:, 0] = psi
         heading[:, 1:-1] = 0.5 * (th[:, 1:] + th[:, :-1])
         heading[:, -1] = th[:, -1]
-        # footprint circles and road check (points 1..n-1; point 0 is node i, already checked)
-        cpsi, spsi = np.cos(heading), np.sin(heading)
-        circ = np.stack([pts[..., 0, None] + cpsi[..., None] * self._circ_lon,
-                         pts[..., 1, None] + spsi[..., None] * self._circ_lon], axis=-1)[:, 1:]  # (nL, n-1, C, 2)
+        # footprint circles (points 1..n-1; point 0 is node i, already checked) and road check
+        cpsi, spsi = np.cos(heading[:, 1:]), np.sin(heading[:, 1:])
+        cl = self._circ_lon
+        circ = np.stack([pts[:, 1:, 0, None] + cpsi[..., None] * cl,
+                         pts[:, 1:, 1, None] + spsi[..., None] * cl], axis=-1)  # (G, n-1, C, 2)
         kref = cor.ref_curvature(sq[:, 1:])
         ratio = np.clip(1.0 / np.maximum(1.0 - kref * dq[:, 1:], 1e-3), 0.5, 2.5)
-        hint = sq[:, 1:, None] + ratio[..., None] * self._circ_lon
-        cs, cd = cor.project_near(circ[..., 0], circ[..., 1], hint, 0.35, 0.35)
-        geo &= np.all(cor.inside(cs, cd, self._radius, cfg.road_margin), axis=(1, 2))
-        if not geo.any():
+        hint = sq[:, 1:, None] + ratio[..., None] * cl
+        cs, cd = cor.project_near(circ[..., 0], circ[..., 1], hint)
+        r = self._radius
+        road = (cd.min(axis=(1, 2)) - r >= cor.d_min + cfg.road_margin) & (
+            cd.max(axis=(1, 2)) + r <= cor.d_max - cfg.road_margin)
+        if not cor.closed:
+            road &= (cs.min(axis=(1, 2)) >= 0.0) & (cs.max(axis=(1, 2)) <= cor.length)
+        if not road.any():
             return None
-        gi = np.nonzero(geo)[0]
-        arc = np.concatenate([np.zeros((len(Ls), 1)), np.cumsum(dl, axis=1)], axis=1)[gi]  # (G, n)
-        # speed profiles: cruise toward desired, keep, slow to the follow speed, slow further
-        profiles: list[tuple[float, float]] = []
-        a_cr = self._accel if v0 < S.v_des else -self._decel
-        profiles.append((a_cr, S.v_des))
+        gj = np.nonzero(road)[0]
+        Ls, pts, dl, kap, sq, dq, heading = Ls[gj], pts[gj], dl[gj], kap[gj], sq[gj], dq[gj], heading[gj]
+        circ, cs, cd = circ[gj], cs[gj], cd[gj]
+        arc = np.concatenate([np.zeros((len(Ls), 1)), np.cumsum(dl, axis=1)], axis=1)  # (G, n)
+        # speed profiles: cruise toward the desired speed, keep, slow to the follow speed, slow further
+        profiles: list[tuple[float, float]] = [(self._accel if v0 < S.v_des else -self._decel, S.v_des)]
         if v0 >= cfg.min_speed:
             profiles.append((0.0, v0))
         vf = min(S.v_follow, v0)
         profiles.append((-self._decel, max(vf, cfg.min_speed)))
         profiles.append((-self._decel, max(0.5 * vf, cfg.min_speed)))
-        vs, ts = [], []
-        seen: list[tuple[float, float]] = []
+        uniq: list[tuple[float, float]] = []
         for a, vt in profiles:
-            if any(abs(a - a2) < 1e-9 and abs(vt - v2) < 1e-3 for a2, v2 in seen):
-                continue
-            seen.append((a, vt))
-            vp, tp = self._profile(v0, a, vt, arc)
-            vs.append(vp)
-            ts.append(tp)
+            if all(abs(a - a2) > 1e-9 or abs(vt - v2) > 1e-3 for a2, v2 in uniq):
+                uniq.append((a, vt))
+        vs, ts = zip(*(self._profile(v0, a, vt, arc) for a, vt in uniq))
         V = np.stack(vs, axis=1)  # (G, P, n)
         T = t + np.stack(ts, axis=1)
-        lo = cd.min(axis=-1)[gi] - self._radius
-        hi = cd.max(axis=-1)[gi] + self._radius
-        ok = self._dynamic_ok(S, circ[gi][:, None], cs[gi][:, None, :, self._mid], lo[:, None], hi[:, None],
-                              T[..., 1:], V[..., 1:])
-        ok &= T[..., -1] <= S.t_max
-        if not ok.any():
-            return None
-        # choose the acceptable shot closest to the nominal length and the desired speed
-        Lsel = Ls[gi][:, None]
+        # cheapest first: selection cost is known before the (expensive) time-dependent check
         deficit = np.mean(np.maximum(S.v_des - V, 0.0), axis=-1) / S.v_des
-        cost = cfg.w_shot_length * np.abs(np.log(Lsel / L_nom)) + cfg.w_shot_speed * deficit
+        cost = cfg.w_shot_length * np.abs(np.log(Ls / L_nom))[:, None] + cfg.w_shot_speed * deficit
+        cost = np.where(T[..., -1] <= S.t_max, cost, np.inf)
+        if not np.isfinite(cost).any():
+            return None
+        lo = cd.min(axis=-1) - r
+        hi = cd.max(axis=-1) + r
+        ok = self._dynamic_ok(S, circ[:, None], cs[:, None, :, self._mid], lo[:, None], hi[:, None],
+                              T[..., 1:], V[..., 1:])
         cost = np.where(ok, cost, np.inf)
+        if not np.isfinite(cost).any():
+            return None
         a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
-        g = gi[a]
-        kap_pts = np.concatenate([[kn], kap[g], [0.0]])  # per point (curvature of the incoming segment pair)
-        return {"x": pts[g, :, 0], "y": pts[g, :, 1], "psi": heading[g], "v": V[a, b], "t": T[a, b],
-                "kappa": kap_pts, "s": cor.wrap(sq[g]), "d": dq[g]}
+        kap_pts = np.concatenate([[kn], kap[a], [0.0]])
+        return {"x": pts[a, :, 0], "y": pts[a, :, 1], "psi": heading[a], "v": V[a, b], "t": T[a, b],
+                "kappa": kap_pts, "s": cor.wrap(sq[a]), "d": dq[a]}
 
     # ------------------------------------------------------------------------------------------ output
     def _reconstruct(self, S: _Search, i: int, shot: dict | None) -> Trajectory:
@@ -878,3 +900,360 @@ class HybridAStar:
         kap_out = arr["kappa"][np.clip(np.searchsorted(t_raw, t_out, side="left"), 0, len(t_raw) - 1)]
         return Trajectory(t=t_out, x=out["x"], y=out["y"], psi=out["psi"], v=out["v"], kappa=kap_out,
                           s=np.asarray(self.corridor.wrap(np.interp(t_out, t_raw, s_un))), d=out["d"])
+
+
+# ============================================================================================== validation
+def validate_trajectory(
+    traj: Trajectory,
+    corridor: Corridor,
+    obstacles: list[ObstaclePrediction],
+    params: VehicleParams | None = None,
+    clearance: float = 0.0,
+    road_tol: float = 1e-3,
+) -> list[str]:
+    """Independent check of a planned trajectory with shapely polygons (not the planner's circle tests).
+
+    At every trajectory sample: the ego's body box lies inside the road's lateral range (corner d within
+    [d_min - road_tol, d_max + road_tol]) and is at least `clearance` [m] away from every obstacle's box at the
+    same time; along the trajectory time increases, the heading is continuous and the curvature respects the
+    steering limit. Returns the list of problems found (empty = valid).
+    """
+    import shapely
+
+    from tprl_sumo.planning.vehicle import footprint_corners
+
+    p = params if params is not None else VehicleParams()
+    problems: list[str] = []
+    st = traj.states()
+    if np.any(np.diff(traj.t) <= 0):
+        problems.append("time not strictly increasing")
+    step = np.hypot(np.diff(traj.x), np.diff(traj.y))
+    dpsi = np.diff(traj.psi)
+    kmax = math.tan(p.max_steer) / p.wheelbase
+    if np.any(np.abs(dpsi) > kmax * step + 1e-3):
+        problems.append(f"heading jump/curvature above limit: max |dpsi| {np.abs(dpsi).max():.4f} rad")
+    if np.any(np.abs(traj.kappa) > kmax + 1e-6):
+        problems.append(f"kappa above tan(max_steer)/wheelbase: {np.abs(traj.kappa).max():.3f}")
+    if np.any(traj.v < -1e-9):
+        problems.append("negative speed")
+    corners = footprint_corners(st, p)  # (T, 4, 2)
+    s_hint = np.repeat(traj.s, 4)
+    _, cd = corridor.project_near(corners[..., 0].ravel(), corners[..., 1].ravel(), s_hint, 0.8, 0.8)
+    if cd.min() < corridor.d_min - road_tol or cd.max() > corridor.d_max + road_tol:
+        problems.append(f"footprint leaves the road: d in [{cd.min():.3f}, {cd.max():.3f}]")
+    ego = shapely.polygons(corners)
+    for ob in obstacles:
+        c, psi = ob.pose_at(traj.t)
+        hl, hw = 0.5 * ob.length, 0.5 * ob.width
+        lon = np.array([-hl, hl, hl, -hl])
+        lat = np.array([-hw, -hw, hw, hw])
+        cs, sn = np.cos(psi)[:, None], np.sin(psi)[:, None]
+        oc = np.stack([c[:, 0, None] + cs * lon - sn * lat, c[:, 1, None] + sn * lon + cs * lat], axis=-1)
+        dist = shapely.distance(ego, shapely.polygons(oc))
+        if clearance <= 0.0:
+            bad = shapely.intersects(ego, shapely.polygons(oc))
+        else:
+            bad = dist < clearance
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            problems.append(f"overlaps {ob.vid!r} at t={traj.t[k]:.2f} s (distance {dist[k]:.3f} m)")
+    return problems
+
+
+# ============================================================================================== benchmark
+def _polyline_frame(kind: str, rng: np.random.Generator | None = None) -> tuple[FrenetFrame, dict]:
+    """Synthetic reference lines (lane 0 centre, 0.5 m lanes): 'straight', 'oval' (10 m straights, road-centre
+    radius 2.5 m, counter-clockwise, lane 0 outside) and 'turn_left' / 'turn_right' (90 deg, road-centre radius
+    1.2 m). Returns the frame and where the interesting part starts/ends along it [m]."""
+    from tprl_sumo.sim.frenet import FrenetFrame as _FF
+
+    ds = 0.05
+    if kind == "straight":
+        n = int(40 / ds) + 1
+        return _FF(np.stack([np.linspace(0, 40, n), np.zeros(n)], axis=1), closed=False), {"s_lo": 2.0,
+                                                                                          "s_hi": 20.0}
+    if kind == "oval":
+        r = 2.5 + 0.25  # lane 0 is the outer lane of a counter-clockwise loop
+        straight = 10.0
+        n_s = int(straight / ds)
+        n_a = int(math.pi * r / ds)
+        bottom = np.stack([np.linspace(-straight / 2, straight / 2, n_s, endpoint=False), np.full(n_s, -r)], 1)
+        a = np.linspace(-math.pi / 2, math.pi / 2, n_a, endpoint=False)
+        right = np.stack([straight / 2 + r * np.cos(a), r * np.sin(a)], 1)
+        top = np.stack([np.linspace(straight / 2, -straight / 2, n_s, endpoint=False), np.full(n_s, r)], 1)
+        left = np.stack([-straight / 2 + r * np.cos(a + math.pi), r * np.sin(a + math.pi)], 1)
+        fr = _FF(np.vstack([bottom, right, top, left]), closed=True)
+        # starts from 3 m before the first curve to 2 m into it
+        return fr, {"s_lo": straight - 3.0, "s_hi": straight + 2.0}
+    if kind in ("turn_left", "turn_right"):
+        left = kind == "turn_left"
+        r = 1.2 + (0.25 if left else -0.25)  # lane 0 radius: outside of a left turn, inside of a right turn
+        l_in, l_out = 5.0, 7.0
+        n_in = int(l_in / ds)
+        p_in = np.stack([np.linspace(-l_in, 0, n_in, endpoint=False), np.zeros(n_in)], 1)
+        n_a = max(int(0.5 * math.pi * r / ds), 4)
+        a = np.linspace(0, 0.5 * math.pi, n_a, endpoint=False)
+        sign = 1.0 if left else -1.0
+        arc = np.stack([r * np.sin(a), sign * r * (1 - np.cos(a))], 1)
+        n_out = int(l_out / ds) + 1
+        yy = sign * r + sign * np.linspace(0, l_out, n_out)
+        p_out = np.stack([np.full(n_out, r), yy], 1)
+        fr = _FF(np.vstack([p_in, arc, p_out]), closed=False)
+        return fr, {"s_lo": 1.0, "s_hi": l_in + 0.5 * math.pi * r * 0.5}
+    raise ValueError(f"unknown geometry {kind!r}; expected 'straight', 'oval', 'turn_left' or 'turn_right'")
+
+
+def _ego_state_on(frame: FrenetFrame, s: float, d: float, v: float, params: VehicleParams,
+                  dpsi: float = 0.0) -> np.ndarray:
+    """Rear-axle state whose body centre sits at (s, d) heading along the lane (+ dpsi)."""
+    c = np.asarray(frame.xy(s, d))
+    psi = float(frame.heading(s)) + dpsi
+    back = params.length / 2.0 - float(params.rear_overhang)
+    return np.array([c[0] - back * math.cos(psi), c[1] - back * math.sin(psi), psi, v])
+
+
+def _front_gap_required(cfg: PlannerConfig, v: float, v_other: float, decel: float) -> float:
+    return cfg.front_min_gap + cfg.front_time_gap * v + max(v - v_other, 0.0) ** 2 / (2.0 * decel)
+
+
+def _make_case(rng: np.random.Generator, kind: str, params: VehicleParams, cfg: PlannerConfig) -> dict:
+    """One random lane-change situation on a synthetic geometry (see `bench_planner`)."""
+    frame, info = _polyline_frame(kind)
+    w = 0.5
+    L = params.length
+    ego_lane = int(rng.integers(0, 2))
+    tgt = 1 - ego_lane
+    v0 = float(rng.uniform(0.2, 0.6))
+    v_des = 0.556
+    s_e = float(rng.uniform(info["s_lo"], info["s_hi"]))
+    d_e = ego_lane * w + float(rng.uniform(-0.03, 0.03))
+    start = _ego_state_on(frame, s_e, d_e, v0, params, float(rng.uniform(-0.03, 0.03)))
+    horizon = cfg.horizon + 1.0
+    obstacles: list[ObstaclePrediction] = []
+    leader_speed = None
+    occupied: list[tuple[float, int]] = [(s_e, ego_lane)]
+
+    def free(s: float, lane: int) -> bool:
+        return all(not (ln == lane and abs(s - s2) < L + 0.15) for s2, ln in occupied)
+
+    decel = min(cfg.decel, params.max_decel)
+    if rng.random() < 0.75:  # slow leader in the ego lane
+        v_l = float(rng.uniform(0.15, 0.35))
+        req = _front_gap_required(cfg, v0, v_l, decel)
+        gap = req + 0.02 + float(rng.uniform(0.0, 2.5))
+        s_l = s_e + L + gap
+        obstacles.append(predict_along_frame(frame, s_l, ego_lane * w, v_l, 0.0, horizon, 0.1, L, 0.25, "leader"))
+        occupied.append((s_l, ego_lane))
+        leader_speed = v_l
+    blocked = rng.random() < 0.15
+    if blocked:  # a platoon alongside at the ego's speed: no gap for the whole horizon
+        v_p = v0
+        first = s_e - float(rng.uniform(3.0, 4.0))
+        spacing = L + float(rng.uniform(0.05, 0.2))
+        k = 0
+        while first + k * spacing < s_e + 12.0:
+            s_p = first + k * spacing
+            obstacles.append(predict_along_frame(frame, s_p, tgt * w, v_p, 0.0, horizon, 0.1, L, 0.25, f"p{k}"))
+            k += 1
+    else:
+        for j in range(int(rng.integers(0, 4))):
+            for _ in range(10):
+                s_o = s_e + float(rng.uniform(-4.0, 6.0))
+                if free(s_o, tgt):
+                    v_o = float(rng.uniform(0.15, 0.7))
+                    obstacles.append(predict_along_frame(frame, s_o, tgt * w, v_o, 0.0, horizon, 0.1, L, 0.25,
+                                                         f"t{j}"))
+                    occupied.append((s_o, tgt))
+                    break
+    if not frame.closed:
+        obstacles = [o for o in obstacles if 0.0 <= float(o.s[0]) <= frame.length]
+    return {"kind": kind, "frame": frame, "start": start, "target": tgt, "obstacles": obstacles,
+            "leader_speed": leader_speed, "v_des": v_des, "blocked": blocked, "s_e": s_e}
+
+
+def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerConfig) -> bool:
+    """Brute-force reference check that a free lane change exists (independent of the planner's search).
+
+    Candidates: keep the lane for a delay, then a quintic lateral shift of some length, under a constant
+    acceleration speed profile; each sampled every 0.1 s and checked with shapely boxes (clearance 0.12 m,
+    stricter than the planner's circles + margin), the road range, the same gap rules, the curvature limit and
+    the goal region. True if any candidate passes.
+    """
+    import shapely
+
+    from tprl_sumo.planning.vehicle import footprint_corners
+
+    frame = case["frame"]
+    start = case["start"]
+    v0 = float(start[3])
+    v_des = case["v_des"]
+    w = corridor.lane_width
+    s0, d0, _ = corridor.project(np.array([start[0]]), np.array([start[1]]), np.array([start[2]]))
+    s0, d0 = float(s0[0]), float(d0[0])
+    d_goal = case["target"] * w
+    start_lane = int(corridor.lane_index(d0))
+    kmax = math.tan(params.max_steer) / params.wheelbase * 0.97
+    decel = min(cfg.decel, params.max_decel)
+    obs = case["obstacles"]
+    back = params.length / 2.0 - float(params.rear_overhang)
+    for delay in np.arange(0.0, 8.01, 0.5):
+        for Lc in (3.0, 2.25, 4.0, 1.65, 5.0, 1.2):
+            for a in (0.3, 0.0, -0.25, -0.5):
+                dt = 0.1
+                t = np.arange(0.0, cfg.horizon, dt)
+                v = np.clip(v0 + a * t, min(cfg.min_speed, v0), max(v_des, v0) if a >= 0 else v0)
+                v = np.minimum(v, max(v_des, v0))
+                arc = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+                s_delay = float(np.interp(delay, t, arc))
+                s_end = s_delay + Lc
+                if s_end > cfg.goal_s_max or s_end < cfg.goal_s_min or s_end > arc[-1]:
+                    continue
+                # path on a fine s grid (rear axle), then map arc length -> pose
+                sg = np.arange(0.0, s_end + 1e-9, 0.02)
+                tau = np.clip((sg - s_delay) / Lc, 0.0, 1.0)
+                dg = d0 + (d_goal - d0) * tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
+                pts = np.asarray(frame.xy(s0 + sg, dg))
+                seg = np.diff(pts, axis=0)
+                l = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+                th = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+                kap = np.diff(th) / np.maximum(0.5 * (np.diff(l)[1:] + np.diff(l)[:-1]), 1e-9)
+                # smooth the polyline-induced noise over 0.1 m before checking the curvature
+                kap_s = np.convolve(kap, np.ones(5) / 5, mode="same")
+                if np.abs(kap_s).max() > kmax:
+                    continue
+                n_t = int(np.searchsorted(arc, l[-1])) + 1
+                tt = t[:n_t]
+                lt = np.minimum(arc[:n_t], l[-1])
+                px = np.interp(lt, l, pts[:, 0])
+                py = np.interp(lt, l, pts[:, 1])
+                psi = np.interp(lt, 0.5 * (l[1:] + l[:-1]), th)
+                st = np.stack([px, py, psi, v[:n_t]], axis=1)
+                corners = footprint_corners(st, params)
+                _, cdc = corridor.project_near(corners[..., 0].ravel(), corners[..., 1].ravel(),
+                                               np.repeat(s0 + np.interp(lt, l, sg), 4), 0.8, 0.8)
+                if cdc.min() < corridor.d_min + 0.03 or cdc.max() > corridor.d_max - 0.03:
+                    continue
+                cdc = cdc.reshape(-1, 4)
+                lo, hi = cdc.min(axis=1) - 0.07, cdc.max(axis=1) + 0.07
+                cx = px + back * np.cos(psi)
+                cy = py + back * np.sin(psi)
+                ces = s0 + np.interp(lt, l, sg) + back
+                ego = shapely.polygons(corners)
+                good = True
+                for ob in obs:
+                    oc, opsi = ob.pose_at(tt)
+                    near = np.hypot(oc[:, 0] - cx, oc[:, 1] - cy) < 1.2
+                    if near.any():
+                        hl, hw = 0.5 * ob.length, 0.5 * ob.width
+                        lon = np.array([-hl, hl, hl, -hl])
+                        lat = np.array([-hw, -hw, hw, hw])
+                        cs_, sn_ = np.cos(opsi)[near, None], np.sin(opsi)[near, None]
+                        ocn = oc[near]
+                        poly = np.stack([ocn[:, 0, None] + cs_ * lon - sn_ * lat,
+                                         ocn[:, 1, None] + sn_ * lon + cs_ * lat], axis=-1)
+                        if np.any(shapely.distance(ego[near], shapely.polygons(poly)) < 0.12):
+                            good = False
+                            break
+                    # gap rules (obstacles from predict_along_frame carry s, d)
+                    o_s = np.interp(tt, ob.times, ob.s) + (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]) \
+                        * np.maximum(tt - ob.times[-1], 0.0)
+                    o_d = float(ob.d[0])
+                    o_v = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
+                    blo = corridor.lane_index(o_d) * w - 0.5 * w
+                    over = (lo < blo + w) & (hi > blo)
+                    ds = np.asarray(corridor.gap(ces, o_s))
+                    half = 0.5 * (params.length + ob.length)
+                    req_f = cfg.front_min_gap + cfg.front_time_gap * v[:n_t] + np.maximum(v[:n_t] - o_v, 0) ** 2 / (
+                        2 * decel)
+                    req_r = cfg.rear_min_gap + cfg.rear_time_gap * o_v + np.maximum(o_v - v[:n_t], 0) ** 2 / (
+                        2 * decel)
+                    other = corridor.lane_index(o_d) != start_lane
+                    viol = over & np.where(ds >= 0, ds - half < req_f + 0.02, other & (-ds - half < req_r + 0.02))
+                    if viol.any():
+                        good = False
+                        break
+                if good:
+                    return True
+    return False
+
+
+def bench_planner(n: int = 200, seed: int = 0, config: PlannerConfig | None = None,
+                  params: VehicleParams | None = None, witness: bool = True) -> dict:
+    """Time the planner on `n` seeded random lane-change situations on synthetic geometries.
+
+    Geometries (cycled): a straight two-lane road, the oval's curve (road-centre radius 2.5 m) and 90 deg
+    junction-like turns (road-centre radius 1.2 m, left and right). Ego speed U[0.2, 0.6] m/s, desired speed
+    0.556 m/s; a slow leader (0.15-0.35 m/s) in the ego lane at a random admissible gap (75 %); 0-3 vehicles in
+    the target lane at random offsets (-4..6 m) and speeds (0.15-0.7 m/s), or (15 %) a platoon alongside at
+    the ego's speed that blocks the change for the whole horizon.
+
+    A case counts as feasible when `_witness` finds a free path (a brute-force family of delayed quintic lane
+    changes checked with shapely, stricter than the planner); `success_rate` is the planner's ok rate over
+    those. Blocked-by-construction cases should be refused (`refused_infeasible`). Every ok trajectory is
+    validated with `validate_trajectory` (`invalid_ok` must be 0). Timings cover every plan.
+    """
+    cfg = config if config is not None else PlannerConfig()
+    p = params if params is not None else VehicleParams()
+    rng = np.random.default_rng(seed)
+    kinds = ("straight", "oval", "turn_left", "straight", "oval", "turn_right")
+    corridors: dict[str, Corridor] = {}
+    planners: dict[str, HybridAStar] = {}
+    rows = []
+    for i in range(n):
+        kind = kinds[i % len(kinds)]
+        case = _make_case(rng, kind, p, cfg)
+        if kind not in corridors:
+            corridors[kind] = Corridor(case["frame"], 0.5, 2)
+            planners[kind] = HybridAStar(corridors[kind], p, cfg)
+            planners[kind].plan(case["start"], 0.0, case["target"], [], None, 0.556)  # warm-up
+        res = planners[kind].plan(case["start"], 0.0, case["target"], case["obstacles"], case["leader_speed"],
+                                  case["v_des"])
+        feasible = _witness(case, corridors[kind], p, cfg) if witness else None
+        invalid = []
+        if res.ok:
+            invalid = validate_trajectory(res.trajectory, corridors[kind], case["obstacles"], p)
+        rows.append({"kind": kind, "ok": res.ok, "reason": res.reason, "ms": res.plan_ms,
+                     "expansions": res.expansions, "feasible": feasible, "blocked": case["blocked"],
+                     "invalid": invalid,
+                     "duration": res.trajectory.duration if res.ok else None,
+                     "length": float(np.sum(np.hypot(np.diff(res.trajectory.x), np.diff(res.trajectory.y))))
+                     if res.ok else None})
+    ms = np.array([r["ms"] for r in rows])
+    feas = [r for r in rows if r["feasible"]]
+    blocked = [r for r in rows if r["blocked"]]
+    unknown = [r for r in rows if not r["feasible"] and not r["blocked"]]
+    reasons: dict[str, int] = {}
+    for r in rows:
+        reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    ok_rows = [r for r in rows if r["ok"]]
+    by_kind = {}
+    for kind in sorted(set(r["kind"] for r in rows)):
+        ks = [r for r in rows if r["kind"] == kind]
+        kf = [r for r in ks if r["feasible"]]
+        by_kind[kind] = {"n": len(ks), "median_ms": float(np.median([r["ms"] for r in ks])),
+                         "n_feasible": len(kf),
+                         "success_rate": (sum(r["ok"] for r in kf) / len(kf)) if kf else None}
+    return {
+        "median_ms": float(np.median(ms)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "max_ms": float(ms.max()),
+        "mean_ms": float(ms.mean()),
+        "success_rate": (sum(r["ok"] for r in feas) / len(feas)) if feas else None,
+        "n": n,
+        "n_feasible": len(feas),
+        "n_blocked": len(blocked),
+        "refused_infeasible": sum(not r["ok"] for r in blocked),
+        "ok_in_blocked": sum(r["ok"] for r in blocked),
+        "n_unknown": len(unknown),
+        "ok_in_unknown": sum(r["ok"] for r in unknown),
+        "invalid_ok": sum(bool(r["invalid"]) for r in rows),
+        "feasible_median_ms": float(np.median([r["ms"] for r in feas])) if feas else None,
+        "feasible_p95_ms": float(np.percentile([r["ms"] for r in feas], 95)) if feas else None,
+        "median_expansions": float(np.median([r["expansions"] for r in rows])),
+        "median_duration_s": float(np.median([r["duration"] for r in ok_rows])) if ok_rows else None,
+        "median_path_m": float(np.median([r["length"] for r in ok_rows])) if ok_rows else None,
+        "reasons": reasons,
+        "by_kind": by_kind,
+        "time_budget_ms": cfg.time_budget_ms,
+        "seed": seed,
+    }

@@ -77,6 +77,10 @@ class Corridor:
         self._u = seg / seg_len[:, None]
         self._seg_len = seg_len
         self._n_seg = len(a)
+        # 1-D copies: `take` on 1-D arrays is ~10x faster than gathering rows of an (n, 2) array
+        self._ax, self._ay = a[:, 0].copy(), a[:, 1].copy()
+        self._ux, self._uy = self._u[:, 0].copy(), self._u[:, 1].copy()
+        self._inv_len = 1.0 / seg_len
         # ---- smoothed reference for path generation
         sigma = max(self.smooth_sigma / self.ds, 1e-6)
         mode = "wrap" if self.closed else "nearest"
@@ -106,6 +110,8 @@ class Corridor:
             self._sm_theta = theta
             self._sm_kappa = kappa
         self._sm_s = np.arange(len(self._sm_xy)) * self.ds
+        self._theta_list = self._sm_theta.tolist()
+        self._kappa_list = self._sm_kappa.tolist()
 
     # ------------------------------------------------------------------------------------------ factories
     @classmethod
@@ -154,7 +160,7 @@ class Corridor:
 
     # ------------------------------------------------------------------------------------------ projection
     def project_near(
-        self, x: np.ndarray, y: np.ndarray, s_hint: np.ndarray | float, back: float = 0.4, ahead: float = 0.4
+        self, x: np.ndarray, y: np.ndarray, s_hint: np.ndarray | float, back: float = 0.35, ahead: float = 0.35
     ) -> tuple[FloatArray, FloatArray]:
         """(s, d) [m] of points whose arc length is known to lie in [s_hint - back, s_hint + ahead].
 
@@ -163,32 +169,31 @@ class Corridor:
         crosses itself is never confused with its other branch.
         """
         x = np.asarray(x, dtype=float)
-        y = np.asarray(y, dtype=float)
-        shape = np.broadcast_shapes(x.shape, y.shape, np.shape(s_hint))
-        px = np.broadcast_to(x, shape).ravel()
-        py = np.broadcast_to(y, shape).ravel()
-        h = np.broadcast_to(np.asarray(s_hint, dtype=float), shape).ravel()
+        shape = x.shape
+        px = x.ravel()
+        py = np.asarray(y, dtype=float).ravel()
+        h = np.asarray(s_hint, dtype=float)
+        h = h.ravel() if h.shape == shape else np.broadcast_to(h, shape).ravel()
         nb = int(math.ceil(back / self.ds)) + 1
         nw = nb + int(math.ceil(ahead / self.ds)) + 2
-        i0 = np.floor(h / self.ds).astype(np.int64) - nb
-        idx = i0[:, None] + np.arange(nw)[None, :]
+        idx = (np.floor(h * (1.0 / self.ds)).astype(np.int64) - nb)[:, None] + np.arange(nw)
         if self.closed:
             idx %= self._n_seg
         else:
-            idx = np.clip(idx, 0, self._n_seg - 1)
-        a = self._a[idx]
-        u = self._u[idx]
-        rx = px[:, None] - a[..., 0]
-        ry = py[:, None] - a[..., 1]
-        t = np.clip(rx * u[..., 0] + ry * u[..., 1], 0.0, self._seg_len[idx])
-        ex = rx - t * u[..., 0]
-        ey = ry - t * u[..., 1]
-        j = np.argmin(ex * ex + ey * ey, axis=1)
-        rows = np.arange(len(px))
-        seg = idx[rows, j]
-        uj = u[rows, j]
-        s = (seg + t[rows, j] / self._seg_len[seg]) * self.ds
-        d = uj[:, 0] * ry[rows, j] - uj[:, 1] * rx[rows, j]
+            np.clip(idx, 0, self._n_seg - 1, out=idx)
+        ux = self._ux.take(idx)
+        uy = self._uy.take(idx)
+        rx = px[:, None] - self._ax.take(idx)
+        ry = py[:, None] - self._ay.take(idx)
+        t = rx * ux + ry * uy
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, self._seg_len.take(idx), out=t)
+        ex = rx - t * ux
+        ey = ry - t * uy
+        flat = np.argmin(ex * ex + ey * ey, axis=1) + np.arange(len(px)) * nw
+        seg = idx.ravel().take(flat)
+        s = (seg + t.ravel().take(flat) * self._inv_len.take(seg)) * self.ds
+        d = ux.ravel().take(flat) * ry.ravel().take(flat) - uy.ravel().take(flat) * rx.ravel().take(flat)
         if self.closed:
             s = np.mod(s, self.length)
         return s.reshape(shape), d.reshape(shape)
@@ -250,6 +255,16 @@ class Corridor:
         th = self._sm_theta[i] * (1.0 - w) + self._sm_theta[i + 1] * w
         k = self._sm_kappa[i] * (1.0 - w) + self._sm_kappa[i + 1] * w
         return xy, th, k
+
+    def ref_scalar(self, s: float) -> tuple[float, float]:
+        """(heading [rad], curvature [1/m]) of the smoothed reference at one arc length s [m]; pure Python (fast
+        for the search's per-node calls)."""
+        s = s % self.length if self.closed else min(max(s, 0.0), self.length)
+        f = s / self.ds
+        i = min(int(f), len(self._theta_list) - 2)
+        w = f - i
+        th, kp = self._theta_list, self._kappa_list
+        return th[i] + (th[i + 1] - th[i]) * w, kp[i] + (kp[i + 1] - kp[i]) * w
 
     def ref_curvature(self, s: np.ndarray | float) -> np.ndarray | float:
         """Curvature of the smoothed reference line at s [1/m] (left turn > 0)."""

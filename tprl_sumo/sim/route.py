@@ -115,9 +115,9 @@ class RouteGeometry:
             return self.frame.project(x, y)
         return self.frame.project_point(x, y, s_hint)
 
-    def edge_hint(self, route_index: int, lane_pos: float) -> float:
-        """A first guess of s from SUMO's route index (position in the lap) and lane position [m]."""
-        i = route_index % len(self.edges)
+    def edge_hint(self, lap_pos: int, lane_pos: float) -> float:
+        """A first guess of s from the position of the current edge in the route and the lane position [m]."""
+        i = lap_pos % len(self.edges)
         return float(self.edge_start[i] + max(lane_pos, 0.0))
 
     def lane_index(self, d: float) -> int:

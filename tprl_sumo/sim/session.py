@@ -37,9 +37,9 @@ def display_available() -> bool:
     return bool(os.environ.get("DISPLAY"))
 
 
-#: laps in a looping vehicle's SUMO route. Kept short on purpose: moveToXY restricted to the route costs
-#: about 5 us per route edge, so the World appends one lap whenever a vehicle starts its second one.
-LOOP_LAPS_IN_ROUTE = 2
+#: edges in a looping vehicle's SUMO route: the World slides this window along the lap at every new edge.
+#: Three edges: the crossroad's test lap repeats no edge within three consecutive edges.
+ROUTE_WINDOW = 3
 
 
 def write_routes(sc: Scenario, path: Path) -> None:
@@ -56,7 +56,7 @@ def write_routes(sc: Scenario, path: Path) -> None:
         )
         edges = list(v.route)
         if v.loop:
-            edges = edges * LOOP_LAPS_IN_ROUTE  # the World extends the route by a lap as each lap starts
+            edges = [edges[k % len(edges)] for k in range(ROUTE_WINDOW)]  # slid along by the World
         lines.append(
             f'  <vehicle id={quoteattr(v.id)} type={quoteattr("vt_" + v.id)} depart="{v.depart_time:.3f}" '
             f'departLane="{v.lane}" departPos="{v.depart_pos}" departSpeed="{v.depart_speed}">'

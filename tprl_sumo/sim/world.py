@@ -16,7 +16,7 @@ import numpy as np
 
 from tprl_sumo.scenario import Scenario, VehicleSpec
 from tprl_sumo.sim.route import RouteGeometry, route_geometry
-from tprl_sumo.sim.session import LOOP_LAPS_IN_ROUTE, SumoSession
+from tprl_sumo.sim.session import ROUTE_WINDOW, SumoSession
 
 __all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "Pose", "CollisionEvent", "boxes_overlap"]
 
@@ -81,7 +81,8 @@ class VehicleState:
     progress: float = 0.0  # [m] route distance driven since departure
     laps: int = 0  # completed laps (loop routes)
     overridden: bool = False
-    route_end: int = 0  # length of the vehicle's SUMO route (loops are extended lap by lap)
+    window_index: int = -1  # SUMO route index at which the route window was last slid
+    lap_pos: int = 0  # position of the current edge in the scenario route (one lap for loops)
 
     @property
     def role(self) -> str:
@@ -219,7 +220,7 @@ class World:
                 st = self.states[vid]
                 st.present = True
                 st.departed_at = now
-                st.route_end = len(st.spec.route) * (LOOP_LAPS_IN_ROUTE if st.spec.loop else 1)
+                st.route_index = st.lap_pos = 0
                 self._read(st, first=True)
                 if vid in self.drivers:
                     self.drivers[vid].attach(self, vid)
@@ -249,16 +250,21 @@ class World:
             st.speed = tv.getSpeed(vid)
             st.accel = tv.getAcceleration(vid)
         st.lane_id = tv.getLaneID(vid)
-        st.route_index = tv.getRouteIndex(vid)
-        n_lap = len(st.spec.route)
-        if st.spec.loop and st.route_index >= st.route_end - n_lap:
-            # the last lap of the SUMO route started: replace what is left by two more laps (SUMO keeps the
-            # edges already passed, so indices stay lap-aligned: route_index % n_lap = position in the lap)
-            tv.setRoute(vid, list(st.spec.route) * LOOP_LAPS_IN_ROUTE)
-            st.route_end = st.route_index + n_lap * LOOP_LAPS_IN_ROUTE
+        index = tv.getRouteIndex(vid)
+        if index != st.route_index:
+            n_lap = len(st.spec.route)
+            st.lap_pos = (st.lap_pos + index - st.route_index) % n_lap if st.spec.loop else index
+            st.route_index = index
+        if st.spec.loop and not st.lane_id.startswith(":") and index != st.window_index:
+            # a loop's SUMO route is a short window of the edges ahead, slid at every new edge: moveToXY is
+            # restricted to the route, and on routes that pass an edge or junction more than once a longer
+            # route lets it snap to the wrong occurrence (and costs ~5 us per edge). SUMO keeps the passed
+            # edges, so the route index keeps counting.
+            tv.setRoute(vid, self._window(st))
+            st.window_index = index
         g = st.geometry
         if first:
-            hint = g.edge_hint(st.route_index, tv.getLanePosition(vid) - h)
+            hint = g.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h)
             s, d = g.to_frenet(st.x, st.y, s_hint=hint)
             st.progress = 0.0
         else:
@@ -293,6 +299,11 @@ class World:
         self._touching = touching
         self.collisions.extend(new)
         return new
+
+    @staticmethod
+    def _window(st: VehicleState) -> list[str]:
+        route = st.spec.route
+        return [route[(st.lap_pos + k) % len(route)] for k in range(ROUTE_WINDOW)]
 
     # ----------------------------------------------------------------------------------------------- queries
     @property

@@ -23,15 +23,30 @@ OBS_NAMES = ("r_s", "r_d", "d_l", "d_r", "v")
 
 
 def relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] | None:
-    """(r_s, r_d) of `other` in the ego's route frame [m], or None when it is off the ego's road."""
+    """(r_s, r_d) of `other` in the ego's route frame [m], or None when it is off the ego's road.
+
+    A route may pass the same road or junction more than once per lap (the crossroad's does), so the
+    difference of route positions is not always the physical one. The other vehicle is therefore also
+    projected onto the ego's route near the ego; when that puts it on the ego's road closer than its route
+    position does, the local relation wins (it is physically there).
+    """
     g = ego.geometry
-    if other.geometry is g:
-        return g.frame.signed_gap(ego.s, other.s), other.d - ego.d
-    s, d = g.frame.project(other.x, other.y)
     lo, hi = g.road_bounds()
-    if d < lo - 0.5 * g.lane_width or d > hi + 0.5 * g.lane_width:
-        return None
-    return g.frame.signed_gap(ego.s, s), d - ego.d
+    margin = 0.5 * g.lane_width
+    s_loc, d_loc = g.frame.project_point(other.x, other.y, ego.s)
+    local_ok = lo - margin <= d_loc <= hi + margin
+    if other.geometry is g:
+        gap = g.frame.signed_gap(ego.s, other.s)
+        if local_ok:
+            gap_loc = g.frame.signed_gap(ego.s, s_loc)
+            if abs(gap_loc) < abs(gap) - 0.5:
+                return gap_loc, d_loc - ego.d
+        return gap, other.d - ego.d
+    if not local_ok:
+        s_loc, d_loc = g.frame.project(other.x, other.y)
+        if d_loc < lo - margin or d_loc > hi + margin:
+            return None
+    return g.frame.signed_gap(ego.s, s_loc), d_loc - ego.d
 
 
 def relevant_vehicle(world: World, vid: str, sensing_range: float = 10.0):

@@ -255,13 +255,16 @@ class World:
             n_lap = len(st.spec.route)
             st.lap_pos = (st.lap_pos + index - st.route_index) % n_lap if st.spec.loop else index
             st.route_index = index
-        if st.spec.loop and not st.lane_id.startswith(":") and index != st.window_index:
+        if st.spec.loop and index != st.window_index and st.lane_id and not st.lane_id.startswith(":"):
             # a loop's SUMO route is a short window of the edges ahead, slid at every new edge: moveToXY is
             # restricted to the route, and on routes that pass an edge or junction more than once a longer
             # route lets it snap to the wrong occurrence (and costs ~5 us per edge). SUMO keeps the passed
             # edges, so the route index keeps counting.
-            tv.setRoute(vid, self._window(st))
-            st.window_index = index
+            try:
+                tv.setRoute(vid, self._window(st))
+                st.window_index = index
+            except self.traci.TraCIException:
+                pass  # mapped onto a junction-internal lane this step: slide at the next one
         g = st.geometry
         if first:
             hint = g.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h)

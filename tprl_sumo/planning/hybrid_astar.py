@@ -75,8 +75,6 @@ class PlannerConfig:
 
     time_budget_ms: float = 50.0
     """Wall-clock budget per plan [ms]; on expiry the plan fails with reason 'timeout'."""
-    clock_every: int = 4
-    """Check the clock every this many expansions."""
     heading_bins: int = 72
     """Heading bins of the closed set (72 = 5 deg)."""
     xy_cell: float = 0.1
@@ -107,12 +105,16 @@ class PlannerConfig:
     """Nominal length of a full-lane lateral shift [m] (shorter for partial shifts, ~ sqrt)."""
     shot_length_factors: tuple[float, ...] = (1.0, 0.75, 1.35, 0.55, 1.8)
     """Analytic-expansion lengths relative to the nominal one."""
+    shot_delays: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
+    """Lane-keeping distances before a delayed lane change tried from the start node [m]."""
     shot_min_length: float = 0.6
     """Shortest analytic expansion [m]."""
     shot_ds: float = 0.075
     """Sample spacing of an analytic expansion along the route [m] (at its longest length)."""
-    shot_every: int = 3
-    """Try an analytic expansion every this many expansions (and at the start node)."""
+    batch: int = 4
+    """Open nodes expanded together in one numpy broadcast (1 = textbook A*)."""
+    shot_every: int = 1
+    """Try an analytic expansion from the best node of every this many batches (and at the start node)."""
     goal_d_tol: float = 0.05
     """Goal: |d - target lane centre| [m]."""
     goal_heading_tol: float = 0.1
@@ -229,8 +231,9 @@ class PlanResult:
 class _ObstacleTable:
     """Obstacle poses and route coordinates on a uniform time grid, built once per plan.
 
-    tab (K, n, 7): centre x, y [m], cos, sin of heading, unwrapped route s of the centre [m], speed along the
-    route [m/s], low edge of its lane band [m] (+1e6 for vehicles not driving along the route: no gap rules).
+    tab (K, 8, n): centre x, y [m], cos, sin of heading, unwrapped route s of the centre [m], speed along the
+    route [m/s], low edge of its lane band [m] (+1e6 for vehicles not driving along the route: no gap rules),
+    Cartesian speed [m/s].
     """
 
     t0: float
@@ -239,11 +242,11 @@ class _ObstacleTable:
     tab: FloatArray
     hx: FloatArray  # (n,) half length [m]
     hy: FloatArray  # (n,) half width [m]
-    reach2: FloatArray  # (n,) squared centre distance beyond which the bodies cannot touch [m^2]
+    reach: FloatArray  # (n,) centre distance beyond which the bodies cannot touch (before stretching) [m]
 
     @property
     def n(self) -> int:
-        return self.tab.shape[1]
+        return self.tab.shape[2]
 
 
 @dataclass
@@ -261,6 +264,7 @@ class _Search:
     v_follow: float
     t_max: float
     deadline: float
+    step_est: float = 0.0  # running estimate of one search step (a batch or a shot) [s], to stop before the deadline
     # node storage (lists are faster than numpy for append-heavy use)
     nx: list = field(default_factory=list)
     ny: list = field(default_factory=list)
@@ -322,12 +326,15 @@ class HybridAStar:
         self._pby_end = self._pb[:, -1, 1].copy()
         self._th_end = self._pb[:, -1, 2].tolist()
         self._ktab_list = self._ktab.tolist()
+        self._offsets = np.asarray(cfg.curvature_offsets, dtype=float)[None, :]
         self._kstep = float(self._ktab[1] - self._ktab[0])
         self._u_frac = self._u / cfg.primitive_length
         # expected progress of each checked point along the path [m] (for projection hints)
         self._along = self._u[:, None] + self._circ_lon[None, :]  # (m, C)
         self._along_flat = self._along.ravel()
         self._cell = cfg.xy_cell
+        self._blend_cache: dict[int, FloatArray] = {}
+        self._tau_cache: dict[int, FloatArray] = {}
         self._hbin = 2.0 * math.pi / cfg.heading_bins
 
     # ------------------------------------------------------------------------------------------ public API
@@ -424,15 +431,15 @@ class HybridAStar:
             along = aligned & (head_err < 0.8) & (d_g > cor.d_min - 0.2) & (d_g < cor.d_max + 0.2)
             blo = np.asarray(cor.lane_index(d_g), dtype=float) * cor.lane_width - 0.5 * cor.lane_width
             blo = np.where(along, blo, 1e6)
-            cols.append(np.stack([xy[:, 0], xy[:, 1], np.cos(psi), np.sin(psi), s_un, v_g, blo], axis=-1))
+            speed = np.hypot(np.gradient(xy[:, 0], dt), np.gradient(xy[:, 1], dt))
+            cols.append(np.stack([xy[:, 0], xy[:, 1], np.cos(psi), np.sin(psi), s_un, v_g, blo, speed], axis=-1))
             hx.append(0.5 * ob.length)
             hy.append(0.5 * ob.width)
         hxa, hya = np.asarray(hx), np.asarray(hy)
-        tab = np.stack(cols, axis=1) if cols else np.zeros((K, 0, 7))
+        tab = np.ascontiguousarray(np.stack(cols, axis=2)) if cols else np.zeros((K, 8, 0))
         # bodies cannot touch beyond: ego centre-to-farthest-circle + radius + margin + obstacle half diagonal
         ego_r = abs(self._circ_lon[-1] - self._centre_lon) + self._radius + cfg.safety_margin
-        reach2 = (ego_r + np.hypot(hxa, hya) + 1e-3) ** 2
-        return _ObstacleTable(t0, dt, K, tab, hxa, hya, reach2)
+        return _ObstacleTable(t0, dt, K, tab, hxa, hya, ego_r + np.hypot(hxa, hya) + 1e-3)
 
     def _project_track(self, xy: FloatArray, psi: FloatArray, s_ego: float) -> tuple[FloatArray, FloatArray,
                                                                                      np.ndarray]:
@@ -475,55 +482,49 @@ class HybridAStar:
         """Time-dependent checks of sampled ego poses; returns a bool array of the leading shape.
 
         circ (..., m, C, 2) covering-circle centres; cs (..., m) body-centre route s; lo, hi (..., m) lateral band
-        of the footprint [m]; times (..., m) [s]; v (..., m) ego speed [m/s]. All broadcast against each other.
-        A candidate is rejected if any sample (axis -1 of `times`) collides with any obstacle box (+ safety
-        margin) or breaks a gap rule.
+        of the footprint [m]; times (..., m) [s] (increasing along the last axis); v (..., m) ego speed [m/s].
+        All broadcast against each other. A candidate is rejected if any sample collides with any obstacle box
+        (+ safety margin) or breaks a gap rule. Each obstacle box is stretched along its heading by half the
+        distance it covers between two ego samples, so fast vehicles cannot slip between samples.
         """
         ob = S.obs
-        shape = np.broadcast_shapes(circ.shape[:-2], cs.shape, lo.shape, hi.shape, times.shape, v.shape)
         if ob.n == 0:
-            return np.ones(shape[:-1], dtype=bool)
+            return np.ones(np.broadcast_shapes(circ.shape[:-3], cs.shape[:-1], times.shape[:-1]), dtype=bool)
         cfg, cor = self.config, self.corridor
         f = (times - ob.t0) * (1.0 / ob.dt)
-        k = f.astype(np.int64)
-        np.clip(k, 0, ob.K - 2, out=k)
+        k = np.minimum(f.astype(np.int64), ob.K - 2)
         w = (f - k)[..., None]
-        a0 = ob.tab.take(k, axis=0)  # (..., m, n, 7)
-        a1 = ob.tab.take(k + 1, axis=0)
-        ox = a0[..., 0] + (a1[..., 0] - a0[..., 0]) * w
-        oy = a0[..., 1] + (a1[..., 1] - a0[..., 1]) * w
-        # --- broad phase on body centres, then covering circles vs oriented boxes for the near pairs
+        a0 = ob.tab.take(k, axis=0)  # (..., m, 8, n)
+        da = ob.tab.take(k + 1, axis=0) - a0
+        pose = a0[..., :4, :] + da[..., :4, :] * w[..., None]
+        ox, oy, oc, osn = pose[..., 0, :], pose[..., 1, :], pose[..., 2, :], pose[..., 3, :]
+        # half the time between this sample and its neighbours [s]
+        gap_t = np.diff(times, axis=-1)
+        half_dt = 0.5 * np.maximum(np.concatenate([gap_t[..., :1], gap_t], axis=-1),
+                                   np.concatenate([gap_t, gap_t[..., -1:]], axis=-1)) if times.shape[-1] > 1 \
+            else np.full(times.shape, 0.1)
+        stretch = a0[..., 7, :] * half_dt[..., None]  # (..., m, n)
+        # --- covering circles vs oriented, motion-stretched boxes (skipped when nothing is near)
         mid = circ[..., self._mid, :]
         ddx = mid[..., 0][..., None] - ox
         ddy = mid[..., 1][..., None] - oy
-        near = ddx * ddx + ddy * ddy < ob.reach2
-        bad = np.zeros(shape, dtype=bool)
+        reach = ob.reach + stretch
+        near = ddx * ddx + ddy * ddy < reach * reach
+        bad = None
         if near.any():
-            full = shape + (ob.n,)
-            idx = np.nonzero(np.broadcast_to(near, full))
-            cb = np.broadcast_to(circ, shape + circ.shape[-2:])[idx[:-1]]  # (P, C, 2)
-            px, py = np.broadcast_to(ox, full)[idx][:, None], np.broadcast_to(oy, full)[idx][:, None]
-            wk = np.broadcast_to(w[..., 0], shape)[idx[:-1]]
-            ka = np.broadcast_to(k, shape)[idx[:-1]]
-            c0 = ob.tab[ka, idx[-1], 2]
-            s0 = ob.tab[ka, idx[-1], 3]
-            pc = (c0 + (ob.tab[ka + 1, idx[-1], 2] - c0) * wk)[:, None]
-            ps = (s0 + (ob.tab[ka + 1, idx[-1], 3] - s0) * wk)[:, None]
-            dx = cb[..., 0] - px
-            dy = cb[..., 1] - py
-            qx = np.abs(dx * pc + dy * ps) - ob.hx[idx[-1]][:, None]
-            qy = np.abs(dy * pc - dx * ps) - ob.hy[idx[-1]][:, None]
+            dx = circ[..., 0][..., None] - ox[..., None, :]  # (..., m, C, n)
+            dy = circ[..., 1][..., None] - oy[..., None, :]
+            occ, oss = oc[..., None, :], osn[..., None, :]
+            qx = np.abs(dx * occ + dy * oss) - (ob.hx + stretch)[..., None, :]
+            qy = np.abs(dy * occ - dx * oss) - ob.hy
             sd = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
-            hit = np.any(sd < self._radius + cfg.safety_margin, axis=1)
-            if hit.any():
-                flat = np.ravel_multi_index(tuple(i[hit] for i in idx[:-1]), shape)
-                bad.ravel()[flat] = True
+            bad = (sd < self._radius + cfg.safety_margin).any(axis=(-1, -2))
         # --- gap rules along the route (only vehicles that drive along it)
-        blo = a0[..., 6]
+        blo = a0[..., 6, :]
         over = (lo[..., None] < blo + cor.lane_width) & (hi[..., None] > blo)
         if over.any():
-            o_s = a0[..., 4] + (a1[..., 4] - a0[..., 4]) * w
-            vo = a0[..., 5] + (a1[..., 5] - a0[..., 5]) * w
+            o_s = a0[..., 4, :] + da[..., 4, :] * w
+            vo = a0[..., 5, :] + da[..., 5, :] * w
             ds = cor.gap(cs[..., None], o_s)
             ve = v[..., None]
             half = 0.5 * self.params.length + ob.hx
@@ -534,8 +535,11 @@ class HybridAStar:
             req_r = cfg.rear_min_gap + cfg.rear_time_gap * vo + cr * cr * inv2b
             other_lane = np.abs(blo - S.start_blo) > 1e-6
             viol = over & np.where(ds >= 0.0, ds - half < req_f, other_lane & (-ds - half < req_r))
-            bad |= np.any(viol, axis=-1)
-        return ~np.any(bad, axis=-1)
+            gb = viol.any(axis=-1)
+            bad = gb if bad is None else (bad | gb)
+        if bad is None:
+            return np.ones(np.broadcast_shapes(circ.shape[:-3], cs.shape[:-1], times.shape[:-1]), dtype=bool)
+        return ~bad.any(axis=-1)
 
     # ------------------------------------------------------------------------------------------ speed
     def _speed_options(self, v0: float, S: _Search) -> FloatArray:
@@ -552,16 +556,34 @@ class HybridAStar:
                 out.append(o)
         return np.asarray(out)
 
-    def _profile(self, v0: float, a: float, v_target: float, arc: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Speed [m/s] and elapsed time [s] along cumulative arc lengths `arc` (..., n) for constant acceleration
-        `a` [m/s^2] from `v0` until `v_target` is reached, then constant."""
-        v = np.sqrt(np.maximum(v0 * v0 + 2.0 * a * arc, 0.0))
-        v = np.minimum(v, v_target) if a > 0 else np.maximum(v, v_target)
-        dl = np.diff(arc, axis=-1)
-        vm = 0.5 * (v[..., 1:] + v[..., :-1])
-        dt = dl / np.maximum(vm, 1e-6)
-        t = np.concatenate([np.zeros(arc.shape[:-1] + (1,)), np.cumsum(dt, axis=-1)], axis=-1)
+    @staticmethod
+    def _profiles(v0: float, profiles: list[tuple[float, float]], arc: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Speed [m/s] and elapsed time [s] (G, P, n) along cumulative arc lengths `arc` (G, n) for each profile
+        (a [m/s^2], v_target [m/s]): constant acceleration from `v0` until v_target, then constant."""
+        acc = np.array([p[0] for p in profiles])[None, :, None]
+        vt = np.array([p[1] for p in profiles])[None, :, None]
+        v = np.sqrt(np.maximum(v0 * v0 + 2.0 * acc * arc[:, None, :], 0.0))
+        v = np.where(acc > 0, np.minimum(v, vt), np.maximum(v, vt))
+        dl = np.diff(arc, axis=-1)[:, None, :]
+        dt = dl / np.maximum(0.5 * (v[..., 1:] + v[..., :-1]), 1e-6)
+        t = np.zeros(v.shape)
+        np.cumsum(dt, axis=-1, out=t[..., 1:])
         return v, t
+
+    def _tau(self, n: int) -> FloatArray:
+        out = self._tau_cache.get(n)
+        if out is None:
+            out = self._tau_cache[n] = np.linspace(0.0, 1.0, n)
+        return out
+
+    def _blend(self, n: int) -> FloatArray:
+        """Smoothstep from 1 to 0 over n samples (cached)."""
+        out = self._blend_cache.get(n)
+        if out is None:
+            tau = np.linspace(0.0, 1.0, n)
+            out = 1.0 - tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+            self._blend_cache[n] = out
+        return out
 
     # ------------------------------------------------------------------------------------------ search
     def _key(self, x: float, y: float, psi: float, v: float) -> tuple[int, int, int, int]:
@@ -607,40 +629,65 @@ class HybridAStar:
         closed: set[tuple[int, int, int, int]] = set()
         expansions = 0
         shots = 0
+        rounds = 0
         while open_heap:
-            if expansions % cfg.clock_every == 0 and time.perf_counter() > S.deadline:
+            if self._out_of_time(S):
                 return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
                                   detail=f"budget {cfg.time_budget_ms} ms spent after {expansions} expansions")
-            _, i = heapq.heappop(open_heap)
-            key = self._key(S.nx[i], S.ny[i], S.npsi[i], S.nv[i])
-            if key in closed:
-                continue
-            closed.add(key)
-            if i > 0 and self._is_goal(S, S.ns[i], S.nd[i], S.npsi[i]):
-                traj = self._reconstruct(S, i, None)
-                return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
-            if expansions % cfg.shot_every == 0:
-                shots += 1
-                shot = self._analytic(S, i, full=(i == 0))
-                if shot is not None:
-                    traj = self._reconstruct(S, i, shot)
+            batch: list[int] = []
+            while open_heap and len(batch) < cfg.batch:
+                _, i = heapq.heappop(open_heap)
+                key = self._key(S.nx[i], S.ny[i], S.npsi[i], S.nv[i])
+                if key in closed:
+                    continue
+                closed.add(key)
+                if i > 0 and self._is_goal(S, S.ns[i], S.nd[i], S.npsi[i]):
+                    traj = self._reconstruct(S, i, None)
                     return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
-                if time.perf_counter() > S.deadline:
+                batch.append(i)
+            if not batch:
+                break
+            if rounds % cfg.shot_every == 0:
+                shots += 1
+                tic = time.perf_counter()
+                if batch[0] == 0:
+                    shot = self._analytic_root(S)
+                else:
+                    shot = self._analytic(S, batch[0], cfg.shot_length_factors[:3])
+                if shot is not None:
+                    traj = self._reconstruct(S, batch[0], shot)
+                    return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
+                if batch[0] != 0:
+                    self._note_step(S, time.perf_counter() - tic)
+                if self._out_of_time(S):
                     return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0),
                                       shots=shots, detail=f"budget {cfg.time_budget_ms} ms spent")
-            expansions += 1
-            for child in self._expand(S, i):
-                cx, cy, cpsi, cv, ct, cs, cd, cg, ck = child
+            rounds += 1
+            expansions += len(batch)
+            tic = time.perf_counter()
+            children = self._expand(S, batch)
+            self._note_step(S, time.perf_counter() - tic)
+            for child in children:
+                cx, cy, cpsi, cv, ct, cs, cd, cg, ck, parent = child
                 ckey = self._key(cx, cy, cpsi, cv)
                 if ckey in closed or best_g.get(ckey, math.inf) <= cg:
                     continue
                 best_g[ckey] = cg
-                j = self._add_node(S, cx, cy, cpsi, cv, ct, cs, cd, cg, ck, i)
+                j = self._add_node(S, cx, cy, cpsi, cv, ct, cs, cd, cg, ck, parent)
                 heapq.heappush(open_heap, (cg + self._heuristic(S, cs, cd, cpsi), j))
             if len(S.nx) > cfg.max_nodes:
                 break
         return PlanResult(False, "no path", expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
                           detail="no collision-free lane change within the goal region and horizon")
+
+    @staticmethod
+    def _note_step(S: _Search, dt: float) -> None:
+        S.step_est = max(dt, 0.8 * S.step_est + 0.2 * dt)
+
+    @staticmethod
+    def _out_of_time(S: _Search) -> bool:
+        """True when the next step would probably end after the deadline."""
+        return time.perf_counter() + S.step_est > S.deadline
 
     @staticmethod
     def _add_node(S: _Search, x: float, y: float, psi: float, v: float, t: float, s: float, d: float, g: float,
@@ -657,87 +704,120 @@ class HybridAStar:
         S.parent.append(parent)
         return len(S.nx) - 1
 
-    def _select_primitives(self, k_lane: float) -> list[int]:
-        """Table indices of the curvatures lane curvature + offsets (clipped, snapped, unique)."""
-        kmax, step, top = self._kmax, self._kstep, len(self._ktab) - 1
-        out = set()
-        for o in self.config.curvature_offsets:
-            k = min(max(k_lane + o, -kmax), kmax)
-            out.add(min(max(int(round((k + kmax) / step)), 0), top))
-        return sorted(out)
-
-    def _expand(self, S: _Search, i: int) -> list[tuple]:
-        """Children of node i: all (curvature, speed) primitives that pass every check, in one broadcast."""
+    def _expand(self, S: _Search, ids: list[int]) -> list[tuple]:
+        """Children of the nodes `ids`: every (node, curvature, speed) primitive that passes all checks, tested in
+        one numpy broadcast (batching several nodes amortises numpy's per-call overhead)."""
         cfg, cor = self.config, self.corridor
-        x, y, psi, v0, t, s, d = S.nx[i], S.ny[i], S.npsi[i], S.nv[i], S.nt[i], S.ns[i], S.nd[i]
-        th_ref, k_ref = cor.ref_scalar(s)
-        k_lane = k_ref / max(1.0 - k_ref * d, 0.2)
-        sel = self._select_primitives(k_lane)
-        G = len(sel)
-        c, sn = math.cos(psi), math.sin(psi)
-        cbx, cby = self._cbx[sel], self._cby[sel]  # (G, m*C)
-        cx = x + c * cbx - sn * cby
-        cy = y + sn * cbx + c * cby
-        ebx, eby = self._pbx_end[sel], self._pby_end[sel]
-        ex = x + c * ebx - sn * eby
-        ey = y + sn * ebx + c * eby
+        B = len(ids)
+        x = np.array([S.nx[i] for i in ids])
+        y = np.array([S.ny[i] for i in ids])
+        psi = np.array([S.npsi[i] for i in ids])
+        v0 = np.array([S.nv[i] for i in ids])
+        t = np.array([S.nt[i] for i in ids])
+        s = np.array([S.ns[i] for i in ids])
+        d = np.array([S.nd[i] for i in ids])
+        ref = [cor.ref_scalar(S.ns[i]) for i in ids]
+        th_ref = np.array([r[0] for r in ref])
+        k_ref = np.array([r[1] for r in ref])
+        k_lane = k_ref / np.maximum(1.0 - k_ref * d, 0.2)
+        # primitives around the local lane curvature, snapped to the table
+        ks = np.minimum(np.maximum(k_lane[:, None] + self._offsets, -self._kmax), self._kmax)
+        sel = np.rint((ks + self._kmax) / self._kstep).astype(np.int64)  # (B, G)
+        G = sel.shape[1]
+        c = np.cos(psi)[:, None, None]
+        sn = np.sin(psi)[:, None, None]
+        cbx, cby = self._cbx[sel], self._cby[sel]  # (B, G, m*C)
+        cx = x[:, None, None] + c * cbx - sn * cby
+        cy = y[:, None, None] + sn * cbx + c * cby
+        ebx, eby = self._pbx_end[sel], self._pby_end[sel]  # (B, G)
+        ex = x[:, None] + c[..., 0] * ebx - sn[..., 0] * eby
+        ey = y[:, None] + sn[..., 0] * ebx + c[..., 0] * eby
         # projection of every circle and of the end rear axle, hinted by the expected progress along the route
-        ratio = min(max(1.0 / max(1.0 - k_ref * d, 1e-3), 0.5), 2.5) * math.cos(
-            min(abs(math.remainder(psi - th_ref, _TWO_PI)), 1.2))
-        hint_c = s + ratio * self._along_flat
-        hint = np.concatenate([np.tile(hint_c, G), np.full(G, s + ratio * cfg.primitive_length)])
-        ps, pd = cor.project_near(np.concatenate([cx.ravel(), ex]), np.concatenate([cy.ravel(), ey]), hint)
+        dpsi = np.abs(np.remainder(psi - th_ref + np.pi, _TWO_PI) - np.pi)
+        ratio = np.minimum(np.maximum(1.0 / np.maximum(1.0 - k_ref * d, 1e-3), 0.5), 2.5) * np.cos(
+            np.minimum(dpsi, 1.2))
+        hint_c = np.broadcast_to((s[:, None] + ratio[:, None] * self._along_flat)[:, None, :], cx.shape)
+        hint_e = np.broadcast_to((s + ratio * cfg.primitive_length)[:, None], ex.shape)
+        ps, pd = cor.project_near(np.concatenate([cx.ravel(), ex.ravel()]), np.concatenate([cy.ravel(), ey.ravel()]),
+                                  np.concatenate([hint_c.ravel(), hint_e.ravel()]))
         n_c = cx.size
-        cd_all = pd[:n_c].reshape(G, -1)
-        es, ed = ps[n_c:], pd[n_c:]
+        m, C = cfg.primitive_samples, cfg.n_circles
+        cd4 = pd[:n_c].reshape(B, G, m, C)
+        cs4 = ps[:n_c].reshape(B, G, m, C)
+        es, ed = ps[n_c:].reshape(B, G), pd[n_c:].reshape(B, G)
         r = self._radius
-        geo = ((cd_all.min(axis=1) - r >= cor.d_min + cfg.road_margin)
-               & (cd_all.max(axis=1) + r <= cor.d_max - cfg.road_margin))
+        lo = cd4.min(axis=-1) - r  # (B, G, m)
+        hi = cd4.max(axis=-1) + r
+        geo = (lo.min(axis=-1) >= cor.d_min + cfg.road_margin) & (hi.max(axis=-1) <= cor.d_max - cfg.road_margin)
         if cor.closed:
             rel = np.mod(es - S.s_start, cor.length)
             rel = np.where(rel > cor.length - 1.0, rel - cor.length, rel)
         else:
-            cs_flat = ps[:n_c].reshape(G, -1)
-            geo &= (cs_flat.min(axis=1) >= 0.0) & (cs_flat.max(axis=1) <= cor.length)
+            geo &= (cs4.min(axis=(-1, -2)) >= 0.0) & (cs4.max(axis=(-1, -2)) <= cor.length)
             rel = es - S.s_start
         geo &= rel <= cfg.goal_s_max
         if not geo.any():
             return []
-        gi = np.nonzero(geo)[0]
-        m, C = cfg.primitive_samples, cfg.n_circles
-        circ = np.stack([cx[gi], cy[gi]], axis=-1).reshape(len(gi), 1, m, C, 2)
-        cd3 = cd_all[gi].reshape(len(gi), 1, m, C)
-        cs_mid = ps[:n_c].reshape(G, m, C)[gi, :, self._mid][:, None]
-        lo = cd3.min(axis=-1) - r
-        hi = cd3.max(axis=-1) + r
-        v1 = self._speed_options(v0, S)  # (V,)
+        # speed choices per node: accelerate, keep, brake (clipped to [max(min_speed, braking limit), v_hi])
         L = cfg.primitive_length
-        vv = np.sqrt(np.maximum(v0 * v0 + (v1[:, None] ** 2 - v0 * v0) * self._u_frac, 0.0))  # (V, m)
-        tt = t + 2.0 * self._u / np.maximum(v0 + vv, 1e-6)
-        ok = self._dynamic_ok(S, circ, cs_mid, lo, hi, tt[None], vv[None])
-        ok &= (tt[:, -1] <= S.t_max)[None, :]
+        v0sq = v0 * v0
+        v_brake = np.sqrt(np.maximum(v0sq - 2.0 * self._decel * L, 0.0))
+        v_lo = np.maximum(cfg.min_speed, v_brake)
+        v_top = np.maximum(S.v_hi, v_lo)
+        v1 = np.stack([np.sqrt(v0sq + 2.0 * self._accel * L), v0, v_brake], axis=1)
+        v1 = np.minimum(np.maximum(v1, v_lo[:, None]), v_top[:, None])  # (B, V)
+        vv = np.sqrt(np.maximum(v0sq[:, None, None] + (v1[..., None] ** 2 - v0sq[:, None, None]) * self._u_frac,
+                                0.0))  # (B, V, m)
+        tt = t[:, None, None] + 2.0 * self._u / np.maximum(v0[:, None, None] + vv, 1e-6)
+        circ = np.stack([cx, cy], axis=-1).reshape(B, G, 1, m, C, 2)
+        ok = self._dynamic_ok(S, circ, cs4[..., self._mid][:, :, None], lo[:, :, None], hi[:, :, None],
+                              tt[:, None], vv[:, None])  # (B, G, V)
+        ok &= geo[:, :, None] & (tt[:, None, :, -1] <= S.t_max)
+        if not ok.any():
+            return []
         out = []
-        k_parent = S.nk[i]
-        g0 = S.ng[i]
-        t_end = tt[:, -1].tolist()
-        v1l = v1.tolist()
-        for a, b in zip(*np.nonzero(ok)):
-            j = sel[gi[a]]
+        bi, gi, vi = np.nonzero(ok)
+        t_end = tt[bi, vi, -1].tolist()
+        v_end = v1[bi, vi].tolist()
+        j_sel = sel[bi, gi].tolist()
+        ex_l, ey_l = ex[bi, gi].tolist(), ey[bi, gi].tolist()
+        es_l, ed_l = es[bi, gi].tolist(), ed[bi, gi].tolist()
+        k_lane_l = k_lane.tolist()
+        w_s, w_k, w_dk, v_des = cfg.w_speed, cfg.w_curvature, cfg.w_curvature_change, S.v_des
+        for q, b in enumerate(bi.tolist()):
+            i = ids[b]
+            j = j_sel[q]
             kap = self._ktab_list[j]
-            dt = t_end[b] - t
+            dt = t_end[q] - S.nt[i]
             vavg = L / max(dt, 1e-9)
-            cost = dt * (1.0 + cfg.w_speed * max(S.v_des - vavg, 0.0) / S.v_des)
-            cost += cfg.w_curvature * abs(kap - k_lane) * L + cfg.w_curvature_change * abs(kap - k_parent)
-            ga = gi[a]
-            out.append((float(ex[ga]), float(ey[ga]), psi + self._th_end[j], v1l[b], t_end[b], float(es[ga]),
-                        float(ed[ga]), g0 + cost, kap))
+            cost = dt * (1.0 + w_s * max(v_des - vavg, 0.0) / v_des)
+            cost += w_k * abs(kap - k_lane_l[b]) * L + w_dk * abs(kap - S.nk[i])
+            out.append((ex_l[q], ey_l[q], S.npsi[i] + self._th_end[j], v_end[q], t_end[q], es_l[q], ed_l[q],
+                        S.ng[i] + cost, kap, i))
         return out
 
     # ------------------------------------------------------------------------------------------ analytic shot
-    def _analytic(self, S: _Search, i: int, full: bool = True) -> dict | None:
+    def _analytic_root(self, S: _Search) -> dict | None:
+        """Analytic expansions from the start node: immediate lane changes of every length, then delayed ones
+        (keep the lane for `shot_delays` metres first), tried in increasing delay until one is acceptable."""
+        tic = time.perf_counter()
+        shot = self._analytic(S, 0, self.config.shot_length_factors, 0.0)
+        self._note_step(S, time.perf_counter() - tic)
+        if shot is not None or self._out_of_time(S):
+            return shot
+        for delay in self.config.shot_delays:
+            tic = time.perf_counter()
+            shot = self._analytic(S, 0, self.config.shot_length_factors[:3], delay)
+            self._note_step(S, time.perf_counter() - tic)
+            if shot is not None or self._out_of_time(S):
+                return shot
+        return None
+
+    def _analytic(self, S: _Search, i: int, factors: tuple[float, ...], delay: float = 0.0) -> dict | None:
         """Quintic lateral profiles from node i onto the target lane centre; the best valid one or None.
 
-        `full`: try every length factor (start node); otherwise the first three.
+        `factors`: shot lengths relative to the nominal one. `delay` > 0 [m]: first follow the node's current lane
+        centre for that distance (a quintic that aligns the heading), then change lanes.
         """
         cfg, cor = self.config, self.corridor
         x, y, psi, v0, t, s0, d0 = S.nx[i], S.ny[i], S.npsi[i], S.nv[i], S.nt[i], S.ns[i], S.nd[i]
@@ -750,71 +830,94 @@ class HybridAStar:
         kn = S.nk[i]
         cosd = math.cos(dpsi)
         ddd0 = -kr * dd0 * math.tan(dpsi) + one_m / cosd ** 2 * (kn * one_m / cosd - kr)
-        delta = S.d_goal - d0
+        d_keep = cor.lane_centre_d(int(cor.lane_index(d0))) if delay > 0 else d0
+        delta = S.d_goal - d_keep
         L_nom = max(cfg.lane_change_length * math.sqrt(abs(delta) / cor.lane_width), cfg.shot_min_length)
         s_rel0 = self._s_rel(S, s0)
         lengths: list[float] = []
-        factors = cfg.shot_length_factors if full else cfg.shot_length_factors[:3]
         for fac in factors:
-            Lf = max(L_nom * fac, cfg.shot_min_length, cfg.goal_s_min - s_rel0)
-            if s_rel0 + Lf <= cfg.goal_s_max and all(abs(Lf - e) > 0.05 for e in lengths):
+            Lf = max(L_nom * fac, cfg.shot_min_length, cfg.goal_s_min - s_rel0 - delay)
+            if s_rel0 + delay + Lf <= cfg.goal_s_max and all(abs(Lf - e) > 0.05 for e in lengths):
                 lengths.append(Lf)
         if not lengths:
             return None
         Ls = np.asarray(lengths)  # (nL,)
-        n = max(int(math.ceil(Ls.max() / cfg.shot_ds)), 8) + 1
-        tau = np.linspace(0.0, 1.0, n)[None, :]
-        u = tau * Ls[:, None]  # (nL, n)
-        # quintic d(u): d(0)=d0, d'(0)=dd0, d''(0)=ddd0, d(L)=d_goal, d'(L)=d''(L)=0
-        Lc = Ls[:, None]
-        c1, c2 = dd0, 0.5 * ddd0
-        h = S.d_goal - (d0 + c1 * Lc + c2 * Lc ** 2)
-        hp = -(c1 + 2 * c2 * Lc)
-        hpp = -2 * c2
-        c3 = (10 * h - 4 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 3
-        c4 = (-15 * h + 7 * hp * Lc - hpp * Lc ** 2) / Lc ** 4
-        c5 = (6 * h - 3 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 5
-        dq = d0 + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
+        tot = Ls + delay
+        n = max(int(math.ceil(tot.max() / cfg.shot_ds)), 8) + 1
+        u = self._tau(n) * tot[:, None]  # (nL, n)
+        if delay > 0:
+            # keep-lane part: quintic (d0, dd0, ddd0) -> (d_keep, 0, 0) over `delay`, then a smooth shift
+            D = delay
+            c1, c2 = dd0, 0.5 * ddd0
+            h = d_keep - (d0 + c1 * D + c2 * D * D)
+            hp = -(c1 + 2 * c2 * D)
+            hpp = -2 * c2
+            k3 = (10 * h - 4 * hp * D + 0.5 * hpp * D * D) / D ** 3
+            k4 = (-15 * h + 7 * hp * D - hpp * D * D) / D ** 4
+            k5 = (6 * h - 3 * hp * D + 0.5 * hpp * D * D) / D ** 5
+            uk = np.minimum(u, D)
+            keep = d0 + uk * (c1 + uk * (c2 + uk * (k3 + uk * (k4 + uk * k5))))
+            tau = np.maximum(u - D, 0.0) / Ls[:, None]
+            dq = keep + delta * tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+        else:
+            # quintic d(u): d(0)=d0, d'(0)=dd0, d''(0)=ddd0, d(L)=d_goal, d'(L)=d''(L)=0
+            Lc = Ls[:, None]
+            c1, c2 = dd0, 0.5 * ddd0
+            h = S.d_goal - (d0 + c1 * Lc + c2 * Lc ** 2)
+            hp = -(c1 + 2 * c2 * Lc)
+            hpp = -2 * c2
+            c3 = (10 * h - 4 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 3
+            c4 = (-15 * h + 7 * hp * Lc - hpp * Lc ** 2) / Lc ** 4
+            c5 = (6 * h - 3 * hp * Lc + 0.5 * hpp * Lc ** 2) / Lc ** 5
+            dq = d0 + u * (c1 + u * (c2 + u * (c3 + u * (c4 + u * c5))))
         sq = s0 + u
-        pts = cor.offset_xy(sq, dq)  # (nL, n, 2)
+        rxy, rth, rk = cor.ref_pose(sq)
+        pts_x = rxy[..., 0] - np.sin(rth) * dq
+        pts_y = rxy[..., 1] + np.cos(rth) * dq
         # the smoothed reference differs from the route by < 2 cm: blend that offset out along the shot
-        e0 = np.array([x, y]) - cor.offset_xy(np.array(s0), np.array(d0))
-        blend = 1.0 - tau * tau * tau * (10 - 15 * tau + 6 * tau * tau)
-        pts = pts + blend[..., None] * e0
-        seg = np.diff(pts, axis=1)
-        dl = np.hypot(seg[..., 0], seg[..., 1])
-        th = np.unwrap(np.arctan2(seg[..., 1], seg[..., 0]), axis=1)
-        th += _TWO_PI * np.round((psi - th[:, :1]) / _TWO_PI)
-        kap = np.diff(th, axis=1) / np.maximum(0.5 * (dl[:, 1:] + dl[:, :-1]), 1e-9)
+        x_r, y_r, th_r, _ = cor.ref_point_scalar(s0)
+        blend = self._blend(n)
+        pts_x = pts_x + blend * (x - (x_r - math.sin(th_r) * d0))
+        pts_y = pts_y + blend * (y - (y_r + math.cos(th_r) * d0))
+        sx, sy = np.diff(pts_x, axis=1), np.diff(pts_y, axis=1)
+        dl = np.hypot(sx, sy)
+        raw = np.arctan2(sy, sx)
+        jump = np.diff(raw, axis=1)
+        jump = np.remainder(jump + np.pi, _TWO_PI) - np.pi
+        th0 = raw[:, :1] + _TWO_PI * np.round((psi - raw[:, :1]) / _TWO_PI)
+        th = np.concatenate([th0, th0 + np.cumsum(jump, axis=1)], axis=1)
+        kap = jump / np.maximum(0.5 * (dl[:, 1:] + dl[:, :-1]), 1e-9)
         k_first = (th[:, 0] - psi) / np.maximum(0.5 * dl[:, 0], 1e-9)
-        geo = np.all(np.abs(kap) <= self._kmax, axis=1) & (np.abs(k_first) <= 1.5 * self._kmax)
+        geo = (np.abs(kap).max(axis=1) <= self._kmax) & (np.abs(k_first) <= 1.5 * self._kmax)
         if not geo.any():
             return None
-        gi = np.nonzero(geo)[0]
-        Ls, pts, dl, th, kap, sq, dq = Ls[gi], pts[gi], dl[gi], th[gi], kap[gi], sq[gi], dq[gi]
-        heading = np.empty((len(Ls), n))
+        if not geo.all():
+            gi = np.nonzero(geo)[0]
+            Ls, pts_x, pts_y, dl, th, kap, sq, dq, rk = (a[gi] for a in (Ls, pts_x, pts_y, dl, th, kap, sq, dq, rk))
+        G = len(Ls)
+        heading = np.empty((G, n))
         heading[:, 0] = psi
         heading[:, 1:-1] = 0.5 * (th[:, 1:] + th[:, :-1])
         heading[:, -1] = th[:, -1]
         # footprint circles (points 1..n-1; point 0 is node i, already checked) and road check
-        cpsi, spsi = np.cos(heading[:, 1:]), np.sin(heading[:, 1:])
+        cpsi, spsi = np.cos(heading[:, 1:, None]), np.sin(heading[:, 1:, None])
         cl = self._circ_lon
-        circ = np.stack([pts[:, 1:, 0, None] + cpsi[..., None] * cl,
-                         pts[:, 1:, 1, None] + spsi[..., None] * cl], axis=-1)  # (G, n-1, C, 2)
-        kref = cor.ref_curvature(sq[:, 1:])
-        ratio = np.clip(1.0 / np.maximum(1.0 - kref * dq[:, 1:], 1e-3), 0.5, 2.5)
+        circ = np.stack([pts_x[:, 1:, None] + cpsi * cl, pts_y[:, 1:, None] + spsi * cl], axis=-1)  # (G,n-1,C,2)
+        ratio = np.minimum(np.maximum(1.0 / np.maximum(1.0 - rk[:, 1:] * dq[:, 1:], 1e-3), 0.5), 2.5)
         hint = sq[:, 1:, None] + ratio[..., None] * cl
         cs, cd = cor.project_near(circ[..., 0], circ[..., 1], hint)
         r = self._radius
-        road = (cd.min(axis=(1, 2)) - r >= cor.d_min + cfg.road_margin) & (
-            cd.max(axis=(1, 2)) + r <= cor.d_max - cfg.road_margin)
+        lo = cd.min(axis=-1) - r  # (G, n-1)
+        hi = cd.max(axis=-1) + r
+        road = (lo.min(axis=1) >= cor.d_min + cfg.road_margin) & (hi.max(axis=1) <= cor.d_max - cfg.road_margin)
         if not cor.closed:
             road &= (cs.min(axis=(1, 2)) >= 0.0) & (cs.max(axis=(1, 2)) <= cor.length)
         if not road.any():
             return None
-        gj = np.nonzero(road)[0]
-        Ls, pts, dl, kap, sq, dq, heading = Ls[gj], pts[gj], dl[gj], kap[gj], sq[gj], dq[gj], heading[gj]
-        circ, cs, cd = circ[gj], cs[gj], cd[gj]
+        if not road.all():
+            gj = np.nonzero(road)[0]
+            Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi = (
+                a[gj] for a in (Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi))
         arc = np.concatenate([np.zeros((len(Ls), 1)), np.cumsum(dl, axis=1)], axis=1)  # (G, n)
         # speed profiles: cruise toward the desired speed, keep, slow to the follow speed, slow further
         profiles: list[tuple[float, float]] = [(self._accel if v0 < S.v_des else -self._decel, S.v_des)]
@@ -827,17 +930,14 @@ class HybridAStar:
         for a, vt in profiles:
             if all(abs(a - a2) > 1e-9 or abs(vt - v2) > 1e-3 for a2, v2 in uniq):
                 uniq.append((a, vt))
-        vs, ts = zip(*(self._profile(v0, a, vt, arc) for a, vt in uniq))
-        V = np.stack(vs, axis=1)  # (G, P, n)
-        T = t + np.stack(ts, axis=1)
-        # cheapest first: selection cost is known before the (expensive) time-dependent check
+        V, T = self._profiles(v0, uniq, arc)  # (G, P, n)
+        T = T + t
+        # selection cost (known before the time-dependent check)
         deficit = np.mean(np.maximum(S.v_des - V, 0.0), axis=-1) / S.v_des
         cost = cfg.w_shot_length * np.abs(np.log(Ls / L_nom))[:, None] + cfg.w_shot_speed * deficit
         cost = np.where(T[..., -1] <= S.t_max, cost, np.inf)
         if not np.isfinite(cost).any():
             return None
-        lo = cd.min(axis=-1) - r
-        hi = cd.max(axis=-1) + r
         ok = self._dynamic_ok(S, circ[:, None], cs[:, None, :, self._mid], lo[:, None], hi[:, None],
                               T[..., 1:], V[..., 1:])
         cost = np.where(ok, cost, np.inf)
@@ -845,7 +945,7 @@ class HybridAStar:
             return None
         a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
         kap_pts = np.concatenate([[kn], kap[a], [0.0]])
-        return {"x": pts[a, :, 0], "y": pts[a, :, 1], "psi": heading[a], "v": V[a, b], "t": T[a, b],
+        return {"x": pts_x[a], "y": pts_y[a], "psi": heading[a], "v": V[a, b], "t": T[a, b],
                 "kappa": kap_pts, "s": cor.wrap(sq[a]), "d": dq[a]}
 
     # ------------------------------------------------------------------------------------------ output
@@ -1074,10 +1174,11 @@ def _make_case(rng: np.random.Generator, kind: str, params: VehicleParams, cfg: 
 def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerConfig) -> bool:
     """Brute-force reference check that a free lane change exists (independent of the planner's search).
 
-    Candidates: keep the lane for a delay, then a quintic lateral shift of some length, under a constant
-    acceleration speed profile; each sampled every 0.1 s and checked with shapely boxes (clearance 0.12 m,
-    stricter than the planner's circles + margin), the road range, the same gap rules, the curvature limit and
-    the goal region. True if any candidate passes.
+    Candidates: keep the lane for a distance (0-5 m), then a quintic lateral shift of 1.2-5 m, timed by one of
+    eight speed profiles (constant acceleration +0.3 / 0 / -0.25 / -0.5 m/s^2, and braking for 1.5 or 3 s then
+    accelerating again). Each is sampled every 0.1 s and must keep >= 0.12 m from every other vehicle's box
+    (shapely), stay 3 cm inside the road, respect the curvature limit, the goal region, the horizon and the
+    same gap rules as the planner (with its lateral band widened by 3 cm). True if any candidate passes.
     """
     import shapely
 
@@ -1087,6 +1188,7 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
     start = case["start"]
     v0 = float(start[3])
     v_des = case["v_des"]
+    v_top = max(v_des, v0)
     w = corridor.lane_width
     s0, d0, _ = corridor.project(np.array([start[0]]), np.array([start[1]]), np.array([start[2]]))
     s0, d0 = float(s0[0]), float(d0[0])
@@ -1096,79 +1198,98 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
     decel = min(cfg.decel, params.max_decel)
     obs = case["obstacles"]
     back = params.length / 2.0 - float(params.rear_overhang)
-    for delay in np.arange(0.0, 8.01, 0.5):
+    dt = 0.1
+    t = np.arange(0.0, cfg.horizon, dt)
+    profiles = [(0.3, 99.0, 0.0), (0.0, 99.0, 0.0), (-0.25, 99.0, 0.0), (-0.5, 99.0, 0.0),
+                (-0.5, 1.5, 0.3), (-0.5, 3.0, 0.3), (-0.25, 1.5, 0.3), (-0.25, 3.0, 0.3)]
+    speeds = []
+    for a1, t1, a2 in profiles:
+        v = np.empty_like(t)
+        vk = v0
+        for k in range(len(t)):
+            v[k] = vk
+            a = a1 if t[k] < t1 else a2
+            vk = min(max(vk + a * dt, min(cfg.min_speed, v0)), v_top)
+        speeds.append(v)
+    arcs = [np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)]) for v in speeds]
+    obs_pre = []
+    for ob in obs:
+        oc, opsi = ob.pose_at(t)
+        o_s = np.interp(t, ob.times, ob.s) + (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]) * np.maximum(
+            t - ob.times[-1], 0.0)
+        o_v = float((ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]))
+        o_d = float(ob.d[0])
+        hl, hw = 0.5 * ob.length, 0.5 * ob.width
+        lon = np.array([-hl, hl, hl, -hl])
+        lat = np.array([-hw, -hw, hw, hw])
+        cs_, sn_ = np.cos(opsi)[:, None], np.sin(opsi)[:, None]
+        poly = shapely.polygons(np.stack([oc[:, 0, None] + cs_ * lon - sn_ * lat,
+                                          oc[:, 1, None] + sn_ * lon + cs_ * lat], axis=-1))
+        obs_pre.append((oc, o_s, o_v, o_d, poly, ob.length))
+    for D in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0):
         for Lc in (3.0, 2.25, 4.0, 1.65, 5.0, 1.2):
-            for a in (0.3, 0.0, -0.25, -0.5):
-                dt = 0.1
-                t = np.arange(0.0, cfg.horizon, dt)
-                v = np.clip(v0 + a * t, min(cfg.min_speed, v0), max(v_des, v0) if a >= 0 else v0)
-                v = np.minimum(v, max(v_des, v0))
-                arc = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
-                s_delay = float(np.interp(delay, t, arc))
-                s_end = s_delay + Lc
-                if s_end > cfg.goal_s_max or s_end < cfg.goal_s_min or s_end > arc[-1]:
-                    continue
-                # path on a fine s grid (rear axle), then map arc length -> pose
-                sg = np.arange(0.0, s_end + 1e-9, 0.02)
-                tau = np.clip((sg - s_delay) / Lc, 0.0, 1.0)
-                dg = d0 + (d_goal - d0) * tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
-                pts = np.asarray(frame.xy(s0 + sg, dg))
-                seg = np.diff(pts, axis=0)
-                l = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
-                th = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
-                kap = np.diff(th) / np.maximum(0.5 * (np.diff(l)[1:] + np.diff(l)[:-1]), 1e-9)
-                # smooth the polyline-induced noise over 0.1 m before checking the curvature
-                kap_s = np.convolve(kap, np.ones(5) / 5, mode="same")
-                if np.abs(kap_s).max() > kmax:
-                    continue
+            s_end = D + Lc
+            if s_end > cfg.goal_s_max or s_end < cfg.goal_s_min:
+                continue
+            # geometry (rear axle) on a fine s grid; curvature and road checks do not depend on timing
+            sg = np.arange(0.0, s_end + 1e-9, 0.02)
+            tau = np.clip((sg - D) / Lc, 0.0, 1.0)
+            dg = d0 + (d_goal - d0) * tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
+            pts = np.asarray(frame.xy(s0 + sg, dg))
+            seg = np.diff(pts, axis=0)
+            seg_l = np.hypot(seg[:, 0], seg[:, 1])
+            l = np.concatenate([[0.0], np.cumsum(seg_l)])
+            th = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+            kap = np.diff(th) / np.maximum(0.5 * (seg_l[1:] + seg_l[:-1]), 1e-9)
+            if np.abs(np.convolve(kap, np.ones(5) / 5, mode="same")).max() > kmax:  # 0.1 m window
+                continue
+            psi_g = np.concatenate([[th[0]], 0.5 * (th[1:] + th[:-1]), [th[-1]]])
+            st_g = np.stack([pts[:, 0], pts[:, 1], psi_g, np.zeros(len(sg))], axis=1)[::3]
+            cg = footprint_corners(st_g, params)
+            _, cdg = corridor.project_near(cg[..., 0].ravel(), cg[..., 1].ravel(),
+                                           np.repeat(s0 + sg[::3], 4), 0.8, 0.8)
+            if cdg.min() < corridor.d_min + 0.03 or cdg.max() > corridor.d_max - 0.03:
+                continue
+            for v, arc in zip(speeds, arcs):
+                if arc[-1] < l[-1]:
+                    continue  # does not finish within the horizon
                 n_t = int(np.searchsorted(arc, l[-1])) + 1
-                tt = t[:n_t]
+                tt, vt = t[:n_t], v[:n_t]
                 lt = np.minimum(arc[:n_t], l[-1])
+                sr = np.interp(lt, l, sg)
                 px = np.interp(lt, l, pts[:, 0])
                 py = np.interp(lt, l, pts[:, 1])
-                psi = np.interp(lt, 0.5 * (l[1:] + l[:-1]), th)
-                st = np.stack([px, py, psi, v[:n_t]], axis=1)
-                corners = footprint_corners(st, params)
-                _, cdc = corridor.project_near(corners[..., 0].ravel(), corners[..., 1].ravel(),
-                                               np.repeat(s0 + np.interp(lt, l, sg), 4), 0.8, 0.8)
-                if cdc.min() < corridor.d_min + 0.03 or cdc.max() > corridor.d_max - 0.03:
-                    continue
-                cdc = cdc.reshape(-1, 4)
-                lo, hi = cdc.min(axis=1) - 0.07, cdc.max(axis=1) + 0.07
+                psi = np.interp(lt, l, psi_g)
+                corners = footprint_corners(np.stack([px, py, psi, vt], axis=1), params)
+                dd = np.interp(sr, sg, dg)
+                dpsi = psi - np.asarray(frame.heading(s0 + sr))
+                dpsi = np.remainder(dpsi + np.pi, 2 * np.pi) - np.pi
+                half_span = np.abs(np.sin(dpsi)) * (params.length / 2) + np.abs(np.cos(dpsi)) * params.width / 2
+                dc = dd + back * np.sin(dpsi)
+                lo, hi = dc - half_span - 0.03, dc + half_span + 0.03
                 cx = px + back * np.cos(psi)
                 cy = py + back * np.sin(psi)
-                ces = s0 + np.interp(lt, l, sg) + back
-                ego = shapely.polygons(corners)
+                ces = s0 + sr + back * np.cos(dpsi)
+                ego = None
                 good = True
-                for ob in obs:
-                    oc, opsi = ob.pose_at(tt)
-                    near = np.hypot(oc[:, 0] - cx, oc[:, 1] - cy) < 1.2
+                for oc, o_s, o_v, o_d, poly, o_len in obs_pre:
+                    near = np.hypot(oc[:n_t, 0] - cx, oc[:n_t, 1] - cy) < 1.2
                     if near.any():
-                        hl, hw = 0.5 * ob.length, 0.5 * ob.width
-                        lon = np.array([-hl, hl, hl, -hl])
-                        lat = np.array([-hw, -hw, hw, hw])
-                        cs_, sn_ = np.cos(opsi)[near, None], np.sin(opsi)[near, None]
-                        ocn = oc[near]
-                        poly = np.stack([ocn[:, 0, None] + cs_ * lon - sn_ * lat,
-                                         ocn[:, 1, None] + sn_ * lon + cs_ * lat], axis=-1)
-                        if np.any(shapely.distance(ego[near], shapely.polygons(poly)) < 0.12):
+                        if ego is None:
+                            ego = shapely.polygons(corners)
+                        if np.any(shapely.distance(ego[near], poly[:n_t][near]) < 0.12):
                             good = False
                             break
-                    # gap rules (obstacles from predict_along_frame carry s, d)
-                    o_s = np.interp(tt, ob.times, ob.s) + (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]) \
-                        * np.maximum(tt - ob.times[-1], 0.0)
-                    o_d = float(ob.d[0])
-                    o_v = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
                     blo = corridor.lane_index(o_d) * w - 0.5 * w
                     over = (lo < blo + w) & (hi > blo)
-                    ds = np.asarray(corridor.gap(ces, o_s))
-                    half = 0.5 * (params.length + ob.length)
-                    req_f = cfg.front_min_gap + cfg.front_time_gap * v[:n_t] + np.maximum(v[:n_t] - o_v, 0) ** 2 / (
-                        2 * decel)
-                    req_r = cfg.rear_min_gap + cfg.rear_time_gap * o_v + np.maximum(o_v - v[:n_t], 0) ** 2 / (
-                        2 * decel)
+                    if not over.any():
+                        continue
+                    ds = np.asarray(corridor.gap(ces, o_s[:n_t]))
+                    half = 0.5 * (params.length + o_len)
+                    req_f = cfg.front_min_gap + cfg.front_time_gap * vt + np.maximum(vt - o_v, 0) ** 2 / (2 * decel)
+                    req_r = cfg.rear_min_gap + cfg.rear_time_gap * o_v + np.maximum(o_v - vt, 0) ** 2 / (2 * decel)
                     other = corridor.lane_index(o_d) != start_lane
-                    viol = over & np.where(ds >= 0, ds - half < req_f + 0.02, other & (-ds - half < req_r + 0.02))
+                    viol = over & np.where(ds >= 0, ds - half < req_f + 0.01, other & (-ds - half < req_r + 0.01))
                     if viol.any():
                         good = False
                         break

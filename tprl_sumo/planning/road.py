@@ -110,6 +110,10 @@ class Corridor:
             self._sm_theta = theta
             self._sm_kappa = kappa
         self._sm_s = np.arange(len(self._sm_xy)) * self.ds
+        self._sm_x = self._sm_xy[:, 0].copy()
+        self._sm_y = self._sm_xy[:, 1].copy()
+        self._x_list = self._sm_x.tolist()
+        self._y_list = self._sm_y.tolist()
         self._theta_list = self._sm_theta.tolist()
         self._kappa_list = self._sm_kappa.tolist()
 
@@ -180,7 +184,8 @@ class Corridor:
         if self.closed:
             idx %= self._n_seg
         else:
-            np.clip(idx, 0, self._n_seg - 1, out=idx)
+            np.maximum(idx, 0, out=idx)
+            np.minimum(idx, self._n_seg - 1, out=idx)
         ux = self._ux.take(idx)
         uy = self._uy.take(idx)
         rx = px[:, None] - self._ax.take(idx)
@@ -237,24 +242,26 @@ class Corridor:
         return s_out, d_out, al_out
 
     # ------------------------------------------------------------------------------------------ smooth reference
-    def _interp_sm(self, s: np.ndarray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def _interp_sm(self, s: np.ndarray) -> tuple[np.ndarray, FloatArray]:
         s = np.asarray(s, dtype=float)
         if self.closed:
             s = np.mod(s, self.length)
         else:
-            s = np.clip(s, 0.0, self.length)
-        f = s / self.ds
-        i = np.clip(np.floor(f).astype(np.int64), 0, len(self._sm_s) - 2)
-        w = f - i
-        return i, w, s
+            s = np.minimum(np.maximum(s, 0.0), self.length)
+        f = s * (1.0 / self.ds)
+        i = np.minimum(f.astype(np.int64), len(self._sm_s) - 2)
+        return i, f - i
 
     def ref_pose(self, s: np.ndarray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Smoothed reference point (..., 2) [m], heading [rad] and curvature [1/m] at arc length s."""
-        i, w, _ = self._interp_sm(s)
-        xy = self._sm_xy[i] * (1.0 - w)[..., None] + self._sm_xy[i + 1] * w[..., None]
-        th = self._sm_theta[i] * (1.0 - w) + self._sm_theta[i + 1] * w
-        k = self._sm_kappa[i] * (1.0 - w) + self._sm_kappa[i + 1] * w
-        return xy, th, k
+        i, w = self._interp_sm(s)
+        x0, y0 = self._sm_x.take(i), self._sm_y.take(i)
+        x = x0 + (self._sm_x.take(i + 1) - x0) * w
+        y = y0 + (self._sm_y.take(i + 1) - y0) * w
+        t0, k0 = self._sm_theta.take(i), self._sm_kappa.take(i)
+        th = t0 + (self._sm_theta.take(i + 1) - t0) * w
+        k = k0 + (self._sm_kappa.take(i + 1) - k0) * w
+        return np.stack([x, y], axis=-1), th, k
 
     def ref_scalar(self, s: float) -> tuple[float, float]:
         """(heading [rad], curvature [1/m]) of the smoothed reference at one arc length s [m]; pure Python (fast
@@ -266,16 +273,26 @@ class Corridor:
         th, kp = self._theta_list, self._kappa_list
         return th[i] + (th[i + 1] - th[i]) * w, kp[i] + (kp[i + 1] - kp[i]) * w
 
+    def ref_point_scalar(self, s: float) -> tuple[float, float, float, float]:
+        """(x [m], y [m], heading [rad], curvature [1/m]) of the smoothed reference at one arc length s [m]."""
+        s = s % self.length if self.closed else min(max(s, 0.0), self.length)
+        f = s / self.ds
+        i = min(int(f), len(self._theta_list) - 2)
+        w = f - i
+        xs, ys, th, kp = self._x_list, self._y_list, self._theta_list, self._kappa_list
+        return (xs[i] + (xs[i + 1] - xs[i]) * w, ys[i] + (ys[i + 1] - ys[i]) * w,
+                th[i] + (th[i + 1] - th[i]) * w, kp[i] + (kp[i + 1] - kp[i]) * w)
+
     def ref_curvature(self, s: np.ndarray | float) -> np.ndarray | float:
         """Curvature of the smoothed reference line at s [1/m] (left turn > 0)."""
-        i, w, _ = self._interp_sm(np.asarray(s, dtype=float))
-        k = self._sm_kappa[i] * (1.0 - w) + self._sm_kappa[i + 1] * w
+        i, w = self._interp_sm(np.asarray(s, dtype=float))
+        k = self._sm_kappa.take(i) * (1.0 - w) + self._sm_kappa.take(i + 1) * w
         return float(k) if np.ndim(k) == 0 else k
 
     def ref_heading(self, s: np.ndarray | float) -> np.ndarray | float:
         """Heading of the smoothed reference line at s [rad]."""
-        i, w, _ = self._interp_sm(np.asarray(s, dtype=float))
-        th = self._sm_theta[i] * (1.0 - w) + self._sm_theta[i + 1] * w
+        i, w = self._interp_sm(np.asarray(s, dtype=float))
+        th = self._sm_theta.take(i) * (1.0 - w) + self._sm_theta.take(i + 1) * w
         return float(th) if np.ndim(th) == 0 else th
 
     def offset_xy(self, s: np.ndarray, d: np.ndarray) -> FloatArray:

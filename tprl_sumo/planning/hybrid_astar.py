@@ -68,6 +68,15 @@ FloatArray = NDArray[np.float64]
 _TWO_PI = 2.0 * math.pi
 
 
+def _gather(a: np.ndarray, idx: tuple[np.ndarray, ...]) -> np.ndarray:
+    """a[idx] for an `a` that is broadcastable to the indexed shape (its size-1 axes are indexed with 0); extra
+    trailing axes of `a` are kept. `idx` are equal-length index arrays (e.g. from np.nonzero)."""
+    zero = np.zeros_like(idx[0])
+    pad = max(len(idx) - a.ndim, 0)
+    sel = tuple(zero if a.shape[d - pad] == 1 else i for d, i in enumerate(idx) if d >= pad and d - pad < a.ndim)
+    return a[sel]
+
+
 # ============================================================================================== configuration
 @dataclass
 class PlannerConfig:
@@ -224,6 +233,8 @@ class PlanResult:
     plan_ms: float = 0.0
     shots: int = 0
     detail: str = ""
+    start_state: np.ndarray | None = None
+    t0: float | None = None
 
 
 # ============================================================================================== internals
@@ -350,10 +361,24 @@ class HybridAStar:
         """Plan a lane change from `start_state` [x, y, psi, v] (rear axle) at time `t0` [s] into `target_lane`.
 
         `obstacles`: predicted motion of the other vehicles (include the leader). `leader_speed` [m/s]: speed of
-        the vehicle ahead in the ego's lane (None if there is none): the slow speed profile tracks it.
+        the vehicle ahead in the ego's lane (None if there is none): the slow speed profiles track it.
         `desired_speed` [m/s]: cruise speed; the plan never exceeds max(desired_speed, start speed) nor the
-        vehicle's max_speed.
+        vehicle's max_speed. Never raises for an infeasible request: returns ok=False with the reason.
         """
+        res = self._plan(start_state, t0, target_lane, obstacles, leader_speed, desired_speed)
+        res.start_state = np.asarray(start_state, dtype=float)[:4].copy()
+        res.t0 = float(t0)
+        return res
+
+    def _plan(
+        self,
+        start_state: np.ndarray,
+        t0: float,
+        target_lane: int,
+        obstacles: list[ObstaclePrediction],
+        leader_speed: float | None = None,
+        desired_speed: float = 0.556,
+    ) -> PlanResult:
         clock0 = time.perf_counter()
         cfg, cor = self.config, self.corridor
         if not (0 <= int(target_lane) < cor.n_lanes):
@@ -485,60 +510,82 @@ class HybridAStar:
         of the footprint [m]; times (..., m) [s] (increasing along the last axis); v (..., m) ego speed [m/s].
         All broadcast against each other. A candidate is rejected if any sample collides with any obstacle box
         (+ safety margin) or breaks a gap rule. Each obstacle box is stretched along its heading by half the
-        distance it covers between two ego samples, so fast vehicles cannot slip between samples.
+        distance it covers between two ego samples, so fast vehicles cannot slip between samples. Only the
+        (sample, obstacle) pairs that pass a cheap distance / lane-band filter are evaluated in detail.
         """
         ob = S.obs
+        lead = np.broadcast_shapes(circ.shape[:-3], cs.shape[:-1], times.shape[:-1])
         if ob.n == 0:
-            return np.ones(np.broadcast_shapes(circ.shape[:-3], cs.shape[:-1], times.shape[:-1]), dtype=bool)
+            return np.ones(lead, dtype=bool)
         cfg, cor = self.config, self.corridor
         f = (times - ob.t0) * (1.0 / ob.dt)
         k = np.minimum(f.astype(np.int64), ob.K - 2)
         w = (f - k)[..., None]
         a0 = ob.tab.take(k, axis=0)  # (..., m, 8, n)
         da = ob.tab.take(k + 1, axis=0) - a0
-        pose = a0[..., :4, :] + da[..., :4, :] * w[..., None]
-        ox, oy, oc, osn = pose[..., 0, :], pose[..., 1, :], pose[..., 2, :], pose[..., 3, :]
+        ox = a0[..., 0, :] + da[..., 0, :] * w
+        oy = a0[..., 1, :] + da[..., 1, :] * w
         # half the time between this sample and its neighbours [s]
-        gap_t = np.diff(times, axis=-1)
-        half_dt = 0.5 * np.maximum(np.concatenate([gap_t[..., :1], gap_t], axis=-1),
-                                   np.concatenate([gap_t, gap_t[..., -1:]], axis=-1)) if times.shape[-1] > 1 \
-            else np.full(times.shape, 0.1)
+        if times.shape[-1] > 1:
+            gap_t = np.diff(times, axis=-1)
+            half_dt = 0.5 * np.maximum(np.concatenate([gap_t[..., :1], gap_t], axis=-1),
+                                       np.concatenate([gap_t, gap_t[..., -1:]], axis=-1))
+        else:
+            half_dt = np.full(times.shape, 0.05)
         stretch = a0[..., 7, :] * half_dt[..., None]  # (..., m, n)
-        # --- covering circles vs oriented, motion-stretched boxes (skipped when nothing is near)
         mid = circ[..., self._mid, :]
         ddx = mid[..., 0][..., None] - ox
         ddy = mid[..., 1][..., None] - oy
         reach = ob.reach + stretch
-        near = ddx * ddx + ddy * ddy < reach * reach
-        bad = None
+        near = ddx * ddx + ddy * ddy < reach * reach  # (..., m, n) full shape
+        full = near.shape
+        bad = np.zeros(full[:-1], dtype=bool)
+        # --- covering circles vs oriented, motion-stretched boxes, for the near pairs only
         if near.any():
-            dx = circ[..., 0][..., None] - ox[..., None, :]  # (..., m, C, n)
-            dy = circ[..., 1][..., None] - oy[..., None, :]
-            occ, oss = oc[..., None, :], osn[..., None, :]
-            qx = np.abs(dx * occ + dy * oss) - (ob.hx + stretch)[..., None, :]
-            qy = np.abs(dy * occ - dx * oss) - ob.hy
+            idx = np.nonzero(near)
+            ii = idx[:-1]
+            o = idx[-1]
+            cx = _gather(circ[..., 0], ii)  # (P, C)
+            cy = _gather(circ[..., 1], ii)
+            px = _gather(ox, idx)[:, None]
+            py = _gather(oy, idx)[:, None]
+            ka, wa = _gather(k, ii), _gather(w[..., 0], ii)
+            c0 = ob.tab[ka, 2, o]
+            s0 = ob.tab[ka, 3, o]
+            pc = (c0 + (ob.tab[ka + 1, 2, o] - c0) * wa)[:, None]
+            ps = (s0 + (ob.tab[ka + 1, 3, o] - s0) * wa)[:, None]
+            dx = cx - px
+            dy = cy - py
+            qx = np.abs(dx * pc + dy * ps) - (ob.hx[o] + _gather(stretch, idx))[:, None]
+            qy = np.abs(dy * pc - dx * ps) - ob.hy[o][:, None]
             sd = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
-            bad = (sd < self._radius + cfg.safety_margin).any(axis=(-1, -2))
-        # --- gap rules along the route (only vehicles that drive along it)
+            hit = (sd < self._radius + cfg.safety_margin).any(axis=1)
+            if hit.any():
+                bad[tuple(i[hit] for i in ii)] = True
+        # --- gap rules along the route (only vehicles that drive along it), for lane-band overlaps only
         blo = a0[..., 6, :]
         over = (lo[..., None] < blo + cor.lane_width) & (hi[..., None] > blo)
         if over.any():
-            o_s = a0[..., 4, :] + da[..., 4, :] * w
-            vo = a0[..., 5, :] + da[..., 5, :] * w
-            ds = cor.gap(cs[..., None], o_s)
-            ve = v[..., None]
-            half = 0.5 * self.params.length + ob.hx
+            idx = np.nonzero(np.broadcast_to(over, full))
+            ii = idx[:-1]
+            o = idx[-1]
+            ka, wa = _gather(k, ii), _gather(w[..., 0], ii)
+            s_a = ob.tab[ka, 4, o]
+            v_a = ob.tab[ka, 5, o]
+            o_s = s_a + (ob.tab[ka + 1, 4, o] - s_a) * wa
+            vo = v_a + (ob.tab[ka + 1, 5, o] - v_a) * wa
+            ds = cor.gap(_gather(cs, ii), o_s)
+            ve = _gather(v, ii)
+            half = 0.5 * self.params.length + ob.hx[o]
             cf = np.maximum(ve - vo, 0.0)
             cr = np.maximum(vo - ve, 0.0)
             inv2b = 0.5 / self._decel
             req_f = cfg.front_min_gap + cfg.front_time_gap * ve + cf * cf * inv2b
             req_r = cfg.rear_min_gap + cfg.rear_time_gap * vo + cr * cr * inv2b
-            other_lane = np.abs(blo - S.start_blo) > 1e-6
-            viol = over & np.where(ds >= 0.0, ds - half < req_f, other_lane & (-ds - half < req_r))
-            gb = viol.any(axis=-1)
-            bad = gb if bad is None else (bad | gb)
-        if bad is None:
-            return np.ones(np.broadcast_shapes(circ.shape[:-3], cs.shape[:-1], times.shape[:-1]), dtype=bool)
+            other_lane = np.abs(_gather(blo, idx) - S.start_blo) > 1e-6
+            viol = np.where(ds >= 0.0, ds - half < req_f, other_lane & (-ds - half < req_r))
+            if viol.any():
+                bad[tuple(i[viol] for i in ii)] = True
         return ~bad.any(axis=-1)
 
     # ------------------------------------------------------------------------------------------ speed
@@ -557,13 +604,24 @@ class HybridAStar:
         return np.asarray(out)
 
     @staticmethod
-    def _profiles(v0: float, profiles: list[tuple[float, float]], arc: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Speed [m/s] and elapsed time [s] (G, P, n) along cumulative arc lengths `arc` (G, n) for each profile
-        (a [m/s^2], v_target [m/s]): constant acceleration from `v0` until v_target, then constant."""
-        acc = np.array([p[0] for p in profiles])[None, :, None]
-        vt = np.array([p[1] for p in profiles])[None, :, None]
-        v = np.sqrt(np.maximum(v0 * v0 + 2.0 * acc * arc[:, None, :], 0.0))
-        v = np.where(acc > 0, np.minimum(v, vt), np.maximum(v, vt))
+    def _profiles(v0: float, profiles: list[tuple[float, float, float, float, float]],
+                  arc: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Speed [m/s] and elapsed time [s] (G, P, n) along cumulative arc lengths `arc` (G, n) [m].
+
+        A profile (a1, v1, l_sw, a2, v2): constant acceleration a1 [m/s^2] from `v0` until v1 [m/s] is reached,
+        then constant; from arc length l_sw [m] on, acceleration a2 toward v2 instead (l_sw = inf: one phase).
+        """
+        pr = np.asarray(profiles, dtype=float)
+        a1, v1, lsw, a2, v2 = (pr[:, j][None, :, None] for j in range(5))
+        L = arc[:, None, :]
+        def phase(vs: FloatArray, a: FloatArray, vt: FloatArray, dl: FloatArray) -> FloatArray:
+            v = np.sqrt(np.maximum(vs * vs + 2.0 * a * dl, 0.0))
+            return np.where(a > 0, np.minimum(v, vt), np.maximum(v, vt))
+        lsw_c = np.minimum(lsw, 1e9)
+        v = phase(np.asarray(v0), a1, v1, np.minimum(L, lsw_c))
+        if np.isfinite(pr[:, 2]).any():
+            v_sw = phase(np.asarray(v0), a1, v1, lsw_c)
+            v = np.where(L > lsw_c, phase(v_sw, a2, v2, np.maximum(L - lsw_c, 0.0)), v)
         dl = np.diff(arc, axis=-1)[:, None, :]
         dt = dl / np.maximum(0.5 * (v[..., 1:] + v[..., :-1]), 1e-6)
         t = np.zeros(v.shape)
@@ -919,17 +977,23 @@ class HybridAStar:
             Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi = (
                 a[gj] for a in (Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi))
         arc = np.concatenate([np.zeros((len(Ls), 1)), np.cumsum(dl, axis=1)], axis=1)  # (G, n)
-        # speed profiles: cruise toward the desired speed, keep, slow to the follow speed, slow further
-        profiles: list[tuple[float, float]] = [(self._accel if v0 < S.v_des else -self._decel, S.v_des)]
+        # speed profiles: cruise toward the desired speed, keep, slow to the follow speed, slow further; with a
+        # delay also "wait slowly in the lane, then accelerate while changing"
+        inf = math.inf
+        acc, dec, v_des = self._accel, -self._decel, S.v_des
+        vf = max(min(S.v_follow, v0), cfg.min_speed)
+        vs = max(0.5 * min(S.v_follow, v0), cfg.min_speed)
+        profiles = [(acc if v0 < v_des else dec, v_des, inf, 0.0, 0.0)]
         if v0 >= cfg.min_speed:
-            profiles.append((0.0, v0))
-        vf = min(S.v_follow, v0)
-        profiles.append((-self._decel, max(vf, cfg.min_speed)))
-        profiles.append((-self._decel, max(0.5 * vf, cfg.min_speed)))
-        uniq: list[tuple[float, float]] = []
-        for a, vt in profiles:
-            if all(abs(a - a2) > 1e-9 or abs(vt - v2) > 1e-3 for a2, v2 in uniq):
-                uniq.append((a, vt))
+            profiles.append((0.0, v0, inf, 0.0, 0.0))
+        profiles += [(dec, vf, inf, 0.0, 0.0), (dec, vs, inf, 0.0, 0.0)]
+        if delay > 0:
+            profiles += [(dec, vf, delay, acc, v_des), (dec, cfg.min_speed, delay, acc, v_des)]
+        uniq: list[tuple[float, float, float, float, float]] = []
+        for q in profiles:
+            if all(max(abs(x - y) for x, y in zip(q, e) if math.isfinite(x) or math.isfinite(y)) > 1e-3
+                   or (math.isfinite(q[2]) != math.isfinite(e[2])) for e in uniq):
+                uniq.append(q)
         V, T = self._profiles(v0, uniq, arc)  # (G, P, n)
         T = T + t
         # selection cost (known before the time-dependent check)
@@ -1146,9 +1210,9 @@ def _make_case(rng: np.random.Generator, kind: str, params: VehicleParams, cfg: 
         occupied.append((s_l, ego_lane))
         leader_speed = v_l
     blocked = rng.random() < 0.15
-    if blocked:  # a platoon alongside at the ego's speed: no gap for the whole horizon
+    if blocked:  # a platoon alongside at the ego's speed, long enough that no gap reaches the ego in the horizon
         v_p = v0
-        first = s_e - float(rng.uniform(3.0, 4.0))
+        first = s_e - (v0 - cfg.min_speed) * horizon - float(rng.uniform(2.0, 3.0))
         spacing = L + float(rng.uniform(0.05, 0.2))
         k = 0
         while first + k * spacing < s_e + 12.0:
@@ -1306,7 +1370,8 @@ def bench_planner(n: int = 200, seed: int = 0, config: PlannerConfig | None = No
     junction-like turns (road-centre radius 1.2 m, left and right). Ego speed U[0.2, 0.6] m/s, desired speed
     0.556 m/s; a slow leader (0.15-0.35 m/s) in the ego lane at a random admissible gap (75 %); 0-3 vehicles in
     the target lane at random offsets (-4..6 m) and speeds (0.15-0.7 m/s), or (15 %) a platoon alongside at
-    the ego's speed that blocks the change for the whole horizon.
+    the ego's speed, reaching far enough back that even crawling at min_speed lets no gap reach the ego within
+    the horizon (the change is impossible).
 
     A case counts as feasible when `_witness` finds a free path (a brute-force family of delayed quintic lane
     changes checked with shapely, stricter than the planner); `success_rate` is the planner's ok rate over

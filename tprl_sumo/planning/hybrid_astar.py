@@ -162,8 +162,8 @@ class PlannerConfig:
     """Inflation of the heuristic (> 1: greedier, faster, bounded sub-optimality)."""
     w_shot_length: float = 1.0
     """Shot selection: cost per unit |log(length / nominal length)|."""
-    w_shot_speed: float = 2.0
-    """Shot selection: cost per unit of mean relative speed deficit."""
+    w_shot_speed: float = 1.0
+    """Shot selection: cost per unit of relative time lost against the desired speed."""
     output_dt: float = 0.05
     """Time step of the returned trajectory [s]."""
     max_nodes: int = 20000
@@ -357,15 +357,18 @@ class HybridAStar:
         obstacles: list[ObstaclePrediction],
         leader_speed: float | None = None,
         desired_speed: float = 0.556,
+        s_hint: float | None = None,
     ) -> PlanResult:
         """Plan a lane change from `start_state` [x, y, psi, v] (rear axle) at time `t0` [s] into `target_lane`.
 
         `obstacles`: predicted motion of the other vehicles (include the leader). `leader_speed` [m/s]: speed of
         the vehicle ahead in the ego's lane (None if there is none): the slow speed profiles track it.
         `desired_speed` [m/s]: cruise speed; the plan never exceeds max(desired_speed, start speed) nor the
-        vehicle's max_speed. Never raises for an infeasible request: returns ok=False with the reason.
+        vehicle's max_speed. `s_hint` [m]: route arc length near the ego's rear axle (within +-1 m); pass it on
+        routes that drive the same road twice (the crossroad lap), where a global projection is ambiguous.
+        Never raises for an infeasible request: returns ok=False with the reason.
         """
-        res = self._plan(start_state, t0, target_lane, obstacles, leader_speed, desired_speed)
+        res = self._plan(start_state, t0, target_lane, obstacles, leader_speed, desired_speed, s_hint)
         res.start_state = np.asarray(start_state, dtype=float)[:4].copy()
         res.t0 = float(t0)
         return res
@@ -378,6 +381,7 @@ class HybridAStar:
         obstacles: list[ObstaclePrediction],
         leader_speed: float | None = None,
         desired_speed: float = 0.556,
+        s_hint: float | None = None,
     ) -> PlanResult:
         clock0 = time.perf_counter()
         cfg, cor = self.config, self.corridor
@@ -386,8 +390,11 @@ class HybridAStar:
                               detail=f"target_lane={target_lane!r}, road has lanes 0..{cor.n_lanes - 1}")
         x0, y0, psi0, v0 = (float(a) for a in np.asarray(start_state, dtype=float)[:4])
         v0 = max(v0, 0.0)
-        s0, d0, _ = cor.project(np.array([x0]), np.array([y0]), np.array([psi0]))
-        s0, d0 = float(s0[0]), float(d0[0])
+        if s_hint is None:
+            s0a, d0a, _ = cor.project(np.array([x0]), np.array([y0]), np.array([psi0]))
+        else:
+            s0a, d0a = cor.project_near(np.array([x0]), np.array([y0]), np.array([float(s_hint)]), 1.0, 1.0)
+        s0, d0 = float(s0a[0]), float(d0a[0])
         start_lane = int(cor.lane_index(d0))
         v_des = float(min(max(desired_speed, cfg.min_speed), self.params.max_speed))
         v_hi = float(min(max(v_des, v0), self.params.max_speed))
@@ -428,42 +435,81 @@ class HybridAStar:
 
     def _obstacle_table(self, obstacles: list[ObstaclePrediction], t0: float, x0: float, y0: float, s0: float,
                         v_hi: float) -> _ObstacleTable:
-        """Resample the predictions on a uniform time grid and drop vehicles the ego cannot reach."""
+        """Resample the predictions on a uniform time grid and drop vehicles the ego cannot reach.
+
+        Per vehicle only the relevance filter and a few `np.interp` run in Python; everything derived (route
+        speed, lane band, heading agreement) is computed for all vehicles at once on (K, n) arrays.
+        """
         cfg, cor = self.config, self.corridor
         dt = cfg.obstacle_dt
         K = int(math.ceil(cfg.horizon / dt)) + 3
         tg = t0 + dt * np.arange(K)
         reach_extra = self.params.length + 2.5  # ego front + obstacle half diagonal + largest gap rule [m]
-        cols: list[FloatArray] = []
-        hx: list[float] = []
-        hy: list[float] = []
+        t_end = t0 + cfg.horizon
+        xs, ys, ps, ss, ds, al, hx, hy = [], [], [], [], [], [], [], []
         for ob in obstacles:
-            xy, psi = ob.pose_at(tg)
-            dist = np.hypot(xy[:, 0] - x0, xy[:, 1] - y0)
-            if np.all(dist > v_hi * (tg - t0) + reach_extra) or np.all(dist > cfg.goal_s_max * 2.0 + reach_extra):
-                continue
-            if ob.s is not None and len(ob.times) > 1:
-                s_raw = np.interp(tg, ob.times, ob.s)
-                slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
-                s_raw = s_raw + slope * np.maximum(tg - ob.times[-1], 0.0)
-                d_g = np.interp(tg, ob.times, ob.d)
-                aligned = np.ones(K, dtype=bool)
+            n_raw = len(ob.times)
+            # cheap reject on the raw samples (+ the distance it may cover between / after them)
+            if n_raw > 1:
+                step = np.hypot(*np.diff(ob.xy, axis=0).T)
+                slack = float(step.max()) + float(np.hypot(*ob._vel_end)) * max(t_end - ob.times[-1], 0.0)
             else:
-                s_raw, d_g, aligned = self._project_track(xy, psi, s0)
-            s_un = np.unwrap(s_raw, period=cor.length) if cor.closed else s_raw
-            v_g = np.gradient(s_un, dt)
-            head_err = np.abs(np.angle(np.exp(1j * (psi - cor.ref_heading(s_un)))))
-            along = aligned & (head_err < 0.8) & (d_g > cor.d_min - 0.2) & (d_g < cor.d_max + 0.2)
-            blo = np.asarray(cor.lane_index(d_g), dtype=float) * cor.lane_width - 0.5 * cor.lane_width
-            blo = np.where(along, blo, 1e6)
-            speed = np.hypot(np.gradient(xy[:, 0], dt), np.gradient(xy[:, 1], dt))
-            cols.append(np.stack([xy[:, 0], xy[:, 1], np.cos(psi), np.sin(psi), s_un, v_g, blo, speed], axis=-1))
+                slack = 0.0
+            if float(np.hypot(ob.xy[:, 0] - x0, ob.xy[:, 1] - y0).min()) - slack > v_hi * cfg.horizon + reach_extra:
+                continue
+            if ob.s is not None and n_raw > 1:
+                # along the route: relevant only if it comes near the ego's reachable s interval at some time
+                slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
+                tt = np.append(ob.times, max(t_end, ob.times[-1]))
+                sr = np.append(ob.s, ob.s[-1] + slope * max(t_end - ob.times[-1], 0.0))
+                keep_t = (tt >= t0 - 1.0) & (tt <= t_end + 1.0)
+                rel = np.asarray(cor.gap(s0, sr[keep_t]))
+                ahead = np.minimum(v_hi * np.maximum(tt[keep_t] - t0, 0.0), cfg.goal_s_max) + reach_extra
+                jump = float(np.abs(np.diff(sr)).max())
+                if not np.any((rel > -reach_extra - jump) & (rel < ahead + jump)):
+                    continue
+            xy, psi = ob.pose_at(tg)
+            if ob.s is not None and n_raw > 1:
+                slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
+                s_raw = np.interp(tg, ob.times, ob.s) + slope * np.maximum(tg - ob.times[-1], 0.0)
+                d_g = np.interp(tg, ob.times, ob.d)
+                aligned = True
+            else:
+                s_raw, d_g, aligned_arr = self._project_track(xy, psi, s0)
+                aligned = bool(aligned_arr[0])
+            xs.append(xy[:, 0])
+            ys.append(xy[:, 1])
+            ps.append(psi)
+            ss.append(s_raw)
+            ds.append(d_g)
+            al.append(aligned)
             hx.append(0.5 * ob.length)
             hy.append(0.5 * ob.width)
         hxa, hya = np.asarray(hx), np.asarray(hy)
-        tab = np.ascontiguousarray(np.stack(cols, axis=2)) if cols else np.zeros((K, 8, 0))
-        # bodies cannot touch beyond: ego centre-to-farthest-circle + radius + margin + obstacle half diagonal
         ego_r = abs(self._circ_lon[-1] - self._centre_lon) + self._radius + cfg.safety_margin
+        if not xs:
+            return _ObstacleTable(t0, dt, K, np.zeros((K, 8, 0)), hxa, hya, np.zeros(0))
+        x = np.stack(xs, axis=1)  # (K, n)
+        y = np.stack(ys, axis=1)
+        psi = np.stack(ps, axis=1)
+        s_raw = np.stack(ss, axis=1)
+        d_g = np.stack(ds, axis=1)
+        if cor.closed:  # unwrap s along time (period = lap length)
+            jump = np.diff(s_raw, axis=0)
+            jump -= cor.length * np.round(jump / cor.length)
+            s_un = np.concatenate([s_raw[:1], s_raw[:1] + np.cumsum(jump, axis=0)], axis=0)
+        else:
+            s_un = s_raw
+        inv_dt = 1.0 / dt
+        v_g = np.diff(s_un, axis=0, append=2.0 * s_un[-1:] - s_un[-2:-1]) * inv_dt
+        speed = np.hypot(np.diff(x, axis=0, append=2.0 * x[-1:] - x[-2:-1]),
+                         np.diff(y, axis=0, append=2.0 * y[-1:] - y[-2:-1])) * inv_dt
+        head_err = np.abs(np.remainder(psi - cor.ref_heading(s_un) + np.pi, _TWO_PI) - np.pi)
+        along = np.asarray(al)[None, :] & (head_err < 0.8) & (d_g > cor.d_min - 0.2) & (d_g < cor.d_max + 0.2)
+        lane = np.minimum(np.maximum(np.floor(d_g * (1.0 / cor.lane_width) + 0.5), 0.0), cor.n_lanes - 1)
+        blo = np.where(along, lane * cor.lane_width - 0.5 * cor.lane_width, 1e6)
+        tab = np.ascontiguousarray(np.stack([x, y, np.cos(psi), np.sin(psi), s_un, v_g, blo, speed], axis=1))
+        # bodies cannot touch beyond: ego centre-to-farthest-circle + radius + margin + obstacle half diagonal
         return _ObstacleTable(t0, dt, K, tab, hxa, hya, ego_r + np.hypot(hxa, hya) + 1e-3)
 
     def _project_track(self, xy: FloatArray, psi: FloatArray, s_ego: float) -> tuple[FloatArray, FloatArray,
@@ -604,24 +650,26 @@ class HybridAStar:
         return np.asarray(out)
 
     @staticmethod
-    def _profiles(v0: float, profiles: list[tuple[float, float, float, float, float]],
-                  arc: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def _profiles(v0: float, profiles: list[tuple[float, ...]], arc: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Speed [m/s] and elapsed time [s] (G, P, n) along cumulative arc lengths `arc` (G, n) [m].
 
-        A profile (a1, v1, l_sw, a2, v2): constant acceleration a1 [m/s^2] from `v0` until v1 [m/s] is reached,
-        then constant; from arc length l_sw [m] on, acceleration a2 toward v2 instead (l_sw = inf: one phase).
+        A profile (a1, v1, sw_abs, sw_frac, a2, v2): constant acceleration a1 [m/s^2] from `v0` until v1 [m/s],
+        then constant; from the arc length sw_abs + sw_frac * (path length) [m] on, acceleration a2 toward v2
+        instead (sw_abs = inf: a single phase).
         """
         pr = np.asarray(profiles, dtype=float)
-        a1, v1, lsw, a2, v2 = (pr[:, j][None, :, None] for j in range(5))
+        a1, v1, sw_abs, sw_frac, a2, v2 = (pr[:, j][None, :, None] for j in range(6))
         L = arc[:, None, :]
+
         def phase(vs: FloatArray, a: FloatArray, vt: FloatArray, dl: FloatArray) -> FloatArray:
             v = np.sqrt(np.maximum(vs * vs + 2.0 * a * dl, 0.0))
             return np.where(a > 0, np.minimum(v, vt), np.maximum(v, vt))
-        lsw_c = np.minimum(lsw, 1e9)
-        v = phase(np.asarray(v0), a1, v1, np.minimum(L, lsw_c))
+
+        lsw = np.minimum(sw_abs, 1e9) + sw_frac * arc[:, None, -1:]
+        v = phase(np.asarray(v0), a1, v1, np.minimum(L, lsw))
         if np.isfinite(pr[:, 2]).any():
-            v_sw = phase(np.asarray(v0), a1, v1, lsw_c)
-            v = np.where(L > lsw_c, phase(v_sw, a2, v2, np.maximum(L - lsw_c, 0.0)), v)
+            v_sw = phase(np.asarray(v0), a1, v1, lsw)
+            v = np.where(L > lsw, phase(v_sw, a2, v2, np.maximum(L - lsw, 0.0)), v)
         dl = np.diff(arc, axis=-1)[:, None, :]
         dt = dl / np.maximum(0.5 * (v[..., 1:] + v[..., :-1]), 1e-6)
         t = np.zeros(v.shape)
@@ -977,28 +1025,30 @@ class HybridAStar:
             Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi = (
                 a[gj] for a in (Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi))
         arc = np.concatenate([np.zeros((len(Ls), 1)), np.cumsum(dl, axis=1)], axis=1)  # (G, n)
-        # speed profiles: cruise toward the desired speed, keep, slow to the follow speed, slow further; with a
-        # delay also "wait slowly in the lane, then accelerate while changing"
+        # speed profiles: cruise toward the desired speed, keep, slow to the follow speed (and re-accelerate half
+        # way), slow further; with a delay also "wait slowly in the lane, then accelerate while changing"
         inf = math.inf
         acc, dec, v_des = self._accel, -self._decel, S.v_des
         vf = max(min(S.v_follow, v0), cfg.min_speed)
         vs = max(0.5 * min(S.v_follow, v0), cfg.min_speed)
-        profiles = [(acc if v0 < v_des else dec, v_des, inf, 0.0, 0.0)]
+        profiles = [(acc if v0 < v_des else dec, v_des, inf, 0.0, 0.0, 0.0)]
         if v0 >= cfg.min_speed:
-            profiles.append((0.0, v0, inf, 0.0, 0.0))
-        profiles += [(dec, vf, inf, 0.0, 0.0), (dec, vs, inf, 0.0, 0.0)]
+            profiles.append((0.0, v0, inf, 0.0, 0.0, 0.0))
+        profiles += [(dec, vf, inf, 0.0, 0.0, 0.0), (dec, vf, 0.0, 0.5, acc, v_des), (dec, vs, inf, 0.0, 0.0, 0.0)]
         if delay > 0:
-            profiles += [(dec, vf, delay, acc, v_des), (dec, cfg.min_speed, delay, acc, v_des)]
-        uniq: list[tuple[float, float, float, float, float]] = []
+            profiles += [(dec, vf, delay, 0.0, acc, v_des), (dec, cfg.min_speed, delay, 0.0, acc, v_des)]
+        uniq: list[tuple[float, ...]] = []
         for q in profiles:
-            if all(max(abs(x - y) for x, y in zip(q, e) if math.isfinite(x) or math.isfinite(y)) > 1e-3
-                   or (math.isfinite(q[2]) != math.isfinite(e[2])) for e in uniq):
+            if all(any((math.isfinite(x) != math.isfinite(y)) or (math.isfinite(x) and abs(x - y) > 1e-3)
+                       for x, y in zip(q, e)) for e in uniq):
                 uniq.append(q)
         V, T = self._profiles(v0, uniq, arc)  # (G, P, n)
         T = T + t
-        # selection cost (known before the time-dependent check)
-        deficit = np.mean(np.maximum(S.v_des - V, 0.0), axis=-1) / S.v_des
-        cost = cfg.w_shot_length * np.abs(np.log(Ls / L_nom))[:, None] + cfg.w_shot_speed * deficit
+        # selection cost (known before the time-dependent check): length off nominal + relative time lost
+        # against driving the same distance at the desired speed
+        t_ref = arc[:, -1:] / S.v_des  # (G, 1)
+        loss = np.maximum(T[..., -1] - t, 0.0) / t_ref - 1.0
+        cost = cfg.w_shot_length * np.abs(np.log(Ls / L_nom))[:, None] + cfg.w_shot_speed * loss
         cost = np.where(T[..., -1] <= S.t_max, cost, np.inf)
         if not np.isfinite(cost).any():
             return None

@@ -346,6 +346,11 @@ class ObstaclePrediction:
             self.d = np.asarray(self.d, dtype=float).ravel()
             if len(self.s) != len(self.times) or len(self.d) != len(self.times):
                 raise ValueError(f"ObstaclePrediction {self.vid!r}: s and d must match times in length")
+        self._psi_un = np.unwrap(self.psi) if len(self.psi) > 1 else self.psi.copy()
+        if len(self.times) > 1:
+            self._vel_end = (self.xy[-1] - self.xy[-2]) / (self.times[-1] - self.times[-2])
+        else:
+            self._vel_end = np.zeros(2)
 
     def pose_at(self, t: np.ndarray | float) -> tuple[FloatArray, FloatArray]:
         """Centre (..., 2) [m] and heading [rad] at times t [s]: linear interpolation, constant-velocity
@@ -354,12 +359,11 @@ class ObstaclePrediction:
         tt = self.times
         x = np.interp(t, tt, self.xy[:, 0])
         y = np.interp(t, tt, self.xy[:, 1])
-        psi = np.interp(t, tt, np.unwrap(self.psi))
+        psi = np.interp(t, tt, self._psi_un)
         if len(tt) > 1:
-            vel = (self.xy[-1] - self.xy[-2]) / (tt[-1] - tt[-2])
             late = np.maximum(t - tt[-1], 0.0)
-            x = x + vel[0] * late
-            y = y + vel[1] * late
+            x = x + self._vel_end[0] * late
+            y = y + self._vel_end[1] * late
         return np.stack([x, y], axis=-1), psi
 
 

@@ -23,7 +23,7 @@ from tprl_sumo.planning.hybrid_astar import HybridAStar, PlannerConfig, PlanResu
 from tprl_sumo.planning.mpc import MPCConfig, MPCSolution, MPCTracker
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
 from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig, Neighbour
-from tprl_sumo.planning.vehicle import VehicleParams, step as bicycle_step
+from tprl_sumo.planning.vehicle import VehicleParams, step_scalar
 from tprl_sumo.scenario import VehicleSpec
 from tprl_sumo.sim.drivers import idm_accel, take_control
 from tprl_sumo.sim.observation import relative_to
@@ -147,6 +147,7 @@ class PlannerDriver:
         self.state = np.array(
             [st.x - rear_back * math.cos(st.psi), st.y - rear_back * math.sin(st.psi), st.psi, st.speed], dtype=float
         )
+        self._xyzv = tuple(float(v) for v in self.state)
         self.steer = 0.0
         self.accel = 0.0
         self.lane = self.target_lane = st.lane
@@ -224,7 +225,7 @@ class PlannerDriver:
         others = self._others()
         cfg = self.config
         # lane-change completion
-        s_rear, d_rear = self.frame.project_point(self.state[0], self.state[1], self._s_rear)
+        s_rear, d_rear = self.frame.project_point(self._xyzv[0], self._xyzv[1], self._s_rear)
         self._s_rear = s_rear
         if self.trajectory is not None:
             d_goal = self.geometry.lane_centre_d(self.target_lane)
@@ -264,11 +265,10 @@ class PlannerDriver:
         max_d = self.params.max_steer_rate * self.dt
         delta = min(max(delta, self.steer - max_d), self.steer + max_d)
         self.steer, self.accel = delta, a
-        self.state = np.asarray(bicycle_step(self.state, a, delta, self.dt, self.params), dtype=float)
-        if self.state[3] < 0.0:
-            self.state[3] = 0.0
+        x, y, psi, v = step_scalar(*self._xyzv, a, delta, self.dt, self.params)
+        self._xyzv = (x, y, psi, v)
+        self.state = np.array(self._xyzv)
         self._steps += 1
-        x, y, psi, v = self.state
         front = self.params.length - self.params.rear_overhang  # rear axle -> front bumper
         return Pose(x + front * math.cos(psi), y + front * math.sin(psi), psi, v)
 

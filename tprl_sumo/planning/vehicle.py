@@ -176,6 +176,25 @@ def step(
     return out
 
 
+def step_scalar(x: float, y: float, psi: float, v: float, accel: float, steer: float, dt: float,
+                params: VehicleParams) -> tuple[float, float, float, float]:
+    """`step` for one vehicle in plain Python floats (the per-step hot path: ~1 us instead of ~100 us)."""
+    a = min(max(accel, -params.emergency_decel), params.max_accel)
+    d = min(max(steer, -params.max_steer), params.max_steer)
+    v0 = v if v > 0.0 else 0.0
+    v1 = v0 + a * dt
+    if v1 < 0.0:
+        s = v0 * v0 / (-2.0 * a)
+        v1 = 0.0
+    else:
+        s = v0 * dt + 0.5 * a * dt * dt
+    kappa = math.tan(d) / params.wheelbase
+    half = 0.5 * kappa * s
+    chord = s * (math.sin(half) / half if abs(half) > 1e-12 else 1.0)
+    mid = psi + half
+    return x + chord * math.cos(mid), y + chord * math.sin(mid), psi + 2.0 * half, v1
+
+
 def rollout(
     state: ArrayLike,
     controls: ArrayLike,

@@ -20,6 +20,7 @@ from tprl_sumo.sim.world import VehicleState, World
 __all__ = ["OBS_NAMES", "relative_to", "relevant_vehicle", "paper_observation"]
 
 OBS_NAMES = ("r_s", "r_d", "d_l", "d_r", "v")
+LOCAL_RANGE = 4.0  # [m] other vehicles closer than this (Euclidean) are also located on the road near the ego
 
 
 def relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] | None:
@@ -33,8 +34,11 @@ def relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] |
     g = ego.geometry
     lo, hi = g.road_bounds()
     margin = 0.5 * g.lane_width
-    s_loc, d_loc = g.frame.project_point(other.x, other.y, ego.s)
-    local_ok = lo - margin <= d_loc <= hi + margin
+    dx, dy = other.x - ego.x, other.y - ego.y
+    local_ok = False
+    if dx * dx + dy * dy < LOCAL_RANGE * LOCAL_RANGE:  # physically close: where is it on my road here?
+        s_loc, d_loc = g.frame.project_point(other.x, other.y, ego.s)
+        local_ok = lo - margin <= d_loc <= hi + margin
     if other.geometry is g:
         gap = g.frame.signed_gap(ego.s, other.s)
         if local_ok:

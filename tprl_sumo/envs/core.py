@@ -1,0 +1,358 @@
+"""The multi-agent core: a PettingZoo ParallelEnv over the SUMO world, one agent per ego.
+
+Every ego of the scenario is an agent; SUMO targets are traffic. An agent's action (0 stay, 1 left, 2 right)
+goes to its ego driver's command interface; the reward comes from the scenario's LTL rules (plus the progress
+term of the `progress` preset). How often an agent acts, and what one sample is, is the time-period variant:
+
+- `no-skip`:     one env step = one simulation step; a command every step (refused while a trajectory executes).
+- `period-skip`: one env step = one simulation step; the command is sent only every N steps (the actions of the
+  other steps are ignored), every per-step sample is kept.
+- `tprl`:        one env step = N simulation steps; the action is held; reward = sum_n gamma^n r_n.
+- `tprl-mean`:   as tprl, reward = mean_n r_n.
+
+Agents and time (for TorchRL's PettingZooWrapper): every agent exists from `reset` on. `reset` advances the
+simulation until the first ego has departed (so a target's head start happens inside reset); an ego that
+departs later is present but inactive (`infos[a]["active"] = False`, zero observation and reward, its action
+ignored) until it does. An agent whose laps are done is terminated and leaves `agents` (PettingZoo semantics;
+wrap with `use_mask=True`). At `max_time` every remaining agent is truncated.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from tprl_sumo import scenario as scenario_mod
+from tprl_sumo.errors import UserError
+from tprl_sumo.planning.driver import DriverConfig, PlannerDriver
+from tprl_sumo.rules.reward import RuleBook
+from tprl_sumo.scenario import Scenario
+from tprl_sumo.sim.observation import relative_to
+from tprl_sumo.sim.world import World
+
+__all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size"]
+
+VARIANTS = ("no-skip", "period-skip", "tprl", "tprl-mean")
+OBSERVATIONS = ("paper", "extended")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """What the env exposes; scenario-level settings (N, rules, reward preset) come from the scenario."""
+
+    variant: str = "tprl"
+    gamma: float = 0.99  # discount inside a period (tprl)
+    observation: str = "paper"  # paper = {r_s, r_d, d_l, d_r, v}; extended = + K nearest vehicles
+    k_nearest: int = 2  # vehicles in the extended observation
+    sensing_range: float = 10.0  # [m] r_s is clipped to +-this; no vehicle in range -> r_s = +range
+    randomize: bool = False  # jitter depart times and target speeds per episode (seeded) for training
+    max_time: float | None = None  # [s] override of the scenario's episode max_time
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise UserError(f"variant: must be one of {', '.join(VARIANTS)} (got {self.variant!r})")
+        if self.observation not in OBSERVATIONS:
+            raise UserError(f"observation: must be one of {', '.join(OBSERVATIONS)} (got {self.observation!r})")
+        if not 0.0 < self.gamma <= 1.0:
+            raise UserError(f"gamma: must be in (0, 1] (got {self.gamma!r})")
+
+
+def observation_size(config: EnvConfig) -> int:
+    return 5 + (3 * config.k_nearest if config.observation == "extended" else 0)
+
+
+class TPRLParallelEnv(ParallelEnv):
+    """PettingZoo ParallelEnv of a scenario; see the module docstring for variants and agent timing.
+
+    Observations are scaled to about [-1, 1]: r_s / sensing_range, r_d / lane_width, d_l / lane_width,
+    d_r / lane_width, v / desired_speed (the extended part: per nearest vehicle r_s, r_d, relative speed, scaled
+    the same way). The unscaled vector is in `infos[agent]["obs_si"]`.
+    """
+
+    metadata = {"name": "tprl_sumo_v0", "render_modes": []}
+
+    def __init__(self, scenario: Scenario, config: EnvConfig | None = None,
+                 driver_config: DriverConfig | None = None) -> None:
+        self.scenario = scenario
+        self.config = config or EnvConfig()
+        self.driver_config = driver_config
+        self.possible_agents = [v.id for v in scenario.egos]
+        self.agents: list[str] = []
+        self.period = scenario.decision_period
+        self._world: World | None = None
+        self._drivers: dict[str, PlannerDriver] = {}
+        self._book: RuleBook | None = None
+        self._rng = np.random.default_rng(scenario.seed)
+        self._episode = 0
+        self._sim_steps = 0
+        n = observation_size(self.config)
+        self._obs_space = spaces.Box(low=-np.inf, high=np.inf, shape=(n,), dtype=np.float32)
+        self._act_space = spaces.Discrete(3)
+
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_space
+
+    # --------------------------------------------------------------------------------------------- episode
+    def _episode_scenario(self) -> Scenario:
+        sc = self.scenario
+        if self.config.max_time is not None:
+            sc = replace(sc, episode=replace(sc.episode, max_time=self.config.max_time))
+        if not self.config.randomize:
+            return sc
+        rng = self._rng
+        vehicles = []
+        for v in sc.vehicles:
+            if v.is_ego:
+                vehicles.append(replace(v, depart_time=v.depart_time + float(rng.uniform(-2.0, 4.0)) if
+                                        v.depart_time > 2.0 else v.depart_time))
+            else:
+                f = float(rng.uniform(0.8, 1.2))
+                vehicles.append(replace(v, desired_speed=v.desired_speed * f,
+                                        depart_speed=min(v.depart_speed * f, v.desired_speed * f)))
+        return replace(sc, vehicles=tuple(vehicles))
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        sumo_seed = int(self._rng.integers(0, 2**31 - 1))
+        sc = self._episode_scenario()
+        if self._world is not None and self._world.scenario != sc:
+            self._world.close()
+            self._world = None
+        if self._world is None:
+            self._drivers = {}
+            self._world = World(sc, {vid: self._make_driver(vid) for vid in self.possible_agents})
+        else:
+            for vid in self.possible_agents:
+                self._world.drivers[vid] = self._make_driver(vid)
+        self._drivers = dict(self._world.drivers)  # type: ignore[arg-type]
+        self._world.reset(sumo_seed)
+        self._book = RuleBook.from_scenario(sc)
+        self._book.reset()
+        self._world.listeners[:] = []
+        self._episode += 1
+        self._sim_steps = 0
+        self._acc = {a: _Acc() for a in self.possible_agents}
+        world = self._world
+        while not any(world.states[a].present for a in self.possible_agents):
+            self._advance()
+            if world.episode_over():
+                raise UserError(f"scenario {sc.name!r}: no ego departed before the episode ended")
+        self.agents = list(self.possible_agents)
+        obs = {a: self._observe(a) for a in self.agents}
+        infos = {a: self._info(a, None) for a in self.agents}
+        return obs, infos
+
+    def _make_driver(self, vid: str) -> PlannerDriver:
+        return PlannerDriver(self.driver_config)
+
+    def _advance(self) -> dict[str, float]:
+        """One simulation step; returns the per-step reward of each ego (rules + progress)."""
+        assert self._world is not None and self._book is not None
+        world = self._world
+        eb_before = {a: self._drivers[a].brake.activations for a in self.possible_agents}
+        world.step()
+        self._sim_steps += 1
+        step_rewards = self._book.step(world)
+        out = {}
+        for a in self.possible_agents:
+            acc = self._acc[a]
+            sr = step_rewards.get(a)
+            if sr is None:
+                out[a] = 0.0
+                continue
+            out[a] = sr.total
+            acc.add_rules(sr.per_rule, sr.progress)
+            acc.period_brakes += self._drivers[a].brake.activations - eb_before[a]
+        return out
+
+    def step(self, actions: dict[str, int]):
+        assert self._world is not None, "call reset() first"
+        world = self._world
+        cfg = self.config
+        variant = cfg.variant
+        results: dict[str, Any] = {}
+        for a in self.agents:
+            acc = self._acc[a]
+            acc.begin()
+            st = world.states[a]
+            if not st.present or self._done_laps(a):
+                continue
+            act = int(actions.get(a, 0))
+            send = variant != "period-skip" or self._sim_steps % self.period == 0
+            if send and act:
+                res = self._drivers[a].command(act)
+                results[a] = (act, res.accepted, res.reason)
+            else:
+                results[a] = (act, None, "not sent" if not send else "stay")
+        n_steps = self.period if variant in ("tprl", "tprl-mean") else 1
+        totals = {a: 0.0 for a in self.agents}
+        counts = {a: 0 for a in self.agents}
+        for _ in range(n_steps):
+            active = [a for a in self.agents if world.states[a].present and not self._done_laps(a)]
+            r = self._advance()
+            for a in active:
+                weight = cfg.gamma ** counts[a] if variant == "tprl" else 1.0
+                totals[a] += weight * r[a]
+                counts[a] += 1
+            if world.episode_over() or any(self._done_laps(a) for a in self.agents):
+                break
+        rewards = {}
+        for a in self.agents:
+            if variant == "tprl-mean" and counts[a]:
+                rewards[a] = totals[a] / counts[a]
+            else:
+                rewards[a] = totals[a]
+        over = world.episode_over()
+        truncated_all = over and not world.egos_done()
+        terminations = {a: self._done_laps(a) for a in self.agents}
+        truncations = {a: bool(truncated_all and not terminations[a]) for a in self.agents}
+        obs = {a: self._observe(a) for a in self.agents}
+        infos = {a: self._info(a, results.get(a)) for a in self.agents}
+        for a in self.agents:
+            infos[a]["sim_steps"] = counts[a] if counts[a] else 0
+        self.agents = [a for a in self.agents if not (terminations[a] or truncations[a])]
+        if not self.agents and self._book is not None:
+            self._book.finish()
+        return obs, rewards, terminations, truncations, infos
+
+    def _done_laps(self, a: str) -> bool:
+        laps = self.scenario.episode.ego_laps
+        st = self._world.states[a]  # type: ignore[union-attr]
+        return laps is not None and st.departed_at is not None and st.laps >= laps
+
+    # ---------------------------------------------------------------------------------------- observation
+    def _observe(self, a: str) -> np.ndarray:
+        world = self._world
+        assert world is not None
+        st = world.states[a]
+        n = observation_size(self.config)
+        if not st.present:
+            return np.zeros(n, dtype=np.float32)
+        vec = self.observe_si(a)
+        return (vec / self._scales(a)).astype(np.float32)
+
+    def _scales(self, a: str) -> np.ndarray:
+        st = self._world.states[a]  # type: ignore[union-attr]
+        w = st.geometry.lane_width
+        base = [self.config.sensing_range, w, w, w, st.spec.desired_speed]
+        if self.config.observation == "extended":
+            base += [self.config.sensing_range, w, st.spec.desired_speed] * self.config.k_nearest
+        return np.asarray(base, dtype=np.float64)
+
+    def observe_si(self, a: str) -> np.ndarray:
+        """The unscaled observation of agent `a` (SI units; see tprl_sumo.sim.observation)."""
+        world = self._world
+        assert world is not None
+        ego = world.states[a]
+        rng_s = self.config.sensing_range
+        rel = []
+        for o in world.others(a):
+            r = relative_to(ego, o)
+            if r is not None and abs(r[0]) <= rng_s:
+                rel.append((abs(r[0]), r[0], r[1], o.speed - ego.speed))
+        rel.sort()
+        if rel:
+            r_s, r_d = rel[0][1], rel[0][2]
+        else:
+            r_s, r_d = rng_s, 0.0
+        right, left = ego.geometry.lane_bounds(ego.lane)
+        vec = [r_s, r_d, left - ego.d, ego.d - right, ego.speed]
+        if self.config.observation == "extended":
+            for k in range(self.config.k_nearest):
+                vec += list(rel[k][1:]) if k < len(rel) else [rng_s, 0.0, 0.0]
+        return np.asarray(vec, dtype=np.float64)
+
+    def _info(self, a: str, result) -> dict[str, Any]:
+        world = self._world
+        assert world is not None
+        st = world.states[a]
+        acc = self._acc[a]
+        drv = self._drivers[a]
+        info: dict[str, Any] = {
+            "active": bool(st.present and not self._done_laps(a)),
+            "laps": st.laps,
+            "lane": st.lane,
+            "time": world.time,
+            "rule_rewards": dict(acc.period_rules),
+            "progress": acc.period_progress,
+            "emergency_brakes": acc.period_brakes,
+            "executing": drv.executing if drv.world is not None else False,
+            "obs_si": self.observe_si(a) if st.present else np.zeros(observation_size(self.config)),
+        }
+        if result is not None:
+            info["command"], info["accepted"], info["reason"] = result
+            info["refused"] = result[1] is False
+        else:
+            info["refused"] = False
+        return info
+
+    # ---------------------------------------------------------------------------------------------- access
+    @property
+    def world(self) -> World | None:
+        return self._world
+
+    @property
+    def rule_book(self) -> RuleBook | None:
+        return self._book
+
+    def driver(self, agent: str) -> PlannerDriver:
+        return self._drivers[agent]
+
+    def close(self) -> None:
+        if self._world is not None:
+            self._world.close()
+            self._world = None
+
+    def render(self) -> None:
+        return None
+
+    def state(self) -> np.ndarray:
+        return np.concatenate([self._observe(a) for a in self.possible_agents])
+
+
+class _Acc:
+    """Per-agent accumulators of one env step (a period for tprl)."""
+
+    def __init__(self) -> None:
+        self.period_rules: dict[str, float] = {}
+        self.period_progress = 0.0
+        self.period_brakes = 0
+
+    def begin(self) -> None:
+        self.period_rules = {}
+        self.period_progress = 0.0
+        self.period_brakes = 0
+
+    def add_rules(self, per_rule: dict[str, float], progress: float) -> None:
+        for k, v in per_rule.items():
+            self.period_rules[k] = self.period_rules.get(k, 0.0) + v
+        self.period_progress += progress
+
+
+def make_parallel_env(scenario_path: str | Path | Scenario, **overrides: Any) -> TPRLParallelEnv:
+    """The PettingZoo env of a scenario file; overrides are EnvConfig fields (variant=..., gamma=...) or
+    scenario fields (seed=..., decision_period=...)."""
+    sc = scenario_path if isinstance(scenario_path, Scenario) else scenario_mod.load(scenario_path)
+    env_fields = set(EnvConfig.__dataclass_fields__)
+    sc_fields = set(Scenario.__dataclass_fields__)
+    env_kw = {k: v for k, v in overrides.items() if k in env_fields}
+    sc_kw = {k: v for k, v in overrides.items() if k in sc_fields and k not in env_fields}
+    unknown = set(overrides) - env_fields - sc_fields
+    if unknown:
+        raise UserError(f"make_parallel_env: unknown overrides {sorted(unknown)}; "
+                        f"env: {sorted(env_fields)}, scenario: {sorted(sc_fields)}")
+    if sc_kw:
+        sc = replace(sc, **sc_kw)
+    return TPRLParallelEnv(sc, EnvConfig(**env_kw))

@@ -92,21 +92,26 @@ class RuleSpec:
 
 @dataclass(frozen=True)
 class LabelParams:
-    """Parameters of the atomic propositions (see docs/rules.md for the definitions)."""
+    """Parameters of the atomic propositions (definitions, formulas and a worked example: docs/rules.md)."""
 
-    dense_radius: float = 1.5  # [m] r_dense: distance within which other vehicles count as "near"
+    dense_radius: float = 1.5  # [m] r_dense: Euclidean centre-to-centre distance within which a vehicle is "near"
     dense_count: int = 1  # dense when at least this many other vehicles are within dense_radius
-    reaction_time: float = 0.3  # [s] safe distance: reaction time of the following vehicle
-    ego_decel: float = 1.0  # [m/s^2] safe distance: braking of the following vehicle (conservative)
-    other_decel: float = 2.0  # [m/s^2] safe distance: braking of the leading vehicle (its worst case)
-    min_safe_gap: float = 0.1  # [m] safe distance never below this
-    relation_range: float = 5.0  # [m] longitudinal range of in_front / behind / left / right / sd_*
-    lane_end_threshold: float = 1.0  # [m] a right lane ending within this counts as "no right lane"
+    reaction_time: float = 0.3  # [s] safe distance: the following vehicle drives on this long before braking
+    ego_decel: float = 1.0  # [m/s^2] safe distance: braking of the FOLLOWING vehicle of a pair (the ego for
+    #                         sd_front, the vehicle behind for sd_rear); conservative = gentle
+    other_decel: float = 2.0  # [m/s^2] safe distance: braking of the LEADING vehicle (the vehicle ahead for
+    #                           sd_front, the ego for sd_rear); its worst case = hard
+    min_safe_gap: float = 0.1  # [m] added to every safe distance (so it is never below this)
+    relation_range: float = 5.0  # [m] route distance (centre to centre) of in_front / behind / left / right / sd_*
+    lane_end_threshold: float = 1.0  # [m] a right lane closed to the car within this distance ahead counts as none
 
 
 @dataclass(frozen=True)
 class RewardSpec:
-    """Reward preset: `paper` = rules only; `progress` adds a progress term [per m of route driven]."""
+    """Reward preset: `paper` = rules only; `progress` adds a progress term (why: docs/rules.md, "Rewards").
+
+    Scenario files default `progress_weight` to 1.0 with preset `progress`; `paper` requires 0.
+    """
 
     preset: str = "paper"
     progress_weight: float = 0.0  # reward per metre of route progress (used by the `progress` preset)

@@ -67,4 +67,36 @@ __all__ = [
     "Verdict",
     "RuleMonitor",
     "bench_monitors",
+    # labels and rewards (loaded on first use: they depend on the simulation layer, the formula layer does not)
+    "Labeler",
+    "LabelDetail",
+    "compute_labels",
+    "safe_distance",
+    "RuleBook",
+    "StepRewards",
+    "ViolationEvent",
+    "bench_rules",
 ]
+
+_LAZY = {
+    "Labeler": "labels",
+    "LabelDetail": "labels",
+    "compute_labels": "labels",
+    "safe_distance": "labels",
+    "RuleBook": "reward",
+    "StepRewards": "reward",
+    "ViolationEvent": "reward",
+    "bench_rules": "reward",
+}
+
+
+def __getattr__(name: str):
+    """Lazy exports of `labels` and `reward` (`tprl_sumo.rules.RuleBook` etc.)."""
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value

@@ -1,0 +1,349 @@
+"""Rule rewards, compliance and violation events for the egos of a world: labels -> monitors -> reward terms.
+
+`RuleBook` holds one `Labeler` and one `RuleMonitor` per rule for every ego. Each simulation step,
+``step(world)`` computes the labels of every present ego, steps its monitors and returns its `StepRewards`:
+
+* ``per_rule[name] = -weight`` when the rule's monitor reports a violation at this step, else 0;
+* ``progress = progress_weight * (metres of route progress this step)`` with the ``progress`` preset, 0 with
+  ``paper``;
+* ``total = sum(per_rule) + progress``. With the paper's two rules at weight 1 and preset ``paper``,
+  ``total = R1 + R2 in {-2, -1, 0}``.
+
+``finish()`` ends the episode (resolves rules that are still undecided, LTLf semantics), ``compliance()`` gives
+the fraction of steps each rule holds, ``events()`` the violations with their step and time. Why a progress term
+exists, and its scale, is explained in docs/rules.md, "Rewards and compliance".
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+from tprl_sumo.scenario import REWARD_PRESETS, LabelParams, RewardSpec, RuleSpec, Scenario
+
+from .labels import Labeler
+from .ltl import KNOWN_ATOMS
+from .monitor import RuleMonitor, Verdict
+
+__all__ = ["RuleBook", "StepRewards", "ViolationEvent", "bench_rules"]
+
+_VIOLATED = Verdict.VIOLATED
+
+
+@dataclass(slots=True)
+class StepRewards:
+    """One ego's reward terms for one simulation step."""
+
+    total: float  #: sum of ``per_rule`` values and ``progress``
+    per_rule: dict[str, float]  #: rule name -> -weight if violated at this step, else 0.0
+    progress: float  #: progress reward term (progress_weight * progress_m; 0 with the paper preset)
+    progress_m: float  #: [m] route progress of the ego during this step
+    labels: dict[str, bool]  #: the atomic propositions at this step
+    violated: tuple[str, ...]  #: names of the rules violated at this step (in rule order)
+
+
+@dataclass(frozen=True, slots=True)
+class ViolationEvent:
+    """A counted violation of one rule by one ego."""
+
+    ego: str
+    rule: str
+    step: int  #: simulation step of the state that violated it (time / step_length, 1 = state after step 1)
+    time: float  #: [s] simulation time of that state
+    ego_step: int  #: index of that step in the ego's own trace (0 = its first labelled step)
+    at_finish: bool = False  #: counted by finish() (an obligation the episode ended without meeting)
+
+
+class RuleBook:
+    """Rules, labels and reward terms of every ego of a scenario.
+
+    Args:
+        rules: the traffic rules (name, LTL formula text, weight); formulas are parsed with ``KNOWN_ATOMS``.
+        egos: the ego vehicle ids to monitor.
+        labels: label parameters.
+        reward: reward preset (``paper``: rules only; ``progress``: rules + ``progress_weight`` per metre).
+        net_file: the SUMO net (default: taken from ``world.scenario`` at the first step).
+
+    Usage per episode: ``reset()``, then ``step(world)`` after every ``world.step()``, then ``finish()``.
+    Egos that are not present (not departed yet, or arrived) are skipped: no labels, no rule steps, no entry in
+    the returned dict. Compliance and events therefore count the ego's own steps only.
+    """
+
+    def __init__(
+        self,
+        rules: Iterable[RuleSpec],
+        egos: Sequence[str],
+        labels: LabelParams | None = None,
+        reward: RewardSpec | None = None,
+        *,
+        net_file: str | None = None,
+    ) -> None:
+        self.rules: tuple[RuleSpec, ...] = tuple(rules)
+        self.egos: tuple[str, ...] = tuple(egos)
+        self.label_params = labels if labels is not None else LabelParams()
+        self.reward_spec = reward if reward is not None else RewardSpec()
+        names = [r.name for r in self.rules]
+        if len(set(names)) != len(names):
+            raise ValueError(f"rule names must be unique (got {names!r})")
+        if len(set(self.egos)) != len(self.egos):
+            raise ValueError(f"ego ids must be unique (got {list(self.egos)!r})")
+        rs = self.reward_spec
+        if rs.preset not in REWARD_PRESETS:
+            raise ValueError(f"reward preset must be one of {', '.join(REWARD_PRESETS)} (got {rs.preset!r})")
+        if not (math.isfinite(rs.progress_weight) and rs.progress_weight >= 0.0):
+            raise ValueError(f"progress_weight must be a finite number >= 0 (got {rs.progress_weight!r})")
+        if rs.preset == "paper" and rs.progress_weight != 0.0:
+            raise ValueError(
+                f"preset 'paper' is rules only: progress_weight must be 0 (got {rs.progress_weight}); "
+                "use preset 'progress' for a progress term"
+            )
+        self.progress_weight = rs.progress_weight if rs.preset == "progress" else 0.0
+        self.labelers: dict[str, Labeler] = {
+            e: Labeler(e, self.label_params, net_file=net_file) for e in self.egos
+        }
+        self.monitors: dict[str, tuple[RuleMonitor, ...]] = {
+            e: tuple(RuleMonitor(r.formula, r.name, r.weight, known_atoms=KNOWN_ATOMS) for r in self.rules)
+            for e in self.egos
+        }
+        self._egos_plan = tuple(
+            (
+                e,
+                self.labelers[e],
+                tuple((m.step, m.name, -m.weight) for m in self.monitors[e]),
+                {m.name: 0.0 for m in self.monitors[e]},
+            )
+            for e in self.egos
+        )
+        self._events: list[ViolationEvent] = []
+        self._progress: dict[str, float] = {}
+        self._last: dict[str, tuple[int, float]] = {}
+        self._first_step: dict[str, int] = {}
+        self._finished = False
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, egos: Sequence[str] | None = None) -> "RuleBook":
+        """The scenario's rules, label parameters and reward preset for its egos (or the ``egos`` given)."""
+        ids = tuple(v.id for v in scenario.egos) if egos is None else tuple(egos)
+        return cls(scenario.rules, ids, scenario.labels, scenario.reward, net_file=str(scenario.net_file))
+
+    # ----------------------------------------------------------------------------------------------- episode
+    def reset(self) -> None:
+        """Start a new episode: monitors, labelers, progress and events are cleared."""
+        for e in self.egos:
+            self.labelers[e].reset()
+            for m in self.monitors[e]:
+                m.reset()
+        self._events = []
+        self._progress = {}
+        self._last = {}
+        self._first_step = {}
+        self._finished = False
+
+    def step(self, world: Any) -> dict[str, StepRewards]:
+        """Labels, rule verdicts and reward terms of every present ego in the current world state."""
+        if self._finished:
+            raise RuntimeError("RuleBook.step() after finish(); call reset() to start a new episode")
+        states = world.states
+        now = world.time
+        sim_step = int(round(now / world.step_length))
+        out: dict[str, StepRewards] = {}
+        pw = self.progress_weight
+        progress = self._progress
+        last = self._last
+        for ego, labeler, plan, zeros in self._egos_plan:
+            st = states[ego]
+            if not st.present:
+                continue
+            labels = labeler.compute(world)
+            per_rule = zeros.copy()
+            violated: tuple[str, ...] = ()
+            total = 0.0
+            for step, name, penalty in plan:
+                if step(labels) is _VIOLATED:
+                    per_rule[name] = penalty
+                    total += penalty
+                    violated += (name,)
+            if ego not in last:
+                self._first_step[ego] = sim_step
+            if violated:
+                first = self._first_step[ego]
+                for name in violated:
+                    self._events.append(ViolationEvent(ego, name, sim_step, now, sim_step - first))
+            prog = st.progress
+            dm = prog - progress.get(ego, 0.0)
+            progress[ego] = prog
+            last[ego] = (sim_step, now)
+            pr = pw * dm
+            out[ego] = StepRewards(total + pr, per_rule, pr, dm, labels, violated)
+        return out
+
+    def finish(self) -> dict[str, float]:
+        """End the episode: resolve undecided rules; returns each ego's extra reward (<= 0) to add to its last one.
+
+        G-rules never add anything (their violations are counted at the offending step). A rule that is still
+        waiting for an obligation (e.g. ``F rightmost_lane`` after a lane change) is violated at the last step:
+        its ``-weight`` is returned here and a `ViolationEvent` with ``at_finish=True`` is recorded. Idempotent.
+        Egos that never had a step are left out.
+        """
+        extra: dict[str, float] = {}
+        for ego in self.egos:
+            if ego not in self._last:
+                continue
+            sim_step, now = self._last[ego]
+            add = 0.0
+            for m in self.monitors[ego]:
+                before = m.violations
+                m.finish()
+                if m.violations > before:
+                    add -= m.weight
+                    self._events.append(
+                        ViolationEvent(ego, m.name, sim_step, now, sim_step - self._first_step[ego], at_finish=True)
+                    )
+            extra[ego] = add
+        self._finished = True
+        return extra
+
+    # ------------------------------------------------------------------------------------------- evaluation
+    def compliance(self) -> dict[str, dict[str, float]]:
+        """ego -> rule -> fraction of the ego's steps at which the rule holds (NaN before its first step)."""
+        return {e: {m.name: m.compliance for m in self.monitors[e]} for e in self.egos}
+
+    def violations(self) -> dict[str, dict[str, int]]:
+        """ego -> rule -> number of counted violations."""
+        return {e: {m.name: m.violations for m in self.monitors[e]} for e in self.egos}
+
+    def steps(self) -> dict[str, int]:
+        """ego -> number of its labelled steps this episode."""
+        return {e: (self.monitors[e][0].steps if self.monitors[e] else 0) for e in self.egos}
+
+    def events(self) -> list[ViolationEvent]:
+        """Every counted violation of this episode, in time order (ties: ego order, then rule order)."""
+        ego_rank = {e: i for i, e in enumerate(self.egos)}
+        rule_rank = {r.name: i for i, r in enumerate(self.rules)}
+        return sorted(self._events, key=lambda ev: (ev.step, ego_rank[ev.ego], rule_rank[ev.rule]))
+
+    def __repr__(self) -> str:
+        return (
+            f"RuleBook(rules={[r.name for r in self.rules]}, egos={list(self.egos)}, "
+            f"preset={self.reward_spec.preset!r}, progress_weight={self.progress_weight})"
+        )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Benchmark
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _bench_once(scenario: Scenario, steps: int, warmup: int, seed: int | None) -> dict[str, float]:
+    """One timed run on a fresh episode; returns mean µs per step of the book, the labelers, the monitors."""
+    from tprl_sumo.sim.world import World
+
+    book = RuleBook.from_scenario(scenario)
+    # a second set of monitors, stepped on the same labels, times the monitors alone
+    shadow = {e: tuple(RuleMonitor(r.formula, r.name, r.weight) for r in scenario.rules) for e in book.egos}
+    labelers = {e: Labeler(e, scenario.labels, net_file=str(scenario.net_file)) for e in book.egos}
+    world = World(scenario)
+    try:
+        world.reset(seed)
+        book.reset()
+        while not all(world.states[e].present for e in book.egos) or not all(
+            s.present for s in world.states.values()
+        ):
+            world.step()
+            book.step(world)
+        for _ in range(warmup):
+            world.step()
+            book.step(world)
+            for lb in labelers.values():
+                lb.compute(world)
+        t_book = t_lab = t_mon = 0.0
+        true_counts = dict.fromkeys(sorted(KNOWN_ATOMS), 0)
+        labelled = 0
+        pc = time.perf_counter
+        for _ in range(steps):
+            world.step()
+            t0 = pc()
+            out = book.step(world)
+            t1 = pc()
+            for lb in labelers.values():
+                lb.compute(world)
+            t2 = pc()
+            for e, r in out.items():
+                for m in shadow[e]:
+                    m.step(r.labels)
+            t3 = pc()
+            t_book += t1 - t0
+            t_lab += t2 - t1
+            t_mon += t3 - t2
+            for r in out.values():
+                labelled += 1
+                for a, v in r.labels.items():
+                    true_counts[a] += v
+        book.finish()
+        return {
+            "per_step_us": t_book / steps * 1e6,
+            "labels_us": t_lab / steps * 1e6,
+            "monitors_us": t_mon / steps * 1e6,
+            "violations": book.violations(),
+            "label_true_fraction": {a: round(c / max(labelled, 1), 4) for a, c in true_counts.items()},
+        }
+    finally:
+        world.close()
+
+
+def bench_rules(
+    scenario: Scenario | str | None = None, steps: int = 5000, repeats: int = 5, warmup: int = 200,
+    seed: int | None = None, two_egos: bool = True,
+) -> dict[str, Any]:
+    """Cost of the rule machinery per simulation step [µs] on a real SUMO run (SUMO stepping not timed).
+
+    Runs the scenario (default ``oval_train``: 2 vehicles, 1 ego, rules R1 + R2) with its default drivers,
+    waits until every vehicle has departed, warms up, then times ``steps`` steps; medians over ``repeats``
+    episodes. ``per_step_us`` is the whole `RuleBook.step` (labels + monitors + reward terms for every ego);
+    ``labels_us`` / ``monitors_us`` time the labels alone and the monitors alone on the same states. With
+    ``two_egos``, the same is measured with the target turned into a second ego (``two_egos_*`` keys), the
+    multi-agent case: 2 vehicles, both labelled.
+    """
+    from tprl_sumo import scenario as scenario_mod
+
+    if scenario is None:
+        scenario = "oval_train"
+    sc = scenario_mod.load(scenario) if isinstance(scenario, str) else scenario
+    if steps < 1 or repeats < 1 or warmup < 0:
+        raise ValueError(f"steps and repeats must be >= 1, warmup >= 0 (got {steps}, {repeats}, {warmup})")
+    if not sc.egos:
+        raise ValueError(f"scenario {sc.name!r} has no ego to label")
+
+    def measure(s: Scenario) -> dict[str, Any]:
+        runs = [_bench_once(s, steps, warmup, seed) for _ in range(repeats)]
+        return {
+            "per_step_us": round(statistics.median(r["per_step_us"] for r in runs), 3),
+            "labels_us": round(statistics.median(r["labels_us"] for r in runs), 3),
+            "monitors_us": round(statistics.median(r["monitors_us"] for r in runs), 3),
+            "runs_per_step_us": [round(r["per_step_us"], 3) for r in runs],
+            "violations": runs[-1]["violations"],
+            "label_true_fraction": runs[-1]["label_true_fraction"],
+        }
+
+    res = measure(sc)
+    out: dict[str, Any] = {
+        "scenario": sc.name,
+        "steps": steps,
+        "repeats": repeats,
+        "warmup": warmup,
+        "vehicles": len(sc.vehicles),
+        "egos": [v.id for v in sc.egos],
+        "rules": {r.name: r.formula for r in sc.rules},
+        **res,
+        "target_per_step_us": 50.0,
+    }
+    if two_egos and len(sc.vehicles) >= 2 and len(sc.targets) >= 1:
+        both = replace(sc, vehicles=tuple(replace(v, role="ego") for v in sc.vehicles))
+        res2 = measure(both)
+        out.update({f"two_egos_{k}": v for k, v in res2.items()})
+        out["two_egos"] = [v.id for v in both.vehicles]
+    return out

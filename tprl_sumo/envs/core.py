@@ -39,6 +39,9 @@ from tprl_sumo.sim.world import World
 __all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size"]
 
 VARIANTS = ("no-skip", "period-skip", "tprl", "tprl-mean")
+#: refusal codes in infos["refusal"] (0 = not refused); other planner reasons get len(REFUSALS) + 1
+REFUSALS = {"trajectory executing": 1, "no lane on that side": 2, "unsafe": 3, "no path": 4, "timeout": 5,
+            "off road": 6}
 OBSERVATIONS = ("paper", "extended")
 
 
@@ -53,6 +56,8 @@ class EnvConfig:
     sensing_range: float = 10.0  # [m] r_s is clipped to +-this; no vehicle in range -> r_s = +range
     randomize: bool = False  # jitter depart times and target speeds per episode (seeded) for training
     max_time: float | None = None  # [s] override of the scenario's episode max_time
+    record_step_rewards: bool = False  # keep every simulation step's reward per agent in `env.step_rewards`
+    sumo_backend: str = "libsumo"  # or "traci" (slower; several simulations in one process)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -83,6 +88,8 @@ class TPRLParallelEnv(ParallelEnv):
         self.config = config or EnvConfig()
         self.driver_config = driver_config
         self.possible_agents = [v.id for v in scenario.egos]
+        self.rule_names = [r.name for r in scenario.rules]
+        self.last_reason: dict[str, str] = {}
         self.agents: list[str] = []
         self.period = scenario.decision_period
         self._world: World | None = None
@@ -132,7 +139,8 @@ class TPRLParallelEnv(ParallelEnv):
             self._world = None
         if self._world is None:
             self._drivers = {}
-            self._world = World(sc, {vid: self._make_driver(vid) for vid in self.possible_agents})
+            self._world = World(sc, {vid: self._make_driver(vid) for vid in self.possible_agents},
+                                backend=self.config.sumo_backend)
         else:
             for vid in self.possible_agents:
                 self._world.drivers[vid] = self._make_driver(vid)
@@ -144,12 +152,14 @@ class TPRLParallelEnv(ParallelEnv):
         self._episode += 1
         self._sim_steps = 0
         self._acc = {a: _Acc() for a in self.possible_agents}
+        self.step_rewards: dict[str, list[float]] = {a: [] for a in self.possible_agents}
         world = self._world
         while not any(world.states[a].present for a in self.possible_agents):
             self._advance()
             if world.episode_over():
                 raise UserError(f"scenario {sc.name!r}: no ego departed before the episode ended")
         self.agents = list(self.possible_agents)
+        self._env_steps = 0  # period-skip sends a command at env steps 0, N, 2N, ... of the episode
         obs = {a: self._observe(a) for a in self.agents}
         infos = {a: self._info(a, None) for a in self.agents}
         return obs, infos
@@ -173,6 +183,8 @@ class TPRLParallelEnv(ParallelEnv):
                 out[a] = 0.0
                 continue
             out[a] = sr.total
+            if self.config.record_step_rewards:
+                self.step_rewards[a].append(sr.total)
             acc.add_rules(sr.per_rule, sr.progress)
             acc.period_brakes += self._drivers[a].brake.activations - eb_before[a]
         return out
@@ -190,12 +202,13 @@ class TPRLParallelEnv(ParallelEnv):
             if not st.present or self._done_laps(a):
                 continue
             act = int(actions.get(a, 0))
-            send = variant != "period-skip" or self._sim_steps % self.period == 0
+            send = variant != "period-skip" or self._env_steps % self.period == 0
             if send and act:
                 res = self._drivers[a].command(act)
                 results[a] = (act, res.accepted, res.reason)
             else:
                 results[a] = (act, None, "not sent" if not send else "stay")
+        self._env_steps += 1
         n_steps = self.period if variant in ("tprl", "tprl-mean") else 1
         totals = {a: 0.0 for a in self.agents}
         counts = {a: 0 for a in self.agents}
@@ -221,7 +234,7 @@ class TPRLParallelEnv(ParallelEnv):
         obs = {a: self._observe(a) for a in self.agents}
         infos = {a: self._info(a, results.get(a)) for a in self.agents}
         for a in self.agents:
-            infos[a]["sim_steps"] = counts[a] if counts[a] else 0
+            infos[a]["sim_steps"] = counts[a]
         self.agents = [a for a in self.agents if not (terminations[a] or truncations[a])]
         if not self.agents and self._book is not None:
             self._book.finish()
@@ -275,28 +288,35 @@ class TPRLParallelEnv(ParallelEnv):
         return np.asarray(vec, dtype=np.float64)
 
     def _info(self, a: str, result) -> dict[str, Any]:
+        """Numeric infos only (TorchRL's PettingZooWrapper turns them into tensors); the same keys every step.
+
+        rule_reward: this step's reward per rule, in `self.rule_names` order; refusal: REFUSALS code (0 = none);
+        the human-readable reason of the last command is in `self.last_reason[agent]`.
+        """
         world = self._world
         assert world is not None
         st = world.states[a]
         acc = self._acc[a]
         drv = self._drivers[a]
-        info: dict[str, Any] = {
+        command, accepted, reason = result if result is not None else (0, None, "")
+        self.last_reason[a] = reason
+        code = 0 if accepted is not False else REFUSALS.get(reason, len(REFUSALS) + 1)
+        return {
             "active": bool(st.present and not self._done_laps(a)),
-            "laps": st.laps,
-            "lane": st.lane,
-            "time": world.time,
-            "rule_rewards": dict(acc.period_rules),
-            "progress": acc.period_progress,
-            "emergency_brakes": acc.period_brakes,
-            "executing": drv.executing if drv.world is not None else False,
-            "obs_si": self.observe_si(a) if st.present else np.zeros(observation_size(self.config)),
+            "laps": int(st.laps),
+            "lane": int(st.lane),
+            "time": float(world.time),
+            "rule_reward": np.array([acc.period_rules.get(n, 0.0) for n in self.rule_names], dtype=np.float32),
+            "progress": float(acc.period_progress),
+            "emergency_brakes": int(acc.period_brakes),
+            "executing": bool(drv.executing if drv.world is not None else False),
+            "obs_si": (self.observe_si(a) if st.present else np.zeros(observation_size(self.config))).astype(
+                np.float32),
+            "command": int(command),
+            "refused": accepted is False,
+            "refusal": int(code),
+            "sim_steps": 0,
         }
-        if result is not None:
-            info["command"], info["accepted"], info["reason"] = result
-            info["refused"] = result[1] is False
-        else:
-            info["refused"] = False
-        return info
 
     # ---------------------------------------------------------------------------------------------- access
     @property

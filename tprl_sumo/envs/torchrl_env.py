@@ -62,8 +62,7 @@ class TPRLSingleAgentEnv(EnvBase):
         self._seed: int | None = None
 
     def _fields(self, obs: np.ndarray, info: dict) -> dict[str, torch.Tensor]:
-        rr = info.get("rule_rewards", {})
-        rule = [float(rr.get(n, 0.0)) for n in self.rule_names] or [0.0]
+        rule = [float(x) for x in info["rule_reward"]] or [0.0]
         return {
             "observation": torch.as_tensor(obs, dtype=torch.float32, device=self.device),
             "rule_reward": torch.tensor(rule, dtype=torch.float32, device=self.device),

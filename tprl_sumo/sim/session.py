@@ -1,7 +1,9 @@
-"""A libsumo simulation of one scenario: start, step, reload between episodes, close.
+"""A SUMO simulation of one scenario: start, step, reload between episodes, close.
 
-libsumo runs one simulation per process (a C++ singleton), so a second open session raises `SimulationError`;
-parallel work uses processes. SUMO options are sized for model cars: the scenario's step length, 4-digit
+Two backends with one API: `libsumo` (in-process, fast; one simulation per process, a C++ singleton, so a
+second open libsumo session raises `SimulationError`; parallel work uses processes) and `traci` (SUMO in a
+child process over a socket, ~30x slower per call, any number per process: for tests that interleave two
+simulations, such as PettingZoo's seed test). SUMO options are sized for model cars: the scenario's step length, 4-digit
 precision, collisions reported (not teleported), no teleports for waiting vehicles.
 """
 
@@ -23,6 +25,18 @@ __all__ = ["SumoSession", "display_available", "sumo_binary"]
 _ACTIVE: "SumoSession | None" = None
 
 ROLE_COLORS = {"target": "0,110,255", "ego": "255,140,0"}
+BACKENDS = ("libsumo", "traci")
+
+
+def _traci_errors() -> tuple[type[Exception], ...]:
+    import libsumo
+    from traci.exceptions import TraCIException
+
+    return (libsumo.TraCIException, TraCIException)
+
+
+#: TraCI command errors of either backend
+TRACI_ERRORS = _traci_errors()
 
 
 def sumo_binary(gui: bool = False) -> str:
@@ -75,6 +89,7 @@ class SumoSession:
         gui: run sumo-gui (needs a DISPLAY; checked first).
         fcd_file: write SUMO FCD output (x, y, angle, speed, lane, pos per step) here.
         extra_args: more SUMO options (appended after the scenario's `sumo.extra_args`).
+        backend: `libsumo` (default) or `traci`.
     """
 
     def __init__(
@@ -83,7 +98,11 @@ class SumoSession:
         gui: bool = False,
         fcd_file: str | Path | None = None,
         extra_args: tuple[str, ...] = (),
+        backend: str = "libsumo",
     ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
+        self.backend = backend
         self.scenario = scenario
         self.gui = gui
         self.fcd_file = Path(fcd_file) if fcd_file else None
@@ -92,9 +111,12 @@ class SumoSession:
         self._open = False
         self.seed = scenario.seed
         self.step_count = 0
-        import libsumo
+        if backend == "libsumo":
+            import libsumo
 
-        self.traci = libsumo
+            self.traci = libsumo
+        else:
+            self.traci = None  # a traci Connection once started
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def _args(self, seed: int) -> list[str]:
@@ -125,7 +147,7 @@ class SumoSession:
     def start(self, seed: int | None = None) -> None:
         """Start SUMO; raises `SimulationError` if this process already runs one."""
         global _ACTIVE
-        if _ACTIVE is not None and _ACTIVE is not self:
+        if self.backend == "libsumo" and _ACTIVE is not None and _ACTIVE is not self:
             raise SimulationError(
                 "a libsumo simulation is already open in this process (libsumo allows one per process); "
                 "close it first or run the second one in another process"
@@ -137,14 +159,23 @@ class SumoSession:
         self.seed = self.scenario.seed if seed is None else int(seed)
         self._tmp = Path(tempfile.mkdtemp(prefix="tprl_sumo_"))
         write_routes(self.scenario, self._tmp / "vehicles.rou.xml")
+        cmd = [sumo_binary(self.gui)] + self._args(self.seed)
         try:
-            self.traci.start([sumo_binary(self.gui)] + self._args(self.seed))
+            if self.backend == "libsumo":
+                self.traci.start(cmd)
+            else:
+                import traci
+
+                label = f"tprl-{id(self)}"
+                traci.start(cmd, label=label)
+                self.traci = traci.getConnection(label)
         except Exception as exc:
             shutil.rmtree(self._tmp, ignore_errors=True)
             self._tmp = None
             raise SimulationError(f"SUMO failed to start for scenario {self.scenario.name!r}: {exc}") from exc
         self._open = True
-        _ACTIVE = self
+        if self.backend == "libsumo":
+            _ACTIVE = self
         self.step_count = 0
 
     def reload(self, seed: int | None = None) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 
 from tprl_sumo.scenario import Scenario, VehicleSpec
 from tprl_sumo.sim.route import RouteGeometry, route_geometry
-from tprl_sumo.sim.session import ROUTE_WINDOW, SumoSession
+from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
 
 __all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "Pose", "CollisionEvent", "boxes_overlap"]
 
@@ -140,10 +140,10 @@ class World:
         gui: bool = False,
         fcd_file: str | None = None,
         extra_args: tuple[str, ...] = (),
+        backend: str = "libsumo",
     ) -> None:
         self.scenario = scenario
-        self.session = SumoSession(scenario, gui=gui, fcd_file=fcd_file, extra_args=extra_args)
-        self.traci = self.session.traci
+        self.session = SumoSession(scenario, gui=gui, fcd_file=fcd_file, extra_args=extra_args, backend=backend)
         self.drivers: dict[str, EgoDriver] = {}
         for v in scenario.egos:
             self.drivers[v.id] = (drivers or {}).get(v.id) or SumoDriver()
@@ -184,6 +184,11 @@ class World:
         self.close()
 
     # ------------------------------------------------------------------------------------------- stepping
+    @property
+    def traci(self):
+        """The backend's TraCI API (the libsumo module or a traci Connection)."""
+        return self.session.traci
+
     @property
     def time(self) -> float:
         return self.session.time
@@ -263,7 +268,7 @@ class World:
             try:
                 tv.setRoute(vid, self._window(st))
                 st.window_index = index
-            except self.traci.TraCIException:
+            except TRACI_ERRORS:
                 pass  # mapped onto a junction-internal lane this step: slide at the next one
         g = st.geometry
         if first:

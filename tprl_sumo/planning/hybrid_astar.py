@@ -793,7 +793,7 @@ class HybridAStar:
     @staticmethod
     def _out_of_time(S: _Search) -> bool:
         """True when the next step would probably end after the deadline."""
-        return time.perf_counter() + S.step_est > S.deadline
+        return time.perf_counter() + 1.5 * S.step_est > S.deadline
 
     @staticmethod
     def _add_node(S: _Search, x: float, y: float, psi: float, v: float, t: float, s: float, d: float, g: float,
@@ -906,16 +906,28 @@ class HybridAStar:
     def _analytic_root(self, S: _Search) -> dict | None:
         """Analytic expansions from the start node: immediate lane changes of every length, then delayed ones
         (keep the lane for `shot_delays` metres first), tried in increasing delay until one is acceptable."""
+        cfg = self.config
+
+        def work(n_len: int, delay: float) -> float:  # ~ candidates x samples, what a shot's cost scales with
+            n_prof = 7 if delay > 0 else 5
+            return n_len * n_prof * (delay + cfg.lane_change_length * max(cfg.shot_length_factors)) / cfg.shot_ds
+
         tic = time.perf_counter()
-        shot = self._analytic(S, 0, self.config.shot_length_factors, 0.0)
-        self._note_step(S, time.perf_counter() - tic)
+        shot = self._analytic(S, 0, cfg.shot_length_factors, 0.0)
+        elapsed = time.perf_counter() - tic
+        self._note_step(S, elapsed)
         if shot is not None or self._out_of_time(S):
             return shot
-        for delay in self.config.shot_delays:
+        rate = elapsed / work(len(cfg.shot_length_factors), 0.0)  # [s per unit of work]
+        n3 = len(cfg.shot_length_factors[:3])
+        for delay in cfg.shot_delays:
+            if time.perf_counter() + 1.5 * rate * work(n3, delay) > S.deadline:
+                return None
             tic = time.perf_counter()
-            shot = self._analytic(S, 0, self.config.shot_length_factors[:3], delay)
-            self._note_step(S, time.perf_counter() - tic)
-            if shot is not None or self._out_of_time(S):
+            shot = self._analytic(S, 0, cfg.shot_length_factors[:3], delay)
+            elapsed = time.perf_counter() - tic
+            rate = max(rate, elapsed / work(n3, delay))
+            if shot is not None:
                 return shot
         return None
 
@@ -1176,16 +1188,16 @@ def validate_trajectory(
 
 # ============================================================================================== benchmark
 def _polyline_frame(kind: str, rng: np.random.Generator | None = None) -> tuple[FrenetFrame, dict]:
-    """Synthetic reference lines (lane 0 centre, 0.5 m lanes): 'straight', 'oval' (10 m straights, road-centre
-    radius 2.5 m, counter-clockwise, lane 0 outside) and 'turn_left' / 'turn_right' (90 deg, road-centre radius
-    1.2 m). Returns the frame and where the interesting part starts/ends along it [m]."""
+    """Synthetic reference lines (lane 0 centre, 0.5 m lanes): 'straight' (50 m), 'oval' (10 m straights,
+    road-centre radius 2.5 m, counter-clockwise, lane 0 outside) and 'turn_left' / 'turn_right' (14 m approach,
+    90 deg of road-centre radius 1.2 m, 7 m exit). Returns the frame and the range of start arc lengths [m]."""
     from tprl_sumo.sim.frenet import FrenetFrame as _FF
 
     ds = 0.05
-    if kind == "straight":
-        n = int(40 / ds) + 1
-        return _FF(np.stack([np.linspace(0, 40, n), np.zeros(n)], axis=1), closed=False), {"s_lo": 2.0,
-                                                                                          "s_hi": 20.0}
+    if kind == "straight":  # starts 12-30 m in: room behind for the vehicles that block the target lane
+        n = int(50 / ds) + 1
+        return _FF(np.stack([np.linspace(0, 50, n), np.zeros(n)], axis=1), closed=False), {"s_lo": 12.0,
+                                                                                          "s_hi": 30.0}
     if kind == "oval":
         r = 2.5 + 0.25  # lane 0 is the outer lane of a counter-clockwise loop
         straight = 10.0
@@ -1202,7 +1214,7 @@ def _polyline_frame(kind: str, rng: np.random.Generator | None = None) -> tuple[
     if kind in ("turn_left", "turn_right"):
         left = kind == "turn_left"
         r = 1.2 + (0.25 if left else -0.25)  # lane 0 radius: outside of a left turn, inside of a right turn
-        l_in, l_out = 5.0, 7.0
+        l_in, l_out = 14.0, 7.0
         n_in = int(l_in / ds)
         p_in = np.stack([np.linspace(-l_in, 0, n_in, endpoint=False), np.zeros(n_in)], 1)
         n_a = max(int(0.5 * math.pi * r / ds), 4)
@@ -1213,7 +1225,8 @@ def _polyline_frame(kind: str, rng: np.random.Generator | None = None) -> tuple[
         yy = sign * r + sign * np.linspace(0, l_out, n_out)
         p_out = np.stack([np.full(n_out, r), yy], 1)
         fr = _FF(np.vstack([p_in, arc, p_out]), closed=False)
-        return fr, {"s_lo": 1.0, "s_hi": l_in + 0.5 * math.pi * r * 0.5}
+        # starts from 4 m before the turn to half-way through it
+        return fr, {"s_lo": l_in - 4.0, "s_hi": l_in + 0.5 * math.pi * r * 0.5}
     raise ValueError(f"unknown geometry {kind!r}; expected 'straight', 'oval', 'turn_left' or 'turn_right'")
 
 
@@ -1230,13 +1243,24 @@ def _front_gap_required(cfg: PlannerConfig, v: float, v_other: float, decel: flo
     return cfg.front_min_gap + cfg.front_time_gap * v + max(v - v_other, 0.0) ** 2 / (2.0 * decel)
 
 
-def _make_case(rng: np.random.Generator, kind: str, params: VehicleParams, cfg: PlannerConfig) -> dict:
-    """One random lane-change situation on a synthetic geometry (see `bench_planner`)."""
-    frame, info = _polyline_frame(kind)
-    w = 0.5
+def _make_case(rng: np.random.Generator, kind: str, params: VehicleParams, cfg: PlannerConfig,
+               corridor: Corridor | None = None) -> dict:
+    """One random lane-change situation (see `bench_planner`): on the synthetic geometry `kind`, or anywhere
+    along `corridor` when given (a real map's route)."""
+    if corridor is None:
+        frame, info = _polyline_frame(kind)
+        w, n_lanes = 0.5, 2
+    else:
+        frame, w, n_lanes = corridor.frame, corridor.lane_width, corridor.n_lanes
+        if frame.closed:
+            info = {"s_lo": 0.0, "s_hi": frame.length}
+        else:
+            info = {"s_lo": 1.0, "s_hi": max(frame.length - cfg.goal_s_max - 1.0, 1.5)}
     L = params.length
-    ego_lane = int(rng.integers(0, 2))
-    tgt = 1 - ego_lane
+    ego_lane = int(rng.integers(0, n_lanes))
+    tgt = ego_lane + (1 if ego_lane == 0 else -1) * (1 if n_lanes > 1 else 0)
+    if 0 < ego_lane < n_lanes - 1 and rng.random() < 0.5:
+        tgt = ego_lane + 1
     v0 = float(rng.uniform(0.2, 0.6))
     v_des = 0.556
     s_e = float(rng.uniform(info["s_lo"], info["s_hi"]))
@@ -1280,9 +1304,13 @@ def _make_case(rng: np.random.Generator, kind: str, params: VehicleParams, cfg: 
                     occupied.append((s_o, tgt))
                     break
     if not frame.closed:
-        obstacles = [o for o in obstacles if 0.0 <= float(o.s[0]) <= frame.length]
+        on_road = [o for o in obstacles if 0.0 <= float(o.s[0]) <= frame.length]
+        if len(on_road) < len(obstacles):
+            blocked = False  # the platoon lost its tail at the road's start: waiting may open a gap
+        obstacles = on_road
     return {"kind": kind, "frame": frame, "start": start, "target": tgt, "obstacles": obstacles,
-            "leader_speed": leader_speed, "v_des": v_des, "blocked": blocked, "s_e": s_e}
+            "leader_speed": leader_speed, "v_des": v_des, "blocked": blocked, "s_e": s_e,
+            "s_hint": s_e - params.rear_axle_to_centre_dist}
 
 
 def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerConfig) -> bool:
@@ -1304,8 +1332,9 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
     v_des = case["v_des"]
     v_top = max(v_des, v0)
     w = corridor.lane_width
-    s0, d0, _ = corridor.project(np.array([start[0]]), np.array([start[1]]), np.array([start[2]]))
-    s0, d0 = float(s0[0]), float(d0[0])
+    s0a, d0a = corridor.project_near(np.array([start[0]]), np.array([start[1]]), np.array([case["s_hint"]]),
+                                     1.0, 1.0)
+    s0, d0 = float(s0a[0]), float(d0a[0])
     d_goal = case["target"] * w
     start_lane = int(corridor.lane_index(d0))
     kmax = math.tan(params.max_steer) / params.wheelbase * 0.97
@@ -1349,7 +1378,10 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
             sg = np.arange(0.0, s_end + 1e-9, 0.02)
             tau = np.clip((sg - D) / Lc, 0.0, 1.0)
             dg = d0 + (d_goal - d0) * tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
-            pts = np.asarray(frame.xy(s0 + sg, dg))
+            # on the corridor's smoothed reference (SUMO lane shapes have centimetre kinks), shifted so that the
+            # path starts exactly at the ego
+            pts = corridor.offset_xy(s0 + sg, dg)
+            pts = pts + (np.asarray(start[:2]) - pts[0]) * (1.0 - np.clip(sg / max(s_end, 1e-9), 0.0, 1.0))[:, None]
             seg = np.diff(pts, axis=0)
             seg_l = np.hypot(seg[:, 0], seg[:, 1])
             l = np.concatenate([[0.0], np.cumsum(seg_l)])
@@ -1413,41 +1445,50 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
 
 
 def bench_planner(n: int = 200, seed: int = 0, config: PlannerConfig | None = None,
-                  params: VehicleParams | None = None, witness: bool = True) -> dict:
-    """Time the planner on `n` seeded random lane-change situations on synthetic geometries.
+                  params: VehicleParams | None = None, witness: bool = True,
+                  corridors: dict[str, Corridor] | None = None) -> dict:
+    """Time the planner on `n` seeded random lane-change situations.
 
-    Geometries (cycled): a straight two-lane road, the oval's curve (road-centre radius 2.5 m) and 90 deg
-    junction-like turns (road-centre radius 1.2 m, left and right). Ego speed U[0.2, 0.6] m/s, desired speed
-    0.556 m/s; a slow leader (0.15-0.35 m/s) in the ego lane at a random admissible gap (75 %); 0-3 vehicles in
-    the target lane at random offsets (-4..6 m) and speeds (0.15-0.7 m/s), or (15 %) a platoon alongside at
-    the ego's speed, reaching far enough back that even crawling at min_speed lets no gap reach the ego within
-    the horizon (the change is impossible).
+    Geometries (cycled): by default synthetic ones — a straight two-lane road, the oval's curve (road-centre
+    radius 2.5 m) and 90 deg junction-like turns (road-centre radius 1.2 m, left and right); with `corridors`
+    (name -> Corridor, e.g. the real maps' routes) situations anywhere along those routes instead. Ego speed
+    U[0.2, 0.6] m/s, desired speed 0.556 m/s; a slow leader (0.15-0.35 m/s) in the ego lane at a random
+    admissible gap (75 %); 0-3 vehicles in the target lane at random offsets (-4..6 m) and speeds (0.15-0.7
+    m/s), or (15 %) a platoon alongside at the ego's speed, reaching far enough back that even crawling at
+    min_speed lets no gap reach the ego within the horizon (the change is impossible). Plans get `s_hint`, as
+    the integrator's will.
 
     A case counts as feasible when `_witness` finds a free path (a brute-force family of delayed quintic lane
-    changes checked with shapely, stricter than the planner); `success_rate` is the planner's ok rate over
-    those. Blocked-by-construction cases should be refused (`refused_infeasible`). Every ok trajectory is
-    validated with `validate_trajectory` (`invalid_ok` must be 0). Timings cover every plan.
+    changes under eight speed profiles, checked with shapely and stricter than the planner); `success_rate` is
+    the planner's ok rate over those. Blocked-by-construction cases should be refused (`refused_infeasible`).
+    Every ok trajectory is validated with `validate_trajectory` (`invalid_ok` must be 0). Timings cover every
+    plan (wall clock inside `plan`, so they include building the obstacle table).
     """
     cfg = config if config is not None else PlannerConfig()
     p = params if params is not None else VehicleParams()
     rng = np.random.default_rng(seed)
-    kinds = ("straight", "oval", "turn_left", "straight", "oval", "turn_right")
-    corridors: dict[str, Corridor] = {}
+    if corridors:
+        kinds: tuple[str, ...] = tuple(corridors)
+        cors: dict[str, Corridor] = dict(corridors)
+    else:
+        kinds = ("straight", "oval", "turn_left", "straight", "oval", "turn_right")
+        cors = {}
     planners: dict[str, HybridAStar] = {}
     rows = []
     for i in range(n):
         kind = kinds[i % len(kinds)]
-        case = _make_case(rng, kind, p, cfg)
-        if kind not in corridors:
-            corridors[kind] = Corridor(case["frame"], 0.5, 2)
-            planners[kind] = HybridAStar(corridors[kind], p, cfg)
-            planners[kind].plan(case["start"], 0.0, case["target"], [], None, 0.556)  # warm-up
+        case = _make_case(rng, kind, p, cfg, cors.get(kind))
+        if kind not in planners:
+            cors.setdefault(kind, Corridor(case["frame"], 0.5, 2))
+            planners[kind] = HybridAStar(cors[kind], p, cfg)
+            planners[kind].plan(case["start"], 0.0, case["target"], [], None, 0.556, case["s_hint"])  # warm-up
         res = planners[kind].plan(case["start"], 0.0, case["target"], case["obstacles"], case["leader_speed"],
-                                  case["v_des"])
-        feasible = _witness(case, corridors[kind], p, cfg) if witness else None
+                                  case["v_des"], case["s_hint"])
+        corridors_k = cors[kind]
+        feasible = _witness(case, corridors_k, p, cfg) if witness else None
         invalid = []
         if res.ok:
-            invalid = validate_trajectory(res.trajectory, corridors[kind], case["obstacles"], p)
+            invalid = validate_trajectory(res.trajectory, corridors_k, case["obstacles"], p)
         rows.append({"kind": kind, "ok": res.ok, "reason": res.reason, "ms": res.plan_ms,
                      "expansions": res.expansions, "feasible": feasible, "blocked": case["blocked"],
                      "invalid": invalid,

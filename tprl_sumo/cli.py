@@ -152,6 +152,63 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _emit(res: dict, as_json: bool) -> None:
+    if as_json:
+        _print_json(res)
+    else:
+        for k, v in res.items():
+            print(f"{k}: {v}")
+
+
+def cmd_bench_env(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.planning.bench import bench_env
+
+    _emit(bench_env(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
+    return 0
+
+
+def cmd_bench_mpc(args: argparse.Namespace) -> int:
+    from tprl_sumo.planning.mpc import bench_mpc
+
+    res = bench_mpc(seed=args.seed)
+    res.pop("scenarios", None) if not args.verbose else None
+    _emit(res, args.json)
+    return 0
+
+
+def cmd_bench_planner(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.planning.driver import corridor_for
+    from tprl_sumo.planning.hybrid_astar import bench_planner
+    from tprl_sumo.sim.route import route_geometry
+
+    corridors = {}
+    for path in args.scenarios:
+        sc = scenario.load(path)
+        ego = sc.egos[0]
+        corridors[sc.net] = corridor_for(route_geometry(str(sc.net_file), ego.route, ego.loop))
+    _emit(bench_planner(n=args.n, seed=args.seed, corridors=corridors), args.json)
+    return 0
+
+
+def cmd_bench_rules(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.rules import bench_rules
+
+    _emit(bench_rules(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
+    return 0
+
+
+def cmd_plot_plan(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.planning.snapshot import plot_scenario_plan
+
+    res = plot_scenario_plan(scenario.load(args.scenario), args.out, at=args.at, direction=args.direction)
+    _emit(res, args.json)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
     from tprl_sumo.sim.run import run_scenario
@@ -214,6 +271,41 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--repeats", type=int, default=5)
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_sim)
+    be = bench_sub.add_parser("env", help="full stack (rule policy + planner + MPC + brake + SUMO) vs bare SUMO")
+    be.add_argument("--scenario", default="scenarios/oval_train.toml")
+    be.add_argument("--steps", type=int, default=20000)
+    be.add_argument("--repeats", type=int, default=3)
+    be.add_argument("--json", action="store_true")
+    be.set_defaults(func=cmd_bench_env)
+    bm = bench_sub.add_parser("mpc", help="MPC solve time and tracking error (lane change, curve, junction turn)")
+    bm.add_argument("--seed", type=_seed, default=0)
+    bm.add_argument("--verbose", action="store_true", help="include the per-scenario breakdown")
+    bm.add_argument("--json", action="store_true")
+    bm.set_defaults(func=cmd_bench_mpc)
+    bp = bench_sub.add_parser("planner", help="hybrid A* on seeded random lane-change situations on both maps")
+    bp.add_argument("--scenarios", nargs="+", default=["scenarios/oval_train.toml", "scenarios/crossroad_test.toml"],
+                    help="the ego routes of these scenarios give the maps")
+    bp.add_argument("-n", type=int, default=240, help="situations (cycled over the maps)")
+    bp.add_argument("--seed", type=_seed, default=0)
+    bp.add_argument("--json", action="store_true")
+    bp.set_defaults(func=cmd_bench_planner)
+    br = bench_sub.add_parser("rules", help="labels + LTL monitors per simulation step")
+    br.add_argument("--scenario", default="scenarios/oval_train.toml")
+    br.add_argument("--steps", type=int, default=5000)
+    br.add_argument("--repeats", type=int, default=5)
+    br.add_argument("--json", action="store_true")
+    br.set_defaults(func=cmd_bench_rules)
+
+    plot = sub.add_parser("plot", help="figures for debugging and the docs")
+    plot_sub = plot.add_subparsers(dest="plot_command", metavar="WHAT")
+    plot_sub.required = True
+    pp = plot_sub.add_parser("plan", help="a planned lane change: road, predictions, plan and tracked path (PNG)")
+    pp.add_argument("--scenario", default="scenarios/oval_train.toml")
+    pp.add_argument("--at", type=_positive_float, default=20.0, help="simulated time of the command [s]")
+    pp.add_argument("--direction", choices=["left", "right"], default="left")
+    pp.add_argument("--out", type=Path, default=Path("plan.png"))
+    pp.add_argument("--json", action="store_true")
+    pp.set_defaults(func=cmd_plot_plan)
     return p
 
 

@@ -8,23 +8,26 @@ Search
     Nodes are rear-axle poses with speed and time. Children come from forward-only constant-curvature arcs
     (precomputed once in the body frame for a table of curvatures; per node a handful is picked around the
     local lane curvature, so the same offsets work on straights, on the oval's curves and through junction
-    turns) combined with three speed choices (accelerate, keep, brake). All primitives of a node are checked in
-    one numpy broadcast: ego covering circles against the road's lateral range (projection onto the route in a
-    small window around each sample's expected arc length) and against each obstacle's oriented box at the
-    sample's time, plus the longitudinal gap rules below. The closed set is keyed by (x, y, heading, speed)
+    turns) combined with three speed choices (accelerate, keep, brake). The primitives of `batch` open nodes
+    are checked in one numpy broadcast: ego covering circles against the road's lateral range (projection onto
+    the route in a small window around each sample's expected arc length) and against each obstacle's oriented
+    box at the sample's time (stretched by the distance it covers between two ego samples), plus the gap rules
+    below. Cost = travel time (+ speed-deficit, curvature and curvature-change terms); heuristic = remaining
+    distance to the goal region / speed + lateral offset + heading error. Closed set: (x, y, heading, speed)
     bins.
 
 Analytic expansion
-    From the start node and then every few expansions, a batch of quintic lateral profiles d(s) onto the target
-    lane centre (several lengths x several speed profiles) is generated in Frenet coordinates on a smoothed
-    reference and checked exactly like the primitives; the first acceptable one closes the search. On an empty
-    road the very first shot succeeds.
+    Quintic lateral profiles d(s) onto the target lane centre (several lengths x several speed profiles) are
+    generated in Frenet coordinates on a smoothed reference and checked exactly like the primitives. From the
+    start node: immediate changes first, then delayed ones (keep the lane for 0.5-4 m, e.g. crawl until a gap
+    in the target lane arrives, then accelerate while changing); afterwards one shot from the best node of
+    every batch. The first acceptable shot closes the search; on an empty road that is the first one.
 
 Lane-change geometry (why ~3 m)
     ``lane_change_length = 3.0`` [m] is the nominal length of a full-lane (0.5 m) quintic change: peak lateral
     acceleration ~ 5.77 * 0.5 / 3^2 * v^2 = 0.1 m/s^2 at 0.556 m/s, and 3 m at 0.556 m/s take 5.4 s, i.e.
     about N = 300 simulation steps of 0.02 s as in the paper (one trajectory per high-level action period).
-    Shorter shots (down to 0.55 x) are used when the leader is close.
+    Shorter shots (down to 0.55 x) are chosen when the leader is close.
 
 Gap rules (the speed profile respects the leader)
     Whenever the ego's lateral band (covering circles' d range) overlaps the lane band of another vehicle that
@@ -33,7 +36,22 @@ Gap rules (the speed profile respects the leader)
     - behind the ego and not in the start lane: gap >= rear_min_gap + rear_time_gap * v_other
       + max(v_other - v, 0)^2 / (2 decel).
     So the ego never closes in on the leader (start lane, while it still overlaps it) or on the vehicle ahead in
-    the target lane closer than a safe gap, and may slow down to their speed to satisfy it.
+    the target lane closer than a safe gap, and slows down to their speed when needed. A start state that
+    already breaks a rule is refused as 'unsafe': the lane-keeping follower must keep at least this gap
+    (0.15 m + 0.3 s * v at equal speeds with the defaults).
+
+Integration contract
+    - Build one `Corridor` per route (`Corridor.from_route(route_geometry)`) and one `HybridAStar` per corridor.
+    - `plan(start_state, t0, target_lane, obstacles, leader_speed, desired_speed, s_hint)`: state = rear axle
+      [x, y, psi, v]; t0 = absolute sim time of that state; obstacles = every nearby vehicle (the leader too),
+      predicted from t0 over >= `horizon` (constant-velocity extrapolation past their last sample), centre
+      poses; give them s/d (`predict_along_frame`) so the gap rules use route coordinates directly; pass
+      `s_hint` (the ego's route s) on routes that drive a road twice (the crossroad lap).
+    - The result's `Trajectory` is rear-axle, uniformly sampled every `output_dt` from t0, ends on the target
+      lane centre aligned with it, at its final planned speed (maybe below the desired one): switch to lane
+      keeping / following in the target lane after its end. `kappa` is the planned path curvature (steering
+      feed-forward atan(wheelbase * kappa)); A*-prefixed plans have curvature steps between primitives.
+    - ok=False (reason 'no lane on that side', 'off road', 'unsafe', 'no path', 'timeout'): keep the lane.
 
 Units: metres, seconds, radians; times are absolute simulation times.
 """
@@ -101,13 +119,15 @@ class PlannerConfig:
     n_circles: int = 3
     """Covering circles of the ego footprint (odd: the middle one is the body centre)."""
     safety_margin: float = 0.05
-    """Clearance between the ego's covering circles and other vehicles' boxes [m]; also absorbs the motion
-    between collision-checked samples."""
+    """Clearance between the ego's covering circles and other vehicles' boxes [m] at the checked samples; it
+    also absorbs the ego's motion between samples (<= 0.0375 m with the defaults), other vehicles' motion is
+    covered by stretching their boxes."""
     road_margin: float = 0.0
     """Clearance between the ego's covering circles and the road boundary [m] (circles already bulge ~2.5 cm
     beyond the body sides)."""
     horizon: float = 15.0
-    """Latest arrival in the goal region after the plan's start time [s]."""
+    """Latest arrival in the goal region after the plan's start time [s]; also the span of the internal
+    obstacle table (predictions shorter than this are extrapolated at constant velocity)."""
     obstacle_dt: float = 0.05
     """Time step of the internal obstacle-pose table [s] (poses are interpolated linearly in between)."""
     lane_change_length: float = 3.0
@@ -147,7 +167,8 @@ class PlannerConfig:
     rear_time_gap: float = 0.2
     """Rear gap rule: time headway of the follower [s]."""
     curvature_limit_factor: float = 1.0
-    """Fraction of the steering-limited curvature tan(max_steer) / wheelbase the plan may use."""
+    """Fraction of the steering-limited curvature tan(max_steer) / wheelbase the plan may use (1.0: the real
+    crossroad's junction turns already need ~70 % of it in lane 0)."""
     w_speed: float = 1.0
     """Cost per second of travel, per unit of relative speed deficit below the desired speed."""
     w_curvature: float = 0.5
@@ -635,20 +656,6 @@ class HybridAStar:
         return ~bad.any(axis=-1)
 
     # ------------------------------------------------------------------------------------------ speed
-    def _speed_options(self, v0: float, S: _Search) -> FloatArray:
-        """End speeds of the three speed choices over one primitive (accelerate, keep, brake), deduplicated."""
-        L = self.config.primitive_length
-        lo_phys = math.sqrt(max(v0 * v0 - 2.0 * self._decel * L, 0.0))
-        lo = max(self.config.min_speed, lo_phys)
-        hi = S.v_hi
-        opts = [math.sqrt(v0 * v0 + 2.0 * self._accel * L), v0, lo_phys]
-        out: list[float] = []
-        for o in opts:
-            o = min(max(o, lo), hi) if v0 <= hi else min(max(o, lo), max(hi, lo))
-            if all(abs(o - e) > 1e-3 for e in out):
-                out.append(o)
-        return np.asarray(out)
-
     @staticmethod
     def _profiles(v0: float, profiles: list[tuple[float, ...]], arc: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Speed [m/s] and elapsed time [s] (G, P, n) along cumulative arc lengths `arc` (G, n) [m].
@@ -1326,7 +1333,6 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
 
     from tprl_sumo.planning.vehicle import footprint_corners
 
-    frame = case["frame"]
     start = case["start"]
     v0 = float(start[3])
     v_des = case["v_des"]
@@ -1400,7 +1406,7 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
                 if arc[-1] < l[-1]:
                     continue  # does not finish within the horizon
                 n_t = int(np.searchsorted(arc, l[-1])) + 1
-                tt, vt = t[:n_t], v[:n_t]
+                vt = v[:n_t]
                 lt = np.minimum(arc[:n_t], l[-1])
                 sr = np.interp(lt, l, sg)
                 px = np.interp(lt, l, pts[:, 0])
@@ -1408,7 +1414,7 @@ def _witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: Planner
                 psi = np.interp(lt, l, psi_g)
                 corners = footprint_corners(np.stack([px, py, psi, vt], axis=1), params)
                 dd = np.interp(sr, sg, dg)
-                dpsi = psi - np.asarray(frame.heading(s0 + sr))
+                dpsi = psi - np.asarray(corridor.ref_heading(s0 + sr))
                 dpsi = np.remainder(dpsi + np.pi, 2 * np.pi) - np.pi
                 half_span = np.abs(np.sin(dpsi)) * (params.length / 2) + np.abs(np.cos(dpsi)) * params.width / 2
                 dc = dd + back * np.sin(dpsi)

@@ -209,6 +209,23 @@ def cmd_plot_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from tprl_sumo.evaluation.evaluate import evaluate
+
+    metrics = evaluate(args.policy, args.scenario, args.out, laps=args.laps, seed=args.seed,
+                       progress=not args.json)
+    if args.json:
+        _print_json(metrics)
+    else:
+        comp = ", ".join(f"{k} {v:.3f}" for k, v in metrics["rule_compliance"].items())
+        print(f"evaluated {args.policy} on {args.scenario}: compliance {comp}; emergency brakes "
+              f"{metrics['emergency_brakes']} ({metrics['emergency_brake_rate']:.2f}/lap); time cost "
+              f"{metrics['time_cost_s']:.1f} s; collisions {metrics['collisions']}; laps {metrics['laps_completed']}; "
+              f"commands {metrics['commands']}")
+        print(f"written: {args.out}/metrics.json, trace.csv, events.json, plans.json, eval.json, recording/")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
     from tprl_sumo.sim.run import run_scenario
@@ -230,6 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scenario", default="scenarios/oval_train.toml")
     d.add_argument("--seed", type=_seed, default=None)
     d.set_defaults(func=cmd_demo)
+
+    ev = sub.add_parser("evaluate", help="test a frozen policy (run dir, checkpoint, rule, keep, sumo)")
+    ev.add_argument("policy", help="a training run directory, a checkpoint file, or rule / keep / sumo")
+    ev.add_argument("--scenario", default="scenarios/crossroad_test.toml")
+    ev.add_argument("--out", type=Path, required=True, help="new directory for metrics, trace and recording")
+    ev.add_argument("--laps", type=int, default=10, help="ego laps to drive")
+    ev.add_argument("--seed", type=_seed, default=None)
+    ev.add_argument("--json", action="store_true", help="print metrics.json")
+    ev.set_defaults(func=cmd_evaluate)
 
     nets_p = sub.add_parser("nets", help="SUMO maps")
     nets_sub = nets_p.add_subparsers(dest="nets_command", metavar="ACTION")

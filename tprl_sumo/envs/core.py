@@ -34,7 +34,7 @@ from tprl_sumo.planning.driver import DriverConfig, PlannerDriver
 from tprl_sumo.rules.reward import RuleBook
 from tprl_sumo.scenario import Scenario
 from tprl_sumo.sim.observation import relative_to
-from tprl_sumo.sim.world import World
+from tprl_sumo.sim.world import SumoDriver, World
 
 __all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size"]
 
@@ -58,12 +58,16 @@ class EnvConfig:
     max_time: float | None = None  # [s] override of the scenario's episode max_time
     record_step_rewards: bool = False  # keep every simulation step's reward per agent in `env.step_rewards`
     sumo_backend: str = "libsumo"  # or "traci" (slower; several simulations in one process)
+    ego_driver: str = "planner"  # planner = hybrid A* + MPC + brake (actions are commands); sumo = SUMO drives
+                                 # the egos (actions are ignored: a baseline for evaluation)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise UserError(f"variant: must be one of {', '.join(VARIANTS)} (got {self.variant!r})")
         if self.observation not in OBSERVATIONS:
             raise UserError(f"observation: must be one of {', '.join(OBSERVATIONS)} (got {self.observation!r})")
+        if self.ego_driver not in ("planner", "sumo"):
+            raise UserError(f"ego_driver: must be planner or sumo (got {self.ego_driver!r})")
         if not 0.0 < self.gamma <= 1.0:
             raise UserError(f"gamma: must be in (0, 1] (got {self.gamma!r})")
 
@@ -83,13 +87,19 @@ class TPRLParallelEnv(ParallelEnv):
     metadata = {"name": "tprl_sumo_v0", "render_modes": []}
 
     def __init__(self, scenario: Scenario, config: EnvConfig | None = None,
-                 driver_config: DriverConfig | None = None) -> None:
+                 driver_config: DriverConfig | None = None, fcd_file: str | None = None) -> None:
         self.scenario = scenario
+        self.fcd_file = fcd_file
+        #: callables(world) after every simulation step (recorders); kept across resets
+        self.listeners: list = []
+        #: callables(env, step_rewards) after every simulation step, with the rule book's per-ego StepRewards
+        self.step_hooks: list = []
         self.config = config or EnvConfig()
         self.driver_config = driver_config
         self.possible_agents = [v.id for v in scenario.egos]
         self.rule_names = [r.name for r in scenario.rules]
         self.last_reason: dict[str, str] = {}
+        self.commands_this_step: dict[str, tuple] = {}
         self.agents: list[str] = []
         self.period = scenario.decision_period
         self._world: World | None = None
@@ -140,7 +150,7 @@ class TPRLParallelEnv(ParallelEnv):
         if self._world is None:
             self._drivers = {}
             self._world = World(sc, {vid: self._make_driver(vid) for vid in self.possible_agents},
-                                backend=self.config.sumo_backend)
+                                backend=self.config.sumo_backend, fcd_file=self.fcd_file)
         else:
             for vid in self.possible_agents:
                 self._world.drivers[vid] = self._make_driver(vid)
@@ -148,7 +158,7 @@ class TPRLParallelEnv(ParallelEnv):
         self._world.reset(sumo_seed)
         self._book = RuleBook.from_scenario(sc)
         self._book.reset()
-        self._world.listeners[:] = []
+        self._world.listeners[:] = list(self.listeners)
         self._episode += 1
         self._sim_steps = 0
         self._acc = {a: _Acc() for a in self.possible_agents}
@@ -164,17 +174,22 @@ class TPRLParallelEnv(ParallelEnv):
         infos = {a: self._info(a, None) for a in self.agents}
         return obs, infos
 
-    def _make_driver(self, vid: str) -> PlannerDriver:
+    def _make_driver(self, vid: str):
+        if self.config.ego_driver == "sumo":
+            return SumoDriver()
         return PlannerDriver(self.driver_config)
 
     def _advance(self) -> dict[str, float]:
         """One simulation step; returns the per-step reward of each ego (rules + progress)."""
         assert self._world is not None and self._book is not None
         world = self._world
-        eb_before = {a: self._drivers[a].brake.activations for a in self.possible_agents}
+        eb_before = {a: _brakes(self._drivers[a]) for a in self.possible_agents}
         world.step()
         self._sim_steps += 1
         step_rewards = self._book.step(world)
+        for hook in self.step_hooks:
+            hook(self, step_rewards)
+        self.commands_this_step = {}
         out = {}
         for a in self.possible_agents:
             acc = self._acc[a]
@@ -186,7 +201,7 @@ class TPRLParallelEnv(ParallelEnv):
             if self.config.record_step_rewards:
                 self.step_rewards[a].append(sr.total)
             acc.add_rules(sr.per_rule, sr.progress)
-            acc.period_brakes += self._drivers[a].brake.activations - eb_before[a]
+            acc.period_brakes += _brakes(self._drivers[a]) - eb_before[a]
         return out
 
     def step(self, actions: dict[str, int]):
@@ -195,6 +210,7 @@ class TPRLParallelEnv(ParallelEnv):
         cfg = self.config
         variant = cfg.variant
         results: dict[str, Any] = {}
+        self.commands_this_step = results  # read by step hooks during the first simulation step of this env step
         for a in self.agents:
             acc = self._acc[a]
             acc.begin()
@@ -203,7 +219,7 @@ class TPRLParallelEnv(ParallelEnv):
                 continue
             act = int(actions.get(a, 0))
             send = variant != "period-skip" or self._env_steps % self.period == 0
-            if send and act:
+            if send and act and isinstance(self._drivers[a], PlannerDriver):
                 res = self._drivers[a].command(act)
                 results[a] = (act, res.accepted, res.reason)
             else:
@@ -309,7 +325,7 @@ class TPRLParallelEnv(ParallelEnv):
             "rule_reward": np.array([acc.period_rules.get(n, 0.0) for n in self.rule_names], dtype=np.float32),
             "progress": float(acc.period_progress),
             "emergency_brakes": int(acc.period_brakes),
-            "executing": bool(drv.executing if drv.world is not None else False),
+            "executing": bool(getattr(drv, "world", None) is not None and drv.executing),
             "obs_si": (self.observe_si(a) if st.present else np.zeros(observation_size(self.config))).astype(
                 np.float32),
             "command": int(command),
@@ -340,6 +356,11 @@ class TPRLParallelEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         return np.concatenate([self._observe(a) for a in self.possible_agents])
+
+
+def _brakes(driver) -> int:
+    brake = getattr(driver, "brake", None)
+    return brake.activations if brake is not None else 0
 
 
 class _Acc:

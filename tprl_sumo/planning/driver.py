@@ -128,6 +128,7 @@ class PlannerDriver:
         self.plan_ms: list[float] = []
         self.mpc_ms: list[float] = []
         self.last_refusal_time: float | None = None
+        self.plans: list[tuple[float, Trajectory]] = []  # (time, trajectory) of every accepted lane change
 
     # ----------------------------------------------------------------------------------------------- setup
     def attach(self, world: World, vid: str) -> None:
@@ -188,6 +189,7 @@ class PlannerDriver:
         if not res.ok or res.trajectory is None:
             return self._refuse(res.reason)
         self.trajectory = res.trajectory
+        self.plans.append((now, res.trajectory))
         self.target_lane = target
         self._solution = None  # re-solve against the new reference at the next step
         self.commands_accepted += 1

@@ -1,0 +1,1 @@
+"""Evaluation: test metrics of frozen policies on the crossroad, reports and figures."""

@@ -183,7 +183,8 @@ class PlannerDriver:
             return self._refuse("unsafe")
         obstacles = self._predictions(others, now)
         lead_speed = self._leader_speed(others, self.lane)
-        res = self.planner.plan(self.state.copy(), now, target, obstacles, lead_speed, self.spec.desired_speed)
+        res = self.planner.plan(self.state.copy(), now, target, obstacles, lead_speed, self.spec.desired_speed,
+                                s_hint=self._s_rear)
         self.last_plan = res
         self.plan_ms.append(res.plan_ms)
         if not res.ok or res.trajectory is None:

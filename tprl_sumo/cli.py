@@ -226,6 +226,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from tprl_sumo.evaluation.report import report
+
+    res = report(args.dirs, args.out)
+    print(f"report from {res['runs']} training runs and {res['evaluations']} evaluations:")
+    for w in res["written"]:
+        print(f"  {w}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
     from tprl_sumo.sim.run import run_scenario
@@ -256,6 +266,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_seed, default=None)
     ev.add_argument("--json", action="store_true", help="print metrics.json")
     ev.set_defaults(func=cmd_evaluate)
+
+    rp = sub.add_parser("report", help="figures and a markdown table from training runs and evaluations")
+    rp.add_argument("dirs", nargs="+", help="training run and/or evaluation directories (or folders of them)")
+    rp.add_argument("--out", type=Path, required=True)
+    rp.set_defaults(func=cmd_report)
 
     nets_p = sub.add_parser("nets", help="SUMO maps")
     nets_sub = nets_p.add_subparsers(dest="nets_command", metavar="ACTION")

@@ -78,9 +78,9 @@ class _Learned(_Controller):
         self.policy = load_policy(path)
         p = self.policy
         self.name = str(path)
+        env_cfg = p.config.get("env", {})
         self.variant = p.variant
-        self.observation = p.observation
-        self.k_nearest = getattr(p, "k_nearest", 2)
+        self.observation = env_cfg.get("observation", "paper")
         rules = [r.name for r in scenario.rules]
         missing = [r for r in p.rule_names if r not in rules]
         if missing:
@@ -89,7 +89,7 @@ class _Learned(_Controller):
                 f"{scenario.name!r} has {rules}; missing: {missing}"
             )
         self.info = {"kind": "learned", "path": str(path), "algo": p.algo, "variant": p.variant,
-                     "train_scenario": p.scenario_name, "seed": p.seed}
+                     "train_scenario": p.scenario, "seed": p.config.get("run", {}).get("seed"), "epoch": p.epoch}
 
     def act(self, env: TPRLParallelEnv, agent: str, obs) -> int:
         if obs.shape[-1] != self.policy.obs_size:

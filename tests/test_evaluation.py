@@ -1,0 +1,79 @@
+"""Evaluation metrics on hand-built traces; `tprl evaluate` and `tprl report` on real runs; bad inputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tprl_sumo.cli import main
+from tprl_sumo.evaluation.metrics import METRIC_KEYS, compute_metrics
+
+ROOT = Path(__file__).resolve().parent.parent
+CROSS = ROOT / "scenarios" / "crossroad_test.toml"
+
+
+def _row(ego="ego", r1=0, r2=0, eb=0, accepted=""):
+    return {"ego": ego, "violated_R1": r1, "violated_R2": r2, "emergency_brake": eb, "accepted": accepted}
+
+
+def test_metrics_on_hand_built_trace() -> None:
+    trace = [
+        _row(r1=1), _row(r1=1), _row(), _row(r2=1, accepted=1),   # 4 steps: R1 holds 2, R2 holds 3
+        _row(eb=1), _row(eb=1), _row(), _row(eb=1, accepted=0),   # brake: two rising edges
+        _row(ego="other", eb=1), _row(ego="other", eb=1),          # another ego: one more activation
+    ]
+    m = compute_metrics(trace, ["R1", "R2"], laps_completed=2, time_cost_s=123.4, collisions=1, sim_steps=500)
+    assert tuple(m) == METRIC_KEYS
+    assert m["rule_compliance"] == {"R1": pytest.approx(8 / 10), "R2": pytest.approx(9 / 10)}
+    assert m["emergency_brakes"] == 3
+    assert m["emergency_brake_rate"] == pytest.approx(1.5)
+    assert m["commands"] == {"accepted": 1, "refused": 1}
+    assert (m["time_cost_s"], m["collisions"], m["laps_completed"], m["sim_steps"]) == (123.4, 1, 2, 500)
+
+
+def test_metrics_read_csv_strings() -> None:
+    trace = [{"ego": "e", "violated_R1": "1", "emergency_brake": "0", "accepted": ""},
+             {"ego": "e", "violated_R1": "0", "emergency_brake": "1", "accepted": "0"}]
+    m = compute_metrics(trace, ["R1"], laps_completed=0, time_cost_s=1.0, collisions=0, sim_steps=2)
+    assert m["rule_compliance"]["R1"] == 0.5 and m["emergency_brakes"] == 1
+    assert m["commands"] == {"accepted": 0, "refused": 1}
+
+
+def test_evaluate_rule_and_report(tmp_path: Path, capsys) -> None:
+    ev = tmp_path / "rule"
+    assert main(["evaluate", "rule", "--scenario", str(CROSS), "--out", str(ev), "--laps", "1", "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert set(metrics) == set(METRIC_KEYS)
+    assert metrics["laps_completed"] == 1 and metrics["collisions"] == 0
+    assert metrics["commands"]["accepted"] >= 1
+    for f in ("metrics.json", "trace.csv", "events.json", "plans.json", "eval.json", "recording/steps.csv",
+              "recording/fcd.xml", "recording/meta.json"):
+        assert (ev / f).is_file(), f
+    # metrics.json agrees with its own trace
+    import csv
+
+    with (ev / "trace.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    again = compute_metrics(rows, ["R1", "R2"], laps_completed=metrics["laps_completed"],
+                            time_cost_s=metrics["time_cost_s"], collisions=metrics["collisions"],
+                            sim_steps=metrics["sim_steps"])
+    assert again == metrics
+    rep = tmp_path / "report"
+    assert main(["report", str(ev), "--out", str(rep)]) == 0
+    assert (rep / "test_metrics.png").stat().st_size > 0
+    assert "| rule |" in (rep / "results.md").read_text()
+
+
+def test_evaluate_bad_inputs(tmp_path: Path, capsys) -> None:
+    assert main(["evaluate", str(tmp_path / "missing_run"), "--out", str(tmp_path / "e")]) == 2
+    assert "no such run directory" in capsys.readouterr().err
+    occupied = tmp_path / "occupied"
+    occupied.mkdir()
+    (occupied / "x").write_text("keep me")
+    assert main(["evaluate", "keep", "--out", str(occupied)]) == 2
+    assert (occupied / "x").read_text() == "keep me"
+    assert main(["evaluate", "keep", "--out", str(tmp_path / "z"), "--laps", "0"]) == 2
+    assert not (tmp_path / "z").exists()
+    assert main(["report", str(tmp_path / "nothing_here"), "--out", str(tmp_path / "r")]) == 2

@@ -52,6 +52,7 @@ class FrenetFrame:
             self._seg_len.tolist(), self.s_nodes.tolist(),
         )
         self._kappa_py = self._kappa_seg.tolist()
+        self._hseg = self._heading_seg.tolist()
 
     # ------------------------------------------------------------------ queries
     def wrap(self, s: np.ndarray | float) -> np.ndarray | float:
@@ -109,17 +110,31 @@ class FrenetFrame:
         return s, d
 
     def pose_at(self, s: float, d: float = 0.0) -> tuple[float, float, float]:
-        """Scalar (x, y, heading) at (s, d) [m, m, rad]: the fast path of `xy` + `heading` for one point."""
+        """Scalar (x, y, heading) at (s, d) [m, m, rad]: the fast path of `xy` + `heading` for one point.
+
+        The heading is interpolated linearly between the tangents of neighbouring segments (midpoint to
+        midpoint), so it turns smoothly along arcs instead of in steps of the polyline's angle.
+        """
         ax, ay, ux, uy, ln, s0 = self._py
         if self.closed:
             s = s % self.length
         else:
             s = 0.0 if s < 0.0 else (self.length if s > self.length else s)
+        n = len(ax)
         j = bisect.bisect_right(s0, s) - 1
-        j = 0 if j < 0 else (len(ax) - 1 if j >= len(ax) else j)
+        j = 0 if j < 0 else (n - 1 if j >= n else j)
         t = s - s0[j]
         cx, cy = ux[j], uy[j]
-        return ax[j] + cx * t - cy * d, ay[j] + cy * t + cx * d, math.atan2(cy, cx)
+        h = self._hseg[j]
+        half = 0.5 * ln[j]
+        k = j - 1 if t < half else j + 1
+        if self.closed:
+            k %= n
+        if 0 <= k < n:
+            dh = (self._hseg[k] - h + math.pi) % (2.0 * math.pi) - math.pi
+            w = (half - t) / (half + 0.5 * ln[k]) if k == (j - 1) % n else (t - half) / (half + 0.5 * ln[k])
+            h += dh * w
+        return ax[j] + cx * t - cy * d, ay[j] + cy * t + cx * d, h
 
     def curvature_at(self, s: float) -> float:
         """Scalar signed curvature at s [1/m] (precomputed per segment; left turn > 0)."""

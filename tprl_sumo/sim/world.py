@@ -244,17 +244,23 @@ class World:
         tv = self.traci.vehicle
         vid = st.id
         fx, fy = tv.getPosition(vid)
-        st.psi = math.radians(90.0 - tv.getAngle(vid))
         h = 0.5 * st.spec.length
-        st.x, st.y = fx - h * math.cos(st.psi), fy - h * math.sin(st.psi)
+        g = st.geometry
         pose = self._pending.pop(vid, None)
-        if pose is not None:  # overridden: the speed is ours (SUMO's is the implied one, in its lane units)
+        st.lane_id = tv.getLaneID(vid)
+        if pose is not None:  # overridden: heading and speed are ours (SUMO's speed is implied, in lane units)
+            st.psi = pose.psi
             st.accel = (pose.speed - st.speed) / self.scenario.step_length
             st.speed = pose.speed
         else:
+            # SUMO-driven: the body lies along the lane, so its heading is the lane's tangent half a length
+            # behind the front bumper (the chord's direction). SUMO's own angle spans front to back along the
+            # lanes driven, which right after a lane change near a junction points ~35 deg off the road.
+            hint = st.s + h if not first else g.edge_hint(st.lap_pos, tv.getLanePosition(vid))
+            st.psi = g.frame.pose_at(g.to_frenet(fx, fy, s_hint=hint)[0] - h)[2]
             st.speed = tv.getSpeed(vid)
             st.accel = tv.getAcceleration(vid)
-        st.lane_id = tv.getLaneID(vid)
+        st.x, st.y = fx - h * math.cos(st.psi), fy - h * math.sin(st.psi)
         index = tv.getRouteIndex(vid)
         if index != st.route_index:
             n_lap = len(st.spec.route)
@@ -270,7 +276,6 @@ class World:
                 st.window_index = index
             except TRACI_ERRORS:
                 pass  # mapped onto a junction-internal lane this step: slide at the next one
-        g = st.geometry
         if first:
             hint = g.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h)
             s, d = g.to_frenet(st.x, st.y, s_hint=hint)

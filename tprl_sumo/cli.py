@@ -236,6 +236,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from tprl_sumo.evaluation.reproduce import reproduce
+
+    res = reproduce(args.budget, args.out, workers=args.workers)
+    print(f"reproduction ({args.budget}): {res['finished']}/{res['jobs']} jobs done in {res['wall_s']:.0f} s; "
+          f"report in {Path(args.out) / 'report'}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
     from tprl_sumo.sim.run import run_scenario
@@ -267,10 +276,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="print metrics.json")
     ev.set_defaults(func=cmd_evaluate)
 
+    from tprl_sumo.agents.cli import register as register_train
+
+    register_train(sub)
+
     rp = sub.add_parser("report", help="figures and a markdown table from training runs and evaluations")
     rp.add_argument("dirs", nargs="+", help="training run and/or evaluation directories (or folders of them)")
     rp.add_argument("--out", type=Path, required=True)
     rp.set_defaults(func=cmd_report)
+
+    rr = sub.add_parser("reproduce", help="the paper's comparison: train x evaluate x report (resumable)")
+    rr.add_argument("--budget", choices=["tiny", "small", "paper"], default="small",
+                    help="small: <= 2 h on 2 cores; paper: the paper's training length; tiny: a smoke run")
+    rr.add_argument("--out", type=Path, required=True)
+    rr.add_argument("--workers", type=int, default=None, help="parallel jobs (default: the number of cores)")
+    rr.set_defaults(func=cmd_reproduce)
 
     nets_p = sub.add_parser("nets", help="SUMO maps")
     nets_sub = nets_p.add_subparsers(dest="nets_command", metavar="ACTION")
@@ -330,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--seed", type=_seed, default=0)
     bp.add_argument("--json", action="store_true")
     bp.set_defaults(func=cmd_bench_planner)
+    from tprl_sumo.agents.cli import register_bench as register_bench_train
+
+    register_bench_train(bench_sub)
     br = bench_sub.add_parser("rules", help="labels + LTL monitors per simulation step")
     br.add_argument("--scenario", default="scenarios/oval_train.toml")
     br.add_argument("--steps", type=int, default=5000)

@@ -1,0 +1,182 @@
+"""`tprl reproduce`: the paper's comparison end to end, resumable and parallel over the cores.
+
+PPO and Double DQN x {no-skip, period-skip, tprl, tprl-mean} x seeds, trained on the oval, each evaluated on
+the crossroad, plus the rule-based and keep-lane references, then `tprl report`. Every job runs as its own
+process (`python -m tprl_sumo.cli ...`: one SUMO per process) with its log in OUT/logs/. Re-running the same
+command continues: finished jobs are skipped, interrupted trainings resume from their last checkpoint.
+
+OUT/runs/<algo>_<variant>_s<seed>/   training run directories
+OUT/evals/<algo>_<variant>_s<seed>/  evaluations;  OUT/evals/rule, OUT/evals/keep  references
+OUT/report/                          figures + results.md
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from tprl_sumo.errors import UserError
+
+__all__ = ["BUDGETS", "Budget", "reproduce", "plan_jobs"]
+
+ALGOS = ("ppo", "ddqn")
+VARIANTS = ("no-skip", "period-skip", "tprl", "tprl-mean")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much training and testing one reproduction gets."""
+
+    epochs: int
+    steps_per_epoch: int  # simulation steps
+    seeds: tuple[int, ...]
+    eval_laps: int
+    train_scenario: str = "scenarios/oval_train.toml"
+    test_scenario: str = "scenarios/crossroad_test.toml"
+
+
+BUDGETS = {
+    # fits in 2 hours on 2 cores (docs/results.md has the measured wall time)
+    "small": Budget(epochs=10, steps_per_epoch=20000, seeds=(0, 1, 2), eval_laps=10),
+    # the paper's scale of training
+    "paper": Budget(epochs=100, steps_per_epoch=20000, seeds=(0, 1, 2), eval_laps=10),
+    # a minutes-long smoke run of the whole pipeline (tests, CI)
+    "tiny": Budget(epochs=1, steps_per_epoch=1200, seeds=(0,), eval_laps=1),
+}
+
+
+@dataclass
+class Job:
+    name: str
+    kind: str  # train | evaluate
+    args: list[str]
+    out: Path
+    needs: str | None = None  # name of the job that must finish first
+
+    def done(self, budget: Budget) -> bool:
+        if self.kind == "evaluate":
+            return (self.out / "metrics.json").is_file()
+        m = self.out / "metrics.csv"
+        if not (self.out / "policy.pt").is_file() or not m.is_file():
+            return False
+        with m.open(newline="") as fh:
+            return sum(1 for _ in csv.DictReader(fh)) >= budget.epochs
+
+
+def plan_jobs(budget: Budget, out: Path, algos=ALGOS, variants=VARIANTS, extra_train: list[str] | None = None
+              ) -> list[Job]:
+    """Every training, evaluation and reference job of a reproduction, in dependency order."""
+    jobs: list[Job] = []
+    for ref in ("rule", "keep"):
+        jobs.append(Job(f"eval_{ref}", "evaluate",
+                        ["evaluate", ref, "--scenario", budget.test_scenario, "--laps", str(budget.eval_laps),
+                         "--out", str(out / "evals" / ref)], out / "evals" / ref))
+    for algo in algos:
+        for variant in variants:
+            for seed in budget.seeds:
+                name = f"{algo}_{variant}_s{seed}"
+                run = out / "runs" / name
+                jobs.append(Job(f"train_{name}", "train",
+                                ["train", "--scenario", budget.train_scenario, "--algo", algo, "--variant", variant,
+                                 "--seed", str(seed), "--epochs", str(budget.epochs), "--steps-per-epoch",
+                                 str(budget.steps_per_epoch), "--out", str(run), "--no-progress",
+                                 *(extra_train or [])], run))
+                jobs.append(Job(f"eval_{name}", "evaluate",
+                                ["evaluate", str(run), "--scenario", budget.test_scenario, "--laps",
+                                 str(budget.eval_laps), "--seed", str(seed), "--out",
+                                 str(out / "evals" / name)], out / "evals" / name, needs=f"train_{name}"))
+    return jobs
+
+
+def _run_job(job: Job, budget: Budget, logs: Path) -> tuple[str, int, float]:
+    args = list(job.args)
+    if job.kind == "train" and job.out.exists() and any(job.out.iterdir()):
+        args.append("--resume")
+    if job.kind == "evaluate" and job.out.exists():
+        shutil.rmtree(job.out)  # an evaluation cut short leaves nothing worth keeping (it writes atomically)
+    t0 = time.perf_counter()
+    with (logs / f"{job.name}.log").open("a") as log:
+        log.write(f"$ tprl {' '.join(args)}\n")
+        log.flush()
+        proc = subprocess.run([sys.executable, "-m", "tprl_sumo.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return job.name, proc.returncode, time.perf_counter() - t0
+
+
+def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None, progress: bool = True,
+              algos=ALGOS, variants=VARIANTS) -> dict[str, Any]:
+    """Run (or continue) a reproduction; returns the job summary and the report's files."""
+    if budget_name not in BUDGETS:
+        raise UserError(f"--budget: must be one of {', '.join(BUDGETS)} (got {budget_name!r})")
+    budget = BUDGETS[budget_name]
+    out = Path(out_dir)
+    marker = out / "reproduce.json"
+    if out.exists() and any(out.iterdir()) and not marker.is_file():
+        raise UserError(f"--out {out}: directory exists, is not empty and is not a reproduction; choose another")
+    if marker.is_file():
+        prev = json.loads(marker.read_text())
+        if prev.get("budget") != budget_name:
+            raise UserError(f"--out {out}: holds a '{prev.get('budget')}' reproduction; resume it with "
+                            f"--budget {prev.get('budget')} or choose another directory")
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps({"budget": budget_name, "spec": budget.__dict__ | {"seeds": list(budget.seeds)}},
+                                 indent=1))
+    workers = workers or max(1, min(os.cpu_count() or 1, 8))
+    jobs = plan_jobs(budget, out, algos, variants)
+    todo = [j for j in jobs if not j.done(budget)]
+    finished = {j.name for j in jobs if j not in todo}
+    failed: dict[str, int] = {}
+    times: dict[str, float] = {}
+    t_start = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(jobs), initial=len(finished),
+                                                                 unit="job", disable=not progress) as bar:
+        running: dict[Future, Job] = {}
+        pending = list(todo)
+        while pending or running:
+            ready = [j for j in pending if j.needs is None or j.needs in finished]
+            blocked = [j for j in pending if j.needs in failed]
+            for j in blocked:
+                pending.remove(j)
+                failed[j.name] = -1
+                bar.update(1)
+            while ready and len(running) < workers:
+                j = ready.pop(0)
+                pending.remove(j)
+                running[pool.submit(_run_job, j, budget, out / "logs")] = j
+            if not running:
+                break
+            done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in done:
+                job = running.pop(fut)
+                name, rc, dt = fut.result()
+                times[name] = round(dt, 1)
+                if rc == 0:
+                    finished.add(name)
+                else:
+                    failed[name] = rc
+                bar.update(1)
+                bar.set_postfix_str(f"{name}: {'ok' if rc == 0 else f'exit {rc}'}")
+    wall = time.perf_counter() - t_start
+    summary: dict[str, Any] = {"budget": budget_name, "jobs": len(jobs), "finished": len(finished),
+                               "failed": failed, "wall_s": round(wall, 1), "job_s": times}
+    if (out / "evals").is_dir():
+        from tprl_sumo.evaluation.report import report
+
+        dirs = [str(out / "runs")] if (out / "runs").is_dir() else []
+        summary["report"] = report(dirs + [str(out / "evals")], out / "report")
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    if failed:
+        raise UserError(f"{len(failed)} job(s) failed: {', '.join(sorted(failed))}; logs in {out / 'logs'}; "
+                        "run the same command again to retry them")
+    return summary

@@ -246,13 +246,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from tprl_sumo import scenario
-    from tprl_sumo.sim.run import run_scenario
+    from tprl_sumo.demo import DemoConfig, run_demo
 
-    sc = scenario.load(args.scenario)
-    print(f"tprl demo: running {sc.name} headless ({sc.description})")
-    summary = run_scenario(sc, None, seed=args.seed, progress=True, driver_name="sumo")
-    print(_format_summary(summary))
+    run_demo(DemoConfig(out=args.out, epochs=args.epochs, seed=args.seed))
     return 0
 
 
@@ -262,9 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    d = sub.add_parser("demo", help="run the main job on defaults")
-    d.add_argument("--scenario", default="scenarios/oval_train.toml")
-    d.add_argument("--seed", type=_seed, default=None)
+    d = sub.add_parser("demo", help="the main job: train TPRL PPO briefly, evaluate, report, replay bundle")
+    d.add_argument("--out", type=Path, default=Path("tprl-demo"))
+    d.add_argument("--epochs", type=int, default=4, help="training epochs of 20000 simulation steps")
+    d.add_argument("--seed", type=_seed, default=0)
     d.set_defaults(func=cmd_demo)
 
     ev = sub.add_parser("evaluate", help="test a frozen policy (run dir, checkpoint, rule, keep, sumo)")

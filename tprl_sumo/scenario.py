@@ -529,10 +529,14 @@ def _check_departures(ck: _Checker, vehicles: list[VehicleSpec]) -> None:
 
 
 def load(path: str | Path) -> Scenario:
-    """Load and validate a scenario file; a bare name (`oval_train`) is looked up in `scenarios/`."""
+    """Load and validate a scenario file; a bare name (`oval_train`) is looked up in `scenarios/`, and a relative
+    path that does not exist here is tried relative to the project (so `scenarios/oval_train.toml` works from
+    any directory)."""
     p = Path(path)
     if not p.exists() and p.suffix == "" and (SCENARIOS_DIR / f"{p.name}.toml").is_file():
         p = SCENARIOS_DIR / f"{p.name}.toml"
+    elif not p.exists() and not p.is_absolute() and (SCENARIOS_DIR.parent / p).is_file():
+        p = SCENARIOS_DIR.parent / p  # `scenarios/x.toml` from any working directory
     if not p.is_file():
         raise ScenarioError(str(path), [("", "file not found")])
     try:

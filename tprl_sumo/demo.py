@@ -1,0 +1,111 @@
+"""`tprl demo`: the main job on defaults, in minutes.
+
+1. a short TPRL PPO training on the oval (progress bar),
+2. its evaluation on the crossroad, beside the rule-based reference,
+3. the report (figures + table),
+4. a sumo-gui replay bundle of the evaluation,
+then a summary of what each file is. Everything goes to ./tprl-demo/ (or --out). Running it again continues:
+finished steps are kept, an interrupted training resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tprl_sumo.errors import UserError
+from tprl_sumo.scenario import SCENARIOS_DIR
+
+__all__ = ["DemoConfig", "run_demo"]
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    out: Path = Path("tprl-demo")
+    train_scenario: str = str(SCENARIOS_DIR / "oval_train.toml")
+    test_scenario: str = str(SCENARIOS_DIR / "crossroad_test.toml")
+    epochs: int = 4
+    steps_per_epoch: int = 20000  # simulation steps (the paper's epoch)
+    eval_laps: int = 2
+    seed: int = 0
+
+
+def _step(title: str) -> float:
+    print(f"\n== {title}", flush=True)
+    return time.perf_counter()
+
+
+def run_demo(cfg: DemoConfig) -> dict[str, Any]:
+    """Run (or continue) the demo; returns the paths written."""
+    from tprl_sumo.agents import TrainConfig, train
+    from tprl_sumo.evaluation.evaluate import evaluate
+    from tprl_sumo.evaluation.report import report
+
+    out = cfg.out
+    marker = out / "demo.json"
+    if out.exists() and any(out.iterdir()) and not marker.is_file():
+        raise UserError(f"--out {out}: directory exists and is not a tprl demo; choose another with --out")
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps({k: str(v) for k, v in cfg.__dict__.items()}, indent=1))
+    run_dir, ev_dir, ref_dir = out / "run", out / "eval", out / "eval_rule"
+    rep_dir, bundle = out / "report", out / "replay"
+
+    t = _step(f"1/4 training TPRL PPO on the oval: {cfg.epochs} epochs x {cfg.steps_per_epoch} simulation steps")
+    config = TrainConfig()
+    config.run.algo, config.run.seed, config.run.epochs = "ppo", cfg.seed, cfg.epochs
+    config.run.steps_per_epoch = cfg.steps_per_epoch
+    config.env.scenario, config.env.variant = cfg.train_scenario, "tprl"
+    resume = (run_dir / "checkpoints" / "latest.pt").is_file()
+    if not (run_dir / "policy.pt").is_file() or resume:
+        summary = train(config, run_dir, resume=resume)
+        print(f"   trained {summary.get('epochs', cfg.epochs)} epochs in {time.perf_counter() - t:.0f} s")
+    else:
+        print("   (already trained)")
+
+    t = _step(f"2/4 evaluating it on the crossroad ({cfg.eval_laps} laps), and the rule-based reference")
+    results = {}
+    for policy, d in ((str(run_dir), ev_dir), ("rule", ref_dir)):
+        if not (d / "metrics.json").is_file():
+            evaluate(policy, cfg.test_scenario, d, laps=cfg.eval_laps, seed=cfg.seed)
+        results[d.name] = json.loads((d / "metrics.json").read_text())
+    print(f"   done in {time.perf_counter() - t:.0f} s")
+
+    _step("3/4 report")
+    rep = report([str(run_dir), str(ev_dir), str(ref_dir)], rep_dir)
+
+    _step("4/4 replay bundle of the evaluation")
+    from tprl_sumo.replay import export_bundle
+
+    if not (bundle / "replay.sumocfg").is_file():
+        export_bundle(ev_dir, bundle)
+
+    print("\n" + _summary(out, results, rep))
+    return {"out": str(out), "metrics": results, "report": rep}
+
+
+def _summary(out: Path, results: dict[str, dict], rep: dict) -> str:
+    def line(name: str) -> str:
+        m = results[name]
+        comp = ", ".join(f"{k} {v:.3f}" for k, v in m["rule_compliance"].items())
+        return (f"compliance {comp}; emergency brakes {m['emergency_brakes']}; time cost {m['time_cost_s']:.0f} s; "
+                f"laps {m['laps_completed']}; collisions {m['collisions']}")
+
+    return "\n".join([
+        f"tprl demo finished. In {out}/:",
+        f"  run/                 the training run: config.toml, metrics.csv (one row per epoch), checkpoints/, "
+        f"policy.pt",
+        f"  eval/                the trained policy on the crossroad: metrics.json, trace.csv (every step: labels,",
+        f"                       rule verdicts, commands, emergency brakes), events.json, recording/",
+        f"  eval_rule/           the same for the rule-based reference policy",
+        f"  report/              training_return.png, training_rules.png, test_metrics.png, results.md",
+        f"  replay/              sumo-gui bundle: `tprl replay play {out}/replay` (under xvfb-run without a "
+        f"display),",
+        f"                       or `python {out}/replay/play.py`; a video: `tprl replay video {out}/replay "
+        f"--out demo.mp4`",
+        f"  trained policy:      {line('eval')}",
+        f"  rule-based policy:   {line('eval_rule')}",
+        "  (a demo-length training; `tprl reproduce --budget small` runs the paper's comparison)",
+    ])

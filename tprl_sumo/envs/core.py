@@ -100,6 +100,7 @@ class TPRLParallelEnv(ParallelEnv):
         self.rule_names = [r.name for r in scenario.rules]
         self.last_reason: dict[str, str] = {}
         self.commands_this_step: dict[str, tuple] = {}
+        self._si_cache: dict[str, tuple[int, np.ndarray]] = {}
         self.agents: list[str] = []
         self.period = scenario.decision_period
         self._world: World | None = None
@@ -270,6 +271,7 @@ class TPRLParallelEnv(ParallelEnv):
         if not st.present:
             return np.zeros(n, dtype=np.float32)
         vec = self.observe_si(a)
+        self._si_cache[a] = (world.session.step_count, vec)
         return (vec / self._scales(a)).astype(np.float32)
 
     def _scales(self, a: str) -> np.ndarray:
@@ -279,6 +281,17 @@ class TPRLParallelEnv(ParallelEnv):
         if self.config.observation == "extended":
             base += [self.config.sensing_range, w, st.spec.desired_speed] * self.config.k_nearest
         return np.asarray(base, dtype=np.float64)
+
+    def _cached_si(self, a: str) -> np.ndarray:
+        """The unscaled observation computed for this step's obs (zeros for an absent vehicle)."""
+        world = self._world
+        assert world is not None
+        hit = self._si_cache.get(a)
+        if not world.states[a].present:
+            return np.zeros(observation_size(self.config), dtype=np.float32)
+        if hit is None or hit[0] != world.session.step_count:
+            return self.observe_si(a).astype(np.float32)
+        return hit[1].astype(np.float32)
 
     def observe_si(self, a: str) -> np.ndarray:
         """The unscaled observation of agent `a` (SI units; see tprl_sumo.sim.observation)."""
@@ -326,8 +339,7 @@ class TPRLParallelEnv(ParallelEnv):
             "progress": float(acc.period_progress),
             "emergency_brakes": int(acc.period_brakes),
             "executing": bool(getattr(drv, "world", None) is not None and drv.executing),
-            "obs_si": (self.observe_si(a) if st.present else np.zeros(observation_size(self.config))).astype(
-                np.float32),
+            "obs_si": self._cached_si(a),
             "command": int(command),
             "refused": accepted is False,
             "refusal": int(code),

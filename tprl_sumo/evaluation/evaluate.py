@@ -231,9 +231,10 @@ def _write_outputs(tmp: Path, env: TPRLParallelEnv, ctl: _Controller, sc: Scenar
     assert world is not None
     if tracer.rows:
         with (tmp / "trace.csv").open("w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(tracer.rows[0]))
-            w.writeheader()
-            w.writerows(tracer.rows)
+            cols = list(tracer.rows[0])
+            w = csv.writer(fh)
+            w.writerow(cols)
+            w.writerows([r[c] for c in cols] for r in tracer.rows)
     commands, brakes, plans = [], [], []
     per_ego = {}
     for a in env.possible_agents:

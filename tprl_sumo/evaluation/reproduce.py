@@ -48,7 +48,7 @@ class Budget:
 
 BUDGETS = {
     # fits in 2 hours on 2 cores (docs/results.md has the measured wall time)
-    "small": Budget(epochs=10, steps_per_epoch=20000, seeds=(0, 1, 2), eval_laps=10),
+    "small": Budget(epochs=6, steps_per_epoch=20000, seeds=(0, 1, 2), eval_laps=5),
     # the paper's scale of training
     "paper": Budget(epochs=100, steps_per_epoch=20000, seeds=(0, 1, 2), eval_laps=10),
     # a minutes-long smoke run of the whole pipeline (tests, CI)

@@ -248,18 +248,22 @@ class World:
         g = st.geometry
         pose = self._pending.pop(vid, None)
         st.lane_id = tv.getLaneID(vid)
+        sumo_sd = None
         if pose is not None:  # overridden: heading and speed are ours (SUMO's speed is implied, in lane units)
             st.psi = pose.psi
             st.accel = (pose.speed - st.speed) / self.scenario.step_length
             st.speed = pose.speed
         else:
-            # SUMO-driven: the body lies along the lane, so its heading is the lane's tangent half a length
-            # behind the front bumper (the chord's direction). SUMO's own angle spans front to back along the
-            # lanes driven, which right after a lane change near a junction points ~35 deg off the road.
+            # SUMO-driven: the body lies along its lane, so locate the front bumper on the route and take the
+            # lane's tangent half a length behind it (the chord's direction) as the heading; the centre is half
+            # a length back along the route. SUMO's own angle spans front to back along the lanes driven, which
+            # right after a lane change near a junction points ~35 deg off the road.
             hint = st.s + h if not first else g.edge_hint(st.lap_pos, tv.getLanePosition(vid))
-            st.psi = g.frame.pose_at(g.to_frenet(fx, fy, s_hint=hint)[0] - h)[2]
+            s_front, d_front = g.to_frenet(fx, fy, s_hint=hint)
+            st.psi = g.frame.pose_at(s_front - h)[2]
             st.speed = tv.getSpeed(vid)
             st.accel = tv.getAcceleration(vid)
+            sumo_sd = (g.frame.wrap(s_front - h) if g.closed else s_front - h, d_front)
         st.x, st.y = fx - h * math.cos(st.psi), fy - h * math.sin(st.psi)
         index = tv.getRouteIndex(vid)
         if index != st.route_index:
@@ -276,12 +280,15 @@ class World:
                 st.window_index = index
             except TRACI_ERRORS:
                 pass  # mapped onto a junction-internal lane this step: slide at the next one
-        if first:
-            hint = g.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h)
-            s, d = g.to_frenet(st.x, st.y, s_hint=hint)
-            st.progress = 0.0
+        if sumo_sd is not None:
+            s, d = sumo_sd
+        elif first:
+            s, d = g.to_frenet(st.x, st.y, s_hint=g.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h))
         else:
             s, d = g.to_frenet(st.x, st.y, s_hint=st.s)
+        if first:
+            st.progress = 0.0
+        else:
             st.progress += g.frame.signed_gap(st.s, s) if g.closed else s - st.s
         st.s, st.d = s, d
         st.lane = g.lane_index(d)
@@ -299,8 +306,10 @@ class World:
         present = [s for s in self.states.values() if s.present]
         for i, a in enumerate(present):
             ca = None
+            ra = 0.5 * math.hypot(a.spec.length, a.spec.width)
             for b in present[i + 1 :]:
-                if (a.x - b.x) ** 2 + (a.y - b.y) ** 2 > (a.spec.length + b.spec.length) ** 2:
+                reach = ra + 0.5 * math.hypot(b.spec.length, b.spec.width)  # circumscribed circles
+                if (a.x - b.x) ** 2 + (a.y - b.y) ** 2 > reach * reach:
                     continue
                 ca = _corners(a.x, a.y, a.psi, a.spec.length, a.spec.width) if ca is None else ca
                 cb = _corners(b.x, b.y, b.psi, b.spec.length, b.spec.width)

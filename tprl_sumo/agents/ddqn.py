@@ -1,0 +1,198 @@
+"""Double DQN trainer (TorchRL: QValueActor, EGreedyModule, DQNLoss(double_dqn, delay_value), replay buffer).
+
+The paper compares Double DQN with PPO on the same four variants but gives no table; the defaults here are
+documented in the config (Q MLP 64-32 tanh like the PPO nets, Adam 1e-3, Huber TD loss, soft target updates,
+epsilon annealed linearly over simulation steps, uniform replay of 100k samples).
+
+Sample accounting as PPO: an epoch is ceil(steps_per_epoch / sim steps per env step) env steps (= samples), here
+collected in chunks of `ddqn.collect_sim_steps` simulation steps (an epoch is a whole number of chunks, so it
+may be up to one chunk longer); after each chunk, `updates_per_sample` gradient steps per new sample (once the
+buffer holds `learning_starts`) and epsilon steps down. The TD target discounts by `ddqn.gamma` per sample
+(for tprl one decision; the in-period discount happened in the env).
+
+Several egos: one shared Q net; each alive and active agent-step is a transition.
+
+Reads top to bottom: env -> models -> collector -> buffer -> loss -> optimiser -> logger -> loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.modules import EGreedyModule, QValueActor, QValueModule
+from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+
+from tprl_sumo.agents.config import TrainConfig
+from tprl_sumo.agents.policy import N_ACTIONS, build_mlp, policy_record
+from tprl_sumo.agents.run import (Counters, EnvHandle, MetricsLog, PolicyTimer, Progress, RunDir, atomic_torch_save,
+                                  build_env, checkpoint, episode_metrics, epoch_seed, finish_epoch, flat_samples,
+                                  is_improvement, restore_rng, seed_everything, summary_line)
+
+__all__ = ["train_ddqn"]
+
+
+def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any]:
+    """Train Double DQN into `run` (fresh when `ckpt` is None, else continuing after `ckpt["epoch"]`)."""
+    d, r = cfg.ddqn, cfg.run
+    seed_everything(r.seed)
+
+    # ---- env
+    envh: EnvHandle = build_env(cfg)
+    torch.set_num_threads(r.torch_threads)
+    g = envh.group
+    frames = envh.frames_per_epoch(r.steps_per_epoch)
+    n_chunks = math.ceil(frames / envh.frames_per_epoch(d.collect_sim_steps))
+    chunk = envh.frames_per_epoch(math.ceil(frames / n_chunks) * envh.sim_per_env_step)  # env steps per chunk
+    anneal_frames = math.ceil(d.eps_anneal_sim_steps / envh.sim_per_env_step)
+
+    # ---- models: one Q MLP; acting = greedy Q + epsilon-greedy; the loss sees the same net on flat samples
+    q_net = build_mlp(envh.obs_size, N_ACTIONS, d.hidden, d.activation)
+    spec = envh.collection_action_spec
+    egreedy = EGreedyModule(spec, eps_init=d.eps_init, eps_end=d.eps_end, annealing_num_steps=anneal_frames,
+                            action_key=envh.key("action"))
+    acting = TensorDictSequential(
+        TensorDictModule(q_net, in_keys=[envh.key("observation")], out_keys=[envh.key("action_value")]),
+        QValueModule(action_value_key=envh.key("action_value"), spec=envh.action_spec,
+                     out_keys=[envh.key("action"), envh.key("action_value"), envh.key("chosen_action_value")]),
+    )
+    policy = TensorDictSequential(acting, egreedy)
+    q_actor = QValueActor(q_net, in_keys=["observation"], spec=envh.action_spec)
+
+    # ---- collector: one batch = one chunk
+    collector = Collector(envh.env, policy, frames_per_batch=chunk, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    batches = iter(collector)
+
+    # ---- buffer: uniform replay of flat transitions
+    buffer = ReplayBuffer(storage=LazyTensorStorage(d.buffer_size), batch_size=d.batch_size)
+
+    # ---- loss: double DQN (online net picks, delayed target net evaluates) and the target updater
+    loss_module = DQNLoss(q_actor, action_space=envh.action_spec, double_dqn=True, delay_value=True,
+                          loss_function=d.loss)
+    loss_module.make_value_estimator(gamma=d.gamma)
+    updater = SoftUpdate(loss_module, tau=d.tau) if d.target_update == "soft" else \
+        HardUpdate(loss_module, value_network_update_interval=1)
+
+    # ---- optimiser
+    optim = torch.optim.Adam(q_net.parameters(), lr=d.lr)
+
+    # ---- logger and run state (resume: weights, target, optimiser, epsilon, buffer, then RNG states last)
+    log = MetricsLog(run, envh.rule_names, r.tensorboard)
+    counters = Counters()
+    if ckpt is not None:
+        m = ckpt["modules"]
+        q_net.load_state_dict(m["q"])
+        loss_module.load_state_dict(m["loss"])
+        optim.load_state_dict(m["optim"])
+        egreedy.load_state_dict(m["egreedy"])
+        if m["buffer"] is not None:
+            buffer.load_state_dict(m["buffer"])
+        counters = Counters.from_state(ckpt["counters"])
+        restore_rng(ckpt["rng"])
+    log.truncate(counters.epoch)
+
+    def record() -> dict[str, Any]:
+        return policy_record(q_net, algo="ddqn", variant=cfg.env.variant, scenario=envh.scenario_name,
+                             obs_size=envh.obs_size, rule_names=envh.rule_names, hidden=d.hidden,
+                             activation=d.activation, epoch=counters.epoch, config=cfg.to_dict())
+
+    def state() -> dict[str, Any]:
+        return checkpoint(counters=counters, config=cfg, policy=record(),
+                          modules={"q": q_net.state_dict(), "loss": loss_module.state_dict(),
+                                   "optim": optim.state_dict(), "egreedy": egreedy.state_dict(),
+                                   "buffer": buffer.state_dict() if len(buffer) else None})
+
+    if ckpt is None:
+        atomic_torch_save(state(), run.latest)
+    progress = Progress(r.progress, total=r.epochs * n_chunks * chunk * envh.sim_per_env_step, initial=counters.sim_steps, envh=envh)
+    policy_time = PolicyTimer(policy)
+
+    try:
+        # ---- loop
+        while counters.epoch < r.epochs:
+            epoch = counters.epoch + 1
+            t_epoch = time.perf_counter()
+            progress.new_epoch(epoch)
+            envh.meter.env_s, policy_time.s = 0.0, 0.0
+            t_collect = t_update = 0.0
+            td_sum, q_sum, n_upd = 0.0, 0.0, 0
+
+            collector.set_seed(epoch_seed(r.seed, epoch))
+            collector.reset()
+            parts = []
+            for _ in range(n_chunks):
+                # collect one chunk, store its transitions, anneal epsilon
+                t0 = time.perf_counter()
+                data = next(batches).clone()
+                parts.append(data)
+                t_collect += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                trans = flat_samples(data, envh, ["observation", "action"],
+                                     next_keys=("observation", "reward", "done", "terminated"))
+                if r.reward_scale != 1.0:
+                    trans.set(("next", "reward"), trans.get(("next", "reward")) * r.reward_scale)
+                if trans.numel():
+                    buffer.extend(trans)
+                egreedy.step(data.numel())
+
+                # gradient steps on replayed minibatches
+                if len(buffer) >= max(d.learning_starts, 1):
+                    for _ in range(math.ceil(d.updates_per_sample * trans.numel())):
+                        batch = buffer.sample()
+                        loss = loss_module(batch)["loss"]
+                        optim.zero_grad(set_to_none=True)
+                        loss.backward()
+                        if d.max_grad_norm > 0:
+                            torch.nn.utils.clip_grad_norm_(q_net.parameters(), d.max_grad_norm)
+                        optim.step()
+                        counters.grad_steps += 1
+                        if d.target_update == "soft" or counters.grad_steps % d.hard_update_period == 0:
+                            updater.step()
+                        td_sum += loss.item()
+                        with torch.no_grad():
+                            q_sum += float(q_net(batch["observation"]).max(-1).values.mean())
+                        n_upd += 1
+                collector.update_policy_weights_()
+                t_update += time.perf_counter() - t0
+
+            data = torch.cat(parts, dim=data.ndim - 1)
+            stats = episode_metrics(data, envh)
+
+            # log and checkpoint
+            counters.epoch = epoch
+            counters.sim_steps += stats["epoch_sim_steps"]
+            counters.env_steps += data.numel()
+            counters.episodes += stats["episodes"]
+            t_epoch = time.perf_counter() - t_epoch
+            counters.wall_s += t_epoch
+            row = {
+                "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
+                "episodes_total": counters.episodes,
+                **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
+                "loss_td": td_sum / n_upd if n_upd else math.nan,
+                "q_mean": q_sum / n_upd if n_upd else math.nan,
+                "epsilon": float(egreedy.eps), "grad_steps": counters.grad_steps,
+                "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
+                "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
+            }
+            improved = is_improvement(counters, stats["ep_return"])
+            finish_epoch(run, log, row, state(), improved)
+            if progress.bar is not None:
+                progress.bar.write(summary_line(row, envh.rule_names))
+
+        # ---- final policy
+        atomic_torch_save(record(), run.policy)
+    finally:
+        progress.close()
+        log.close()
+        collector.shutdown()
+        envh.close()
+    return {"run_dir": str(run.root), "epochs": counters.epoch, "sim_steps": counters.sim_steps,
+            "best_return": counters.best_return, "policy": str(run.policy),
+            "last": log.read()[-1] if counters.epoch else {}}

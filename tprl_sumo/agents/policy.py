@@ -1,0 +1,144 @@
+"""Trained policies on disk: the MLP both trainers use, the policy record they save, and `load_policy`.
+
+A policy record is a plain dict (saved with `torch.save`, read with `weights_only=True`):
+`format`, `version`, `algo`, `variant`, `scenario` (name), `obs_size`, `n_actions`, `rule_names`, `hidden`,
+`activation`, `state_dict` (the net: PPO policy logits or DDQN Q-values; the action is the argmax of either),
+`epoch` and `config` (the resolved training config). `RUN_DIR/policy.pt` is one; every checkpoint holds one
+under the key `policy`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torchrl.modules import MLP
+
+from tprl_sumo.errors import UserError
+
+__all__ = ["build_mlp", "policy_record", "LoadedPolicy", "load_policy", "POLICY_FORMAT"]
+
+POLICY_FORMAT = "tprl-policy"
+POLICY_VERSION = 1
+N_ACTIONS = 3  # stay, change left, change right
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+_REQUIRED = ("algo", "variant", "scenario", "obs_size", "n_actions", "rule_names", "hidden", "activation",
+             "state_dict")
+
+
+def build_mlp(in_size: int, out_size: int, hidden: list[int] | tuple[int, ...], activation: str) -> MLP:
+    """The MLP of both trainers and of `load_policy` (one builder, so saved weights always fit)."""
+    return MLP(in_features=in_size, out_features=out_size, num_cells=list(hidden),
+               activation_class=_ACTIVATIONS[activation])
+
+
+def policy_record(net: nn.Module, *, algo: str, variant: str, scenario: str, obs_size: int,
+                  rule_names: list[str], hidden: list[int], activation: str, epoch: int,
+                  config: dict[str, Any]) -> dict[str, Any]:
+    """What `load_policy` needs, as a dict of plain values and CPU tensors."""
+    return {
+        "format": POLICY_FORMAT,
+        "version": POLICY_VERSION,
+        "algo": algo,
+        "variant": variant,
+        "scenario": scenario,
+        "obs_size": int(obs_size),
+        "n_actions": N_ACTIONS,
+        "rule_names": list(rule_names),
+        "hidden": list(hidden),
+        "activation": activation,
+        "epoch": int(epoch),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+        "config": config,
+    }
+
+
+@dataclass
+class LoadedPolicy:
+    """A trained high-level policy for evaluation: `act(obs) -> 0 stay | 1 left | 2 right` (argmax, no sampling).
+
+    `obs` is the env's scaled observation (`TPRLParallelEnv` observations, float32 of `obs_size`).
+    """
+
+    net: nn.Module
+    algo: str
+    variant: str
+    scenario: str
+    obs_size: int
+    rule_names: list[str]
+    epoch: int
+    config: dict[str, Any]
+    path: Path
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        """Action scores (PPO: logits; DDQN: Q-values) of one observation [n] or a batch [B, n]."""
+        x = np.asarray(obs, dtype=np.float32)
+        if x.ndim not in (1, 2) or x.shape[-1] != self.obs_size:
+            raise UserError(f"{self.path}: the policy expects observations of size {self.obs_size} "
+                            f"(got shape {tuple(x.shape)}); was it trained with another observation setting?")
+        with torch.no_grad():
+            return self.net(torch.from_numpy(x)).numpy()
+
+    def act(self, obs: np.ndarray) -> int:
+        """The greedy action of one observation."""
+        x = np.asarray(obs)
+        if x.ndim != 1:
+            raise UserError(f"{self.path}: act() takes one observation of shape ({self.obs_size},) "
+                            f"(got {tuple(x.shape)}); use act_batch for several")
+        return int(np.argmax(self.logits(x)))
+
+    def act_batch(self, obs: np.ndarray) -> np.ndarray:
+        """Greedy actions of a batch [B, n] -> int64 [B]."""
+        return np.argmax(self.logits(np.atleast_2d(obs)), axis=-1).astype(np.int64)
+
+
+def _resolve(path: Path) -> Path:
+    if not path.exists():
+        raise UserError(f"{path}: no such run directory or policy/checkpoint file")
+    if path.is_file():
+        return path
+    for cand in (path / "policy.pt", path / "checkpoints" / "latest.pt"):
+        if cand.is_file():
+            return cand
+    raise UserError(f"{path}: holds neither policy.pt nor checkpoints/latest.pt "
+                    f"(not a `tprl train` run directory, or no epoch has finished yet)")
+
+
+def load_policy(path: str | Path, expected_obs_size: int | None = None) -> LoadedPolicy:
+    """Load a trained policy from a run directory (its policy.pt, else checkpoints/latest.pt), a policy.pt
+    or a checkpoint file (latest.pt / best.pt). `expected_obs_size` checks it against an env's observation."""
+    file = _resolve(Path(path))
+    try:
+        obj = torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a truncated / foreign file
+        raise UserError(f"{file}: not a readable policy or checkpoint file ({type(exc).__name__}: {exc})") from None
+    rec = obj.get("policy", obj) if isinstance(obj, dict) else None
+    if not isinstance(rec, dict) or rec.get("format") != POLICY_FORMAT:
+        raise UserError(f"{file}: not a tprl policy or checkpoint (no '{POLICY_FORMAT}' record inside)")
+    if rec.get("version") != POLICY_VERSION:
+        raise UserError(f"{file}: policy format version {rec.get('version')!r}, this tprl reads {POLICY_VERSION}")
+    missing = [k for k in _REQUIRED if k not in rec]
+    if missing:
+        raise UserError(f"{file}: policy record lacks {', '.join(missing)}")
+    obs_size = int(rec["obs_size"])
+    if expected_obs_size is not None and obs_size != expected_obs_size:
+        raise UserError(f"{file}: policy takes observations of size {obs_size}, the env gives {expected_obs_size} "
+                        f"(check env.observation of the run: {rec.get('config', {}).get('env', {})})")
+    if rec["activation"] not in _ACTIVATIONS:
+        raise UserError(f"{file}: unknown activation {rec['activation']!r}")
+    net = build_mlp(obs_size, int(rec["n_actions"]), rec["hidden"], rec["activation"])
+    try:
+        net.load_state_dict(rec["state_dict"])
+    except (RuntimeError, KeyError, TypeError) as exc:
+        raise UserError(f"{file}: weights do not fit a {obs_size}-{rec['hidden']}-{rec['n_actions']} MLP "
+                        f"({str(exc).splitlines()[0]})") from None
+    net.eval()
+    return LoadedPolicy(net=net, algo=str(rec["algo"]), variant=str(rec["variant"]), scenario=str(rec["scenario"]),
+                        obs_size=obs_size, rule_names=list(rec["rule_names"]), epoch=int(rec.get("epoch", -1)),
+                        config=dict(rec.get("config", {})), path=file,
+                        meta={k: v for k, v in rec.items() if k not in ("state_dict", "config")})

@@ -1,0 +1,224 @@
+"""PPO trainer (TorchRL: ProbabilisticActor with a categorical head, ValueOperator, GAE, ClipPPOLoss).
+
+The paper's setup (Spinning Up PPO): policy MLP 64-32 tanh, value MLP of the same sizes, policy lr 1e-3 and value
+lr 3e-4 (one Adam with two parameter groups = two optimisers, the nets share no parameters), 80 gradient steps
+per epoch on minibatches of 46 drawn from the epoch's batch, clip 0.2, gamma 0.99, GAE lambda 0.97, 20000
+SIMULATION steps per epoch, advantages normalised over the batch, optional KL early stop (target_kl: once the
+full-batch approximate KL exceeds 1.5 x target_kl the epoch's policy steps stop and the value net keeps going).
+
+Sample accounting: one env step is one sample; for tprl / tprl-mean it spans N simulation steps, so an epoch has
+ceil(20000 / N) samples (67 for N = 300); for no-skip / period-skip an env step is one simulation step (20000
+samples). GAE discounts by `ppo.gamma` per SAMPLE: for tprl that is one decision, the discounting inside the
+period already happened in the env (`env.period_gamma`), so it is gamma, not gamma^N.
+
+Several egos: independent PPO with shared parameters. The same nets act for every agent of the group; GAE runs
+per agent; only agent-steps that are alive and active (departed, laps not done) enter the loss.
+
+Reads top to bottom: env -> models -> collector -> loss -> optimiser -> logger -> loop. The epoch's minibatch
+buffer is rebuilt each epoch (PPO is on-policy).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers import SamplerWithoutReplacement
+from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from tprl_sumo.agents.config import TrainConfig
+from tprl_sumo.agents.policy import N_ACTIONS, build_mlp, policy_record
+from tprl_sumo.agents.run import (Counters, EnvHandle, MetricsLog, PolicyTimer, Progress, RunDir, atomic_torch_save,
+                                  build_env, checkpoint, episode_metrics, epoch_seed, finish_epoch, flat_samples,
+                                  is_improvement, restore_rng, seed_everything, summary_line)
+
+__all__ = ["train_ppo", "make_actor"]
+
+
+def make_actor(net: torch.nn.Module, spec: Any, group: str | None = None) -> ProbabilisticActor:
+    """Categorical policy over the logits of `net`; keys at the root, or under `group` for the multi-agent env."""
+    def k(name: str):
+        return name if group is None else (group, name)
+
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=[k("observation")], out_keys=[k("logits")]),
+        in_keys={"logits": k("logits")},
+        out_keys=[k("action")],
+        spec=spec,
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+        log_prob_key=k("action_log_prob"),
+    )
+
+
+def approx_kl(policy_net: torch.nn.Module, batch) -> float:
+    """Spinning Up's approximate KL, mean(log pi_old - log pi), over the whole epoch batch."""
+    with torch.no_grad():
+        dist = torch.distributions.Categorical(logits=policy_net(batch["observation"]))
+        return float((batch["action_log_prob"] - dist.log_prob(batch["action"])).mean())
+
+
+def train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any]:
+    """Train PPO into `run` (fresh when `ckpt` is None, else continuing after `ckpt["epoch"]`)."""
+    c, r = cfg.ppo, cfg.run
+    seed_everything(r.seed)
+
+    # ---- env: one SUMO per worker; epochs start with a reset seeded from (seed, epoch)
+    envh: EnvHandle = build_env(cfg)
+    torch.set_num_threads(r.torch_threads)
+    frames = envh.frames_per_epoch(r.steps_per_epoch)
+    g = envh.group
+
+    # ---- models: policy logits MLP and value MLP, both obs -> 64 -> 32 (tanh)
+    policy_net = build_mlp(envh.obs_size, N_ACTIONS, c.hidden, c.activation)
+    value_net = build_mlp(envh.obs_size, 1, c.value_hidden, c.activation)
+    actor = make_actor(policy_net, envh.collection_action_spec, g)  # acts in the env (group keys)
+    critic = ValueOperator(value_net, in_keys=[envh.key("observation")], out_keys=[envh.key("state_value")])
+    loss_actor = make_actor(policy_net, envh.action_spec)  # the same nets on flat samples
+    loss_critic = ValueOperator(value_net, in_keys=["observation"])
+
+    # ---- collector: one batch = one epoch of env steps
+    collector = Collector(envh.env, actor, frames_per_batch=frames, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    batches = iter(collector)
+
+    # ---- loss: GAE per agent on the collected batch, clipped PPO on flat samples
+    gae = GAE(gamma=c.gamma, lmbda=c.gae_lambda, value_network=critic, average_gae=False)
+    gae.set_keys(reward=envh.key("reward"), done=envh.key("done"), terminated=envh.key("terminated"),
+                 value=envh.key("state_value"), advantage=envh.key("advantage"),
+                 value_target=envh.key("value_target"))
+    loss_module = ClipPPOLoss(loss_actor, loss_critic, clip_epsilon=c.clip, entropy_coeff=c.entropy_coeff,
+                              critic_coeff=1.0, loss_critic_type="l2", normalize_advantage=False)
+
+    # ---- optimiser: Spinning Up's two Adams as two parameter groups
+    optim = torch.optim.Adam([{"params": policy_net.parameters(), "lr": c.policy_lr},
+                              {"params": value_net.parameters(), "lr": c.value_lr}])
+
+    # ---- logger and run state (resume: weights, optimiser, counters, then the RNG states last)
+    log = MetricsLog(run, envh.rule_names, r.tensorboard)
+    counters = Counters()
+    if ckpt is not None:
+        policy_net.load_state_dict(ckpt["modules"]["policy"])
+        value_net.load_state_dict(ckpt["modules"]["value"])
+        optim.load_state_dict(ckpt["modules"]["optim"])
+        counters = Counters.from_state(ckpt["counters"])
+        restore_rng(ckpt["rng"])
+    log.truncate(counters.epoch)
+
+    def record() -> dict[str, Any]:
+        return policy_record(policy_net, algo="ppo", variant=cfg.env.variant, scenario=envh.scenario_name,
+                             obs_size=envh.obs_size, rule_names=envh.rule_names, hidden=c.hidden,
+                             activation=c.activation, epoch=counters.epoch, config=cfg.to_dict())
+
+    def state() -> dict[str, Any]:
+        return checkpoint(counters=counters, config=cfg, policy=record(),
+                          modules={"policy": policy_net.state_dict(), "value": value_net.state_dict(),
+                                   "optim": optim.state_dict()})
+
+    if ckpt is None:
+        atomic_torch_save(state(), run.latest)  # epoch 0: resumable from the very start
+    progress = Progress(r.progress, total=r.epochs * frames * envh.sim_per_env_step, initial=counters.sim_steps, envh=envh)
+    policy_time = PolicyTimer(actor)
+    reward_key = ("next",) + ((g, "reward") if g else ("reward",))
+
+    try:
+        # ---- loop
+        while counters.epoch < r.epochs:
+            epoch = counters.epoch + 1
+            t_epoch = time.perf_counter()
+            progress.new_epoch(epoch)
+
+            # collect one epoch from a fresh, seeded reset
+            envh.meter.env_s, policy_time.s = 0.0, 0.0
+            collector.set_seed(epoch_seed(r.seed, epoch))
+            collector.reset()
+            data = next(batches).clone()
+            t_collect = time.perf_counter() - t_epoch
+            stats = episode_metrics(data, envh)
+
+            # advantages (GAE per agent, on the learner's reward scale)
+            t_update = time.perf_counter()
+            if r.reward_scale != 1.0:
+                data.set(reward_key, data.get(reward_key) * r.reward_scale)
+            with torch.no_grad():
+                gae(data)
+            samples = flat_samples(data, envh, ["observation", "action", "action_log_prob", "advantage",
+                                                "value_target"])
+            n = samples.numel()
+            if c.normalize_advantage and n > 1:
+                adv = samples["advantage"]
+                samples.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
+
+            # update: train_iters gradient steps on minibatches of the epoch's samples
+            sums = {"loss_policy": 0.0, "loss_value": 0.0, "entropy": 0.0, "clip_fraction": 0.0}
+            policy_steps, stop_policy = 0, n == 0
+            if n:
+                rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(drop_last=True),
+                                  batch_size=min(c.minibatch, n))
+                rb.extend(samples)
+                for _ in range(c.train_iters):
+                    if (c.target_kl > 0 and not stop_policy
+                            and approx_kl(policy_net, samples) > 1.5 * c.target_kl):
+                        stop_policy = True  # Spinning Up: no more policy steps this epoch; value goes on
+                    out = loss_module(rb.sample())
+                    loss = out["loss_critic"]
+                    if not stop_policy:
+                        loss = loss + out["loss_objective"] + out["loss_entropy"]
+                        policy_steps += 1
+                        sums["loss_policy"] += out["loss_objective"].item()
+                        sums["entropy"] += out["entropy"].item()
+                        sums["clip_fraction"] += out["clip_fraction"].item()
+                    sums["loss_value"] += out["loss_critic"].item()
+                    optim.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if c.max_grad_norm > 0:
+                        torch.nn.utils.clip_grad_norm_(policy_net.parameters(), c.max_grad_norm)
+                        torch.nn.utils.clip_grad_norm_(value_net.parameters(), c.max_grad_norm)
+                    optim.step()
+                    counters.grad_steps += 1
+            collector.update_policy_weights_()
+            kl = approx_kl(policy_net, samples) if n else float("nan")
+            t_update = time.perf_counter() - t_update
+
+            # log and checkpoint
+            counters.epoch = epoch
+            counters.sim_steps += stats["epoch_sim_steps"]
+            counters.env_steps += data.numel()
+            counters.episodes += stats["episodes"]
+            t_epoch = time.perf_counter() - t_epoch
+            counters.wall_s += t_epoch
+            ps = max(policy_steps, 1)
+            row = {
+                "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
+                "episodes_total": counters.episodes,
+                **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
+                "loss_policy": sums["loss_policy"] / ps if policy_steps else math.nan,
+                "loss_value": sums["loss_value"] / c.train_iters if n else math.nan,
+                "entropy": sums["entropy"] / ps if policy_steps else math.nan,
+                "clip_fraction": sums["clip_fraction"] / ps if policy_steps else math.nan,
+                "kl": kl, "policy_steps": policy_steps, "grad_steps": counters.grad_steps,
+                "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
+                "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
+            }
+            improved = is_improvement(counters, stats["ep_return"])
+            finish_epoch(run, log, row, state(), improved)
+            if progress.bar is not None:
+                progress.bar.write(summary_line(row, envh.rule_names))
+
+        # ---- final policy
+        atomic_torch_save(record(), run.policy)
+    finally:
+        progress.close()
+        log.close()
+        collector.shutdown()
+        envh.close()
+    return {"run_dir": str(run.root), "epochs": counters.epoch, "sim_steps": counters.sim_steps,
+            "best_return": counters.best_return, "policy": str(run.policy),
+            "last": log.read()[-1] if counters.epoch else {}}

@@ -1,0 +1,140 @@
+"""`tprl replay export|play|video`: `register(subparsers)` adds the commands to the `tprl` parser.
+
+Handlers raise `UserError` for bad input (the CLI prints it and exits with status 2). `main(argv)` runs the
+replay commands alone (`python -m tprl_sumo.replay.cli ...`) with the same error mapping.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from tprl_sumo.errors import UserError
+from tprl_sumo.replay import bundle_play as bp
+
+__all__ = ["register", "main"]
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from tprl_sumo.replay.export import export_bundle
+
+    res = export_bundle(args.run_dir, args.out, episode=args.episode, net=args.net, force=args.force)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"bundle {res['bundle']}: {res['scenario']}, {res['steps']} steps "
+              f"(t = {res['time_s'][0]:g} .. {res['time_s'][1]:g} s), {len(res['vehicles'])} vehicles, "
+              f"{res['events']} timeline events (from {res['timeline_from'] or 'no trace/events'}), "
+              f"{res['bytes'] / 1e6:.1f} MB in {res['seconds']:.2f} s")
+        print(f"  source: {res['source']}")
+        print(f"  play:   tprl replay play {res['bundle']}   (or: python {Path(res['bundle']) / 'play.py'})")
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from tprl_sumo.replay.play import play
+
+    print(play(args.bundle, screenshot=args.screenshot, at=args.at, begin=args.begin, end=args.end,
+               speed=args.speed, window_size=args.window_size, track=args.track, keep_open=args.keep_open,
+               quiet=args.quiet))
+    return 0
+
+
+def cmd_video(args: argparse.Namespace) -> int:
+    from tprl_sumo.replay.video import render_video
+
+    res = render_video(args.bundle, args.out, fps=args.fps, speed=args.speed, size=args.size, begin=args.begin,
+                       end=args.end, progress=not (args.no_progress or args.json))
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"video {res['video']}: {res['frames']} frames {res['size'][0]}x{res['size'][1]} at {res['fps']:g} "
+              f"fps ({res['video_s']:g} s, one frame every {res['steps_per_frame']} steps = "
+              f"x{res['playback_speed']:g} real time), rendered at {res['frames_per_s']} frames/s")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add `replay` with its actions export, play, video to a `tprl` subparsers object."""
+    rp = subparsers.add_parser("replay", help="export recorded runs as sumo-gui replays; play them; render videos")
+    sub = rp.add_subparsers(dest="replay_command", metavar="ACTION")
+    sub.required = True
+
+    e = sub.add_parser("export", help="write a self-contained replay bundle of a recorded run",
+                       description="RUN_DIR: a recording (steps.csv + meta.json), an evaluation dir (recording/ "
+                                   "inside) or a training run (episodes/epoch_<K>/). trace.csv, events.json, "
+                                   "plans.json and metrics.json are taken from beside the recording or one "
+                                   "level above it.")
+    e.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    e.add_argument("--out", type=Path, required=True, metavar="BUNDLE", help="bundle directory to create")
+    e.add_argument("--episode", type=_nonneg_int, default=None, metavar="K",
+                   help="training runs: the episode recorded at epoch K (default: the latest)")
+    e.add_argument("--net", type=Path, default=None, help="net file, if the one named in meta.json moved")
+    e.add_argument("--force", action="store_true", help="replace an existing BUNDLE")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("play", help="replay a bundle in sumo-gui (or write a screenshot at a time)",
+                       description="Needs an X display; without one run it as `xvfb-run -a tprl replay play ...`.")
+    p.add_argument("bundle", type=Path, metavar="BUNDLE")
+    bp.add_play_arguments(p)
+    p.set_defaults(func=cmd_play)
+
+    v = sub.add_parser("video", help="render a bundle as a top-down video (.mp4 or .gif), no display needed")
+    v.add_argument("bundle", type=Path, metavar="BUNDLE")
+    v.add_argument("--out", type=Path, required=True, metavar="FILE", help="FILE.mp4 or FILE.gif")
+    v.add_argument("--fps", type=_positive, default=None, help="frames per second (default: mp4 25, gif 10)")
+    v.add_argument("--speed", type=_positive, default=1.0,
+                   help="playback speed, x real time (default 1): one frame every "
+                        "round(speed / (fps * step_length)) simulation steps")
+    v.add_argument("--size", default=None, metavar="WxH", help="frame size [px] (default: mp4 1280x720, gif 640x360)")
+    v.add_argument("--begin", type=float, default=None, metavar="T", help="start at T [s]")
+    v.add_argument("--end", type=float, default=None, metavar="T", help="stop at T [s]")
+    v.add_argument("--no-progress", action="store_true")
+    v.add_argument("--json", action="store_true", help="print one JSON object")
+    v.set_defaults(func=cmd_video)
+    return rp
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run `replay ...` alone, with the `tprl` error mapping (UserError -> message, exit status 2)."""
+    parser = argparse.ArgumentParser(prog="tprl")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    register(sub)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"tprl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tprl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

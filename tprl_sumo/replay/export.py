@@ -20,6 +20,7 @@ none), `timeline.json` (ego status change points + events), `plans.json` (if rec
 
 from __future__ import annotations
 
+import bisect
 import csv
 import json
 import os
@@ -308,7 +309,10 @@ def _status_from_events(events: dict[str, list[dict[str, Any]]], ego: str, steps
     def step_of(ev: dict[str, Any]) -> int:
         if "step" in ev:
             return int(ev["step"])
-        i = min(range(len(times)), key=lambda k: abs(times[k] - float(ev["time"])))
+        t = float(ev["time"])
+        i = min(bisect.bisect_left(times, t), len(times) - 1)
+        if i > 0 and t - times[i - 1] < times[i] - t:
+            i -= 1
         return steps[i]
 
     viol: dict[int, set[str]] = {}

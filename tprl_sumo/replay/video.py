@@ -299,6 +299,12 @@ class _Scene:
         w, h = self.canvas.get_width_height()
         img = Image.frombytes("RGBA", (w, h), bytes(self.canvas.buffer_rgba()))
         draw = ImageDraw.Draw(img)
+        if len(frame) > 1:  # vehicle ids beside the boxes (several egos share a colour)
+            for vid, pose in frame.items():
+                px, py = self.ax.transData.transform((pose.x, pose.y))
+                off = 0.45 * float(b.vehicles[vid]["length"]) * self.px_per_m
+                draw.text((px + off, h - py - off - self.line_px), vid, font=self.font_small,
+                          fill=(40, 40, 40, 255))
         x, y = self.text_x, self.text_y
         draw.text((x, y), f"t = {t:8.2f} s   step {step}   x{self.speed:g} real time", font=self.font,
                   fill=(25, 25, 25, 255))

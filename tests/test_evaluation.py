@@ -77,3 +77,58 @@ def test_evaluate_bad_inputs(tmp_path: Path, capsys) -> None:
     assert main(["evaluate", "keep", "--out", str(tmp_path / "z"), "--laps", "0"]) == 2
     assert not (tmp_path / "z").exists()
     assert main(["report", str(tmp_path / "nothing_here"), "--out", str(tmp_path / "r")]) == 2
+
+
+OVAL = ROOT / "scenarios" / "oval_train.toml"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """A real (tiny) TPRL PPO training run on the oval."""
+    run = tmp_path_factory.mktemp("pipeline") / "run"
+    assert main(["train", "--scenario", str(OVAL), "--algo", "ppo", "--variant", "tprl", "--seed", "0",
+                 "--epochs", "1", "--steps-per-epoch", "1500", "--out", str(run), "--no-progress"]) == 0
+    return run
+
+
+def test_train_evaluate_report_pipeline(tiny_run: Path, tmp_path: Path) -> None:
+    ev = tmp_path / "eval"
+    assert main(["evaluate", str(tiny_run), "--scenario", str(OVAL), "--laps", "1", "--out", str(ev)]) == 0
+    m = json.loads((ev / "metrics.json").read_text())
+    info = json.loads((ev / "eval.json").read_text())
+    assert m["laps_completed"] == 1 and info["policy"]["kind"] == "learned" and info["variant"] == "tprl"
+    # a tprl policy decides once per period: commands only at multiples of N simulation steps after the start
+    import csv
+
+    with (ev / "trace.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh)]
+    steps = [int(r["step"]) for r in rows if r["accepted"] != ""]
+    assert steps, "the policy commanded something"
+    assert all((s - steps[0]) % 300 == 0 for s in steps)
+    rep = tmp_path / "report"
+    assert main(["report", str(tiny_run), str(ev), "--out", str(rep)]) == 0
+    for f in ("training_return.png", "training_rules.png", "test_metrics.png", "results.md"):
+        assert (rep / f).is_file(), f
+    assert "| ppo | tprl | 1 |" in (rep / "results.md").read_text()
+
+
+def test_checkpoint_with_another_observation_size(tiny_run: Path, tmp_path: Path, capsys) -> None:
+    import torch
+
+    rec = torch.load(tiny_run / "policy.pt", weights_only=True)
+    inner = rec.get("policy", rec)
+    inner["obs_size"] = 11
+    bad = tmp_path / "policy_other_obs.pt"
+    torch.save(rec, bad)
+    assert main(["evaluate", str(bad), "--scenario", str(OVAL), "--laps", "1", "--out", str(tmp_path / "e")]) == 2
+    assert str(bad) in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+
+
+def test_scenario_without_the_policys_rules(tiny_run: Path, tmp_path: Path, capsys) -> None:
+    text = OVAL.read_text().replace('name = "R1"', 'name = "KeepRight"')
+    sc = tmp_path / "renamed_rules.toml"
+    sc.write_text(text.replace('net = "oval"', 'net = "oval"'))
+    assert main(["evaluate", str(tiny_run), "--scenario", str(sc), "--laps", "1", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "missing: ['R1']" in err

@@ -274,8 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=cmd_evaluate)
 
     from tprl_sumo.agents.cli import register as register_train
+    from tprl_sumo.replay.cli import register as register_replay
 
     register_train(sub)
+    register_replay(sub)
 
     rp = sub.add_parser("report", help="figures and a markdown table from training runs and evaluations")
     rp.add_argument("dirs", nargs="+", help="training run and/or evaluation directories (or folders of them)")

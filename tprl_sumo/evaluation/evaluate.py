@@ -26,7 +26,7 @@ from typing import Any
 from tqdm import tqdm
 
 from tprl_sumo import scenario as scenario_mod
-from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv
+from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv, observation_size
 from tprl_sumo.errors import UserError
 from tprl_sumo.evaluation.metrics import METRIC_KEYS, compute_metrics
 from tprl_sumo.planning.driver import PlannerDriver
@@ -81,6 +81,10 @@ class _Learned(_Controller):
         env_cfg = p.config.get("env", {})
         self.variant = p.variant
         self.observation = env_cfg.get("observation", "paper")
+        expected = observation_size(EnvConfig(observation=self.observation, k_nearest=self.k_nearest))
+        if p.obs_size != expected:
+            raise UserError(f"{p.path}: the policy takes observations of size {p.obs_size}, but its "
+                            f"'{self.observation}' observation has {expected} values in this version")
         rules = [r.name for r in scenario.rules]
         missing = [r for r in p.rule_names if r not in rules]
         if missing:

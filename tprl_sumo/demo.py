@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,10 +54,10 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     rep_dir, bundle = out / "report", out / "replay"
 
     t = _step(f"1/4 training TPRL PPO on the oval: {cfg.epochs} epochs x {cfg.steps_per_epoch} simulation steps")
-    config = TrainConfig()
-    config.run.algo, config.run.seed, config.run.epochs = "ppo", cfg.seed, cfg.epochs
-    config.run.steps_per_epoch = cfg.steps_per_epoch
-    config.env.scenario, config.env.variant = cfg.train_scenario, "tprl"
+    base = TrainConfig()
+    config = replace(base, run=replace(base.run, algo="ppo", seed=cfg.seed, epochs=cfg.epochs,
+                                       steps_per_epoch=cfg.steps_per_epoch),
+                     env=replace(base.env, scenario=cfg.train_scenario, variant="tprl"))
     resume = (run_dir / "checkpoints" / "latest.pt").is_file()
     if not (run_dir / "policy.pt").is_file() or resume:
         summary = train(config, run_dir, resume=resume)

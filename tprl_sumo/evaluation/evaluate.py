@@ -14,7 +14,6 @@ meta.json, scenario.toml: what `tprl replay export` reads).
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -23,17 +22,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv, observation_size
+from tprl_sumo.envs.episode import run_episode
 from tprl_sumo.errors import UserError
 from tprl_sumo.evaluation.metrics import METRIC_KEYS, compute_metrics
 from tprl_sumo.planning.driver import PlannerDriver
 from tprl_sumo.planning.policies import KeepPolicy, RulePolicy
-from tprl_sumo.rules import KNOWN_ATOMS
 from tprl_sumo.scenario import Scenario
-from tprl_sumo.sim.recording import Recorder
 
 __all__ = ["evaluate", "BASELINES"]
 
@@ -112,46 +108,6 @@ def _controller(policy: str, scenario: Scenario) -> _Controller:
     return _Learned(path, scenario)
 
 
-class _Tracer:
-    """Collects the per-step trace rows, lap finish times and events while the env runs."""
-
-    def __init__(self, rules: list[str], laps: int | None) -> None:
-        self.rules = rules
-        self.laps = laps
-        self.rows: list[dict[str, Any]] = []
-        self.finish_time: dict[str, float] = {}
-
-    def __call__(self, env: TPRLParallelEnv, step_rewards: dict) -> None:
-        world = env.world
-        assert world is not None
-        step = world.session.step_count
-        t = round(world.time, 6)
-        for a in env.possible_agents:
-            st = world.states[a]
-            sr = step_rewards.get(a)
-            if sr is None:
-                continue
-            drv = env.driver(a)
-            cmd = env.commands_this_step.get(a)
-            row: dict[str, Any] = {
-                "step": step, "time": t, "ego": a, "x": round(st.x, 5), "y": round(st.y, 5), "s": round(st.s, 5),
-                "d": round(st.d, 5), "lane": st.lane, "speed": round(st.speed, 5),
-                "command": "", "accepted": "", "refusal": "",
-                "executing": int(bool(getattr(drv, "world", None) is not None and drv.executing)),
-                "emergency_brake": int(bool(getattr(getattr(drv, "brake", None), "active", False))),
-            }
-            if cmd is not None and cmd[1] is not None:
-                row["command"], row["accepted"] = cmd[0], int(bool(cmd[1]))
-                row["refusal"] = "" if cmd[1] else cmd[2]
-            for atom in sorted(KNOWN_ATOMS):
-                row[f"label_{atom}"] = int(bool(sr.labels.get(atom, False)))
-            for r in self.rules:
-                row[f"violated_{r}"] = int(r in sr.violated)
-            self.rows.append(row)
-            if self.laps is not None and a not in self.finish_time and st.laps >= self.laps:
-                self.finish_time[a] = world.time
-
-
 def evaluate(
     policy: str,
     scenario_path: str | Path,
@@ -189,78 +145,11 @@ def _run(ctl: _Controller, sc: Scenario, tmp: Path, progress: bool) -> dict[str,
     rules = [r.name for r in sc.rules]
     cfg = EnvConfig(variant=ctl.variant, observation=ctl.observation, k_nearest=ctl.k_nearest,
                     ego_driver=ctl.ego_driver)
-    rec_dir = tmp / "recording"
-    rec_dir.mkdir()
-    env = TPRLParallelEnv(sc, cfg, fcd_file=str(rec_dir / "fcd.xml"))
-    recorder = Recorder(rec_dir)
-    tracer = _Tracer(rules, sc.episode.ego_laps)
-    env.listeners.append(recorder)
-    env.step_hooks.append(tracer)
-    total = sc.episode.max_time
-    try:
-        obs, _ = env.reset(seed=sc.seed)
-        world = env.world
-        assert world is not None
-        with tqdm(total=total, unit="sim s", disable=not progress, leave=False,
-                  desc=f"evaluate {ctl.name or ctl.info.get('policy', '')}",
-                  bar_format="{desc}: {bar}| {n:.0f}/{total_fmt} sim s [{elapsed}<{remaining}]") as bar:
-            last = world.time
-            while env.agents:
-                actions = {a: ctl.act(env, a, obs[a]) for a in env.agents}
-                obs, *_ = env.step(actions)
-                if world.time - last >= 1.0:
-                    bar.update(world.time - last)
-                    last = world.time
-        book = env.rule_book
-        assert book is not None
-        egos = [v.id for v in sc.egos]
-        laps_done = sum(min(world.states[a].laps, sc.episode.ego_laps or world.states[a].laps) for a in egos)
-        ends = []
-        for a in egos:
-            st = world.states[a]
-            start = st.departed_at if st.departed_at is not None else world.time
-            ends.append(tracer.finish_time.get(a, world.time) - start)
-        metrics = compute_metrics(tracer.rows, rules, laps_completed=laps_done, time_cost_s=max(ends),
-                                  collisions=len(world.collisions), sim_steps=world.session.step_count)
-        assert tuple(metrics) == METRIC_KEYS
-        _write_outputs(tmp, env, ctl, sc, tracer, book, metrics, recorder)
-        return metrics
-    finally:
-        env.close()
-
-
-def _write_outputs(tmp: Path, env: TPRLParallelEnv, ctl: _Controller, sc: Scenario, tracer: _Tracer, book,
-                   metrics: dict, recorder: Recorder) -> None:
-    world = env.world
-    assert world is not None
-    if tracer.rows:
-        with (tmp / "trace.csv").open("w", newline="") as fh:
-            cols = list(tracer.rows[0])
-            w = csv.writer(fh)
-            w.writerow(cols)
-            w.writerows([r[c] for c in cols] for r in tracer.rows)
-    commands, brakes, plans = [], [], []
-    per_ego = {}
-    for a in env.possible_agents:
-        drv = env.driver(a)
-        for e in getattr(drv, "events", []):
-            item = {"time": round(e.time, 4), "ego": a, "kind": e.kind, "detail": e.detail}
-            (brakes if e.kind == "emergency_brake" else commands).append(item)
-        for t0, traj in getattr(drv, "plans", []):
-            plans.append({"ego": a, "time": round(t0, 4), "t": [round(float(x), 4) for x in traj.t],
-                          "x": [round(float(x), 5) for x in traj.x], "y": [round(float(x), 5) for x in traj.y]})
-        st = world.states[a]
-        per_ego[a] = {"laps": st.laps, "departed_at_s": st.departed_at,
-                      "finished_at_s": tracer.finish_time.get(a),
-                      "driver": drv.stats() if hasattr(drv, "stats") else {"driver": "sumo"}}
-    events = {
-        "violations": [{"ego": e.ego, "rule": e.rule, "step": e.step, "time": round(e.time, 4)}
-                       for e in book.events()],
-        "commands": commands,
-        "emergency_brakes": brakes,
-    }
-    (tmp / "events.json").write_text(json.dumps(events, indent=1))
-    (tmp / "plans.json").write_text(json.dumps(plans))
+    ep = run_episode(sc, cfg, ctl.act, tmp, seed=sc.seed, progress=progress,
+                     desc=f"evaluate {ctl.name or ctl.info.get('policy', '')}", meta={"evaluation": ctl.info})
+    metrics = compute_metrics(ep.trace, rules, laps_completed=ep.laps_completed, time_cost_s=ep.time_cost_s,
+                              collisions=ep.collisions, sim_steps=ep.sim_steps)
+    assert tuple(metrics) == METRIC_KEYS
     (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2))
     info = {
         "policy": ctl.info,
@@ -270,9 +159,9 @@ def _write_outputs(tmp: Path, env: TPRLParallelEnv, ctl: _Controller, sc: Scenar
         "laps": sc.episode.ego_laps,
         "variant": ctl.variant,
         "ego_driver": ctl.ego_driver,
-        "rule_compliance_by_ego": book.compliance(),
-        "egos": per_ego,
+        "rule_compliance_by_ego": ep.compliance,
+        "egos": ep.per_ego,
         "notes": "emergency_brakes counts our planner's brake; with the sumo baseline there is none (0).",
     }
     (tmp / "eval.json").write_text(json.dumps(info, indent=2))
-    recorder.write(world, {"evaluation": ctl.info})
+    return metrics

@@ -1,0 +1,162 @@
+"""One recorded episode of the env with a given action function: the per-step trace and the recording.
+
+Used by `tprl evaluate` (frozen policies and baselines) and by training runs that record an episode every K
+epochs. OUT gets:
+
+- recording/: steps.csv, fcd.xml, meta.json, scenario.toml (what `tprl replay export` reads);
+- trace.csv: per simulation step and ego: position, lane, speed, command / accepted / refusal reason (at the
+  step a command was given), executing, emergency_brake (active), every label `label_<atom>` and rule verdict
+  `violated_<rule>`;
+- events.json: {"violations": [...], "commands": [...], "emergency_brakes": [...]};
+- plans.json: every accepted lane-change trajectory (rear axle, t/x/y).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from tqdm import tqdm
+
+from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv
+from tprl_sumo.rules import KNOWN_ATOMS
+from tprl_sumo.scenario import Scenario
+from tprl_sumo.sim.recording import Recorder
+
+__all__ = ["StepTracer", "EpisodeResult", "run_episode"]
+
+ActFn = Callable[[TPRLParallelEnv, str, Any], int]
+
+
+class StepTracer:
+    """Collects the per-step trace rows, lap finish times and events while the env runs."""
+
+    def __init__(self, rules: list[str], laps: int | None) -> None:
+        self.rules = rules
+        self.laps = laps
+        self.rows: list[dict[str, Any]] = []
+        self.finish_time: dict[str, float] = {}
+
+    def __call__(self, env: TPRLParallelEnv, step_rewards: dict) -> None:
+        world = env.world
+        assert world is not None
+        step = world.session.step_count
+        t = round(world.time, 6)
+        for a in env.possible_agents:
+            st = world.states[a]
+            sr = step_rewards.get(a)
+            if sr is None:
+                continue
+            drv = env.driver(a)
+            cmd = env.commands_this_step.get(a)
+            row: dict[str, Any] = {
+                "step": step, "time": t, "ego": a, "x": round(st.x, 5), "y": round(st.y, 5), "s": round(st.s, 5),
+                "d": round(st.d, 5), "lane": st.lane, "speed": round(st.speed, 5),
+                "command": "", "accepted": "", "refusal": "",
+                "executing": int(bool(getattr(drv, "world", None) is not None and drv.executing)),
+                "emergency_brake": int(bool(getattr(getattr(drv, "brake", None), "active", False))),
+            }
+            if cmd is not None and cmd[1] is not None:
+                row["command"], row["accepted"] = cmd[0], int(bool(cmd[1]))
+                row["refusal"] = "" if cmd[1] else cmd[2]
+            for atom in sorted(KNOWN_ATOMS):
+                row[f"label_{atom}"] = int(bool(sr.labels.get(atom, False)))
+            for r in self.rules:
+                row[f"violated_{r}"] = int(r in sr.violated)
+            self.rows.append(row)
+            if self.laps is not None and a not in self.finish_time and st.laps >= self.laps:
+                self.finish_time[a] = world.time
+
+
+
+@dataclass
+class EpisodeResult:
+    """What an episode produced, beside the files."""
+
+    trace: list[dict[str, Any]]
+    laps_completed: int
+    time_cost_s: float  # [s] from the (last) ego's departure to its last lap (or to the end)
+    collisions: int
+    sim_steps: int
+    compliance: dict[str, dict[str, float]]
+    per_ego: dict[str, Any] = field(default_factory=dict)
+
+
+def run_episode(scenario: Scenario, config: EnvConfig, act: ActFn, out: Path, seed: int | None = None,
+                progress: bool = False, desc: str = "episode", meta: dict | None = None) -> EpisodeResult:
+    """Run one episode with `act(env, agent, obs) -> action` for every agent, recording everything to `out`."""
+    rules = [r.name for r in scenario.rules]
+    rec_dir = out / "recording"
+    rec_dir.mkdir(parents=True, exist_ok=True)
+    env = TPRLParallelEnv(scenario, config, fcd_file=str(rec_dir / "fcd.xml"))
+    recorder = Recorder(rec_dir)
+    tracer = StepTracer(rules, scenario.episode.ego_laps)
+    env.listeners.append(recorder)
+    env.step_hooks.append(tracer)
+    try:
+        obs, _ = env.reset(seed=seed)
+        world = env.world
+        assert world is not None
+        with tqdm(total=scenario.episode.max_time, unit="sim s", disable=not progress, leave=False, desc=desc,
+                  bar_format="{desc}: {bar}| {n:.0f}/{total_fmt} sim s [{elapsed}<{remaining}]") as bar:
+            last = world.time
+            while env.agents:
+                obs, *_ = env.step({a: act(env, a, obs[a]) for a in env.agents})
+                if world.time - last >= 1.0:
+                    bar.update(world.time - last)
+                    last = world.time
+        book = env.rule_book
+        assert book is not None
+        egos = [v.id for v in scenario.egos]
+        laps_target = scenario.episode.ego_laps
+        laps_done = sum(min(world.states[a].laps, laps_target or world.states[a].laps) for a in egos)
+        ends = []
+        for a in egos:
+            st = world.states[a]
+            start = st.departed_at if st.departed_at is not None else world.time
+            ends.append(tracer.finish_time.get(a, world.time) - start)
+        per_ego = _write(out, env, tracer, book, recorder, meta or {})
+        return EpisodeResult(trace=tracer.rows, laps_completed=laps_done, time_cost_s=max(ends),
+                             collisions=len(world.collisions), sim_steps=world.session.step_count,
+                             compliance=book.compliance(), per_ego=per_ego)
+    finally:
+        env.close()
+
+
+def _write(out: Path, env: TPRLParallelEnv, tracer: StepTracer, book, recorder: Recorder,
+           meta: dict) -> dict[str, Any]:
+    world = env.world
+    assert world is not None
+    if tracer.rows:
+        with (out / "trace.csv").open("w", newline="") as fh:
+            cols = list(tracer.rows[0])
+            w = csv.writer(fh)
+            w.writerow(cols)
+            w.writerows([r[c] for c in cols] for r in tracer.rows)
+    commands, brakes, plans = [], [], []
+    per_ego = {}
+    for a in env.possible_agents:
+        drv = env.driver(a)
+        for e in getattr(drv, "events", []):
+            item = {"time": round(e.time, 4), "ego": a, "kind": e.kind, "detail": e.detail}
+            (brakes if e.kind == "emergency_brake" else commands).append(item)
+        for t0, traj in getattr(drv, "plans", []):
+            plans.append({"ego": a, "time": round(t0, 4), "t": [round(float(x), 4) for x in traj.t],
+                          "x": [round(float(x), 5) for x in traj.x], "y": [round(float(x), 5) for x in traj.y]})
+        st = world.states[a]
+        per_ego[a] = {"laps": st.laps, "departed_at_s": st.departed_at,
+                      "finished_at_s": tracer.finish_time.get(a),
+                      "driver": drv.stats() if hasattr(drv, "stats") else {"driver": "sumo"}}
+    events = {
+        "violations": [{"ego": e.ego, "rule": e.rule, "step": e.step, "time": round(e.time, 4)}
+                       for e in book.events()],
+        "commands": commands,
+        "emergency_brakes": brakes,
+    }
+    (out / "events.json").write_text(json.dumps(events, indent=1))
+    (out / "plans.json").write_text(json.dumps(plans))
+    recorder.write(world, meta)
+    return per_ego

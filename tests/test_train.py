@@ -218,6 +218,31 @@ def test_docs_list_every_config_field():
         assert set(docs) == {f for f in cls.__dataclass_fields__}, f"[{name}] field without a docstring"
 
 
+def test_egos_in_two_groups_are_refused_before_the_run_dir(tmp_path, capsys):
+    text = TWO_EGOS.read_text().replace('"ego_0"', '"car_0"').replace('"ego_1"', '"bus_1"')
+    (tmp_path / "groups.toml").write_text(text.replace('name = "oval_two_egos"', 'name = "groups"'))
+    out = tmp_path / "run"
+    assert main(["train", "--scenario", str(tmp_path / "groups.toml"), "--out", str(out), *TINY]) == 2
+    assert "form the groups ['bus', 'car']" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_failed_start_leaves_no_run_dir_and_no_open_simulation(tmp_path, monkeypatch):
+    import tprl_sumo.agents.ppo as ppo
+
+    class Broken:
+        def __init__(self, *a, **k):
+            raise RuntimeError("collector exploded")
+
+    with monkeypatch.context() as m:
+        m.setattr(ppo, "Collector", Broken)
+        with pytest.raises(RuntimeError, match="exploded"):
+            train(tiny_config(), tmp_path / "run")
+    assert not (tmp_path / "run").exists()  # nothing half-made to refuse or resume
+    train(tiny_config(**{"run.epochs": 1}), tmp_path / "run")  # the env of the failed start was closed
+    assert len(rows(tmp_path / "run")) == 1
+
+
 # ------------------------------------------------------------------------------------ sample accounting
 def test_frames_per_epoch():
     def handle(sim_per_step: int, workers: int = 1) -> EnvHandle:
@@ -311,7 +336,6 @@ def _active_samples(sc, n_steps: int) -> int:
     return sum(1 for k in range(n_steps) for v in sc.egos if t0 + k * n * dt > v.depart_time)
 
 
-@pytest.mark.skipif(not TWO_EGOS.exists(), reason="scenarios/oval_two_egos.toml not there yet")
 def test_multiagent_ppo_on_two_egos(tmp_path):
     sc = scenario_mod.load(TWO_EGOS)
     assert [v.id for v in sc.egos] == ["ego_0", "ego_1"]

@@ -17,6 +17,7 @@ Reads top to bottom: env -> models -> collector -> buffer -> loss -> optimiser -
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from typing import Any
@@ -39,11 +40,18 @@ __all__ = ["train_ddqn"]
 
 def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any]:
     """Train Double DQN into `run` (fresh when `ckpt` is None, else continuing after `ckpt["epoch"]`)."""
+    with contextlib.ExitStack() as cleanup:  # closes what was opened, also on errors and Ctrl-C
+        return _train_ddqn(cfg, run, ckpt, cleanup)
+
+
+def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
+                cleanup: contextlib.ExitStack) -> dict[str, Any]:
     d, r = cfg.ddqn, cfg.run
     seed_everything(r.seed)
 
     # ---- env
     envh: EnvHandle = build_env(cfg)
+    cleanup.callback(envh.close)
     torch.set_num_threads(r.torch_threads)
     g = envh.group
     frames = envh.frames_per_epoch(r.steps_per_epoch)
@@ -67,6 +75,7 @@ def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, An
     # ---- collector: one batch = one chunk
     collector = Collector(envh.env, policy, frames_per_batch=chunk, total_frames=-1,
                           auto_register_policy_transforms=False)
+    cleanup.callback(collector.shutdown)
     batches = iter(collector)
 
     # ---- buffer: uniform replay of flat transitions
@@ -84,6 +93,7 @@ def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, An
 
     # ---- logger and run state (resume: weights, target, optimiser, epsilon, buffer, then RNG states last)
     log = MetricsLog(run, envh.rule_names, r.tensorboard)
+    cleanup.callback(log.close)
     counters = Counters()
     if ckpt is not None:
         m = ckpt["modules"]
@@ -110,89 +120,85 @@ def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, An
 
     if ckpt is None:
         atomic_torch_save(state(), run.latest)
-    progress = Progress(r.progress, total=r.epochs * n_chunks * chunk * envh.sim_per_env_step, initial=counters.sim_steps, envh=envh)
+    progress = Progress(r.progress, total=r.epochs * n_chunks * chunk * envh.sim_per_env_step,
+                        initial=counters.sim_steps, envh=envh)
+    cleanup.callback(progress.close)
     policy_time = PolicyTimer(policy)
 
-    try:
-        # ---- loop
-        while counters.epoch < r.epochs:
-            epoch = counters.epoch + 1
-            t_epoch = time.perf_counter()
-            progress.new_epoch(epoch)
-            envh.meter.env_s, policy_time.s = 0.0, 0.0
-            t_collect = t_update = 0.0
-            td_sum, q_sum, n_upd = 0.0, 0.0, 0
+    # ---- loop
+    while counters.epoch < r.epochs:
+        epoch = counters.epoch + 1
+        t_epoch = time.perf_counter()
+        progress.new_epoch(epoch)
+        envh.meter.env_s, policy_time.s = 0.0, 0.0
+        t_collect = t_update = 0.0
+        td_sum, q_sum, n_upd = 0.0, 0.0, 0
 
-            collector.set_seed(epoch_seed(r.seed, epoch))
-            collector.reset()
-            parts = []
-            for _ in range(n_chunks):
-                # collect one chunk, store its transitions, anneal epsilon
-                t0 = time.perf_counter()
-                data = next(batches).clone()
-                parts.append(data)
-                t_collect += time.perf_counter() - t0
-                t0 = time.perf_counter()
-                trans = flat_samples(data, envh, ["observation", "action"],
-                                     next_keys=("observation", "reward", "done", "terminated"))
-                if r.reward_scale != 1.0:
-                    trans.set(("next", "reward"), trans.get(("next", "reward")) * r.reward_scale)
-                if trans.numel():
-                    buffer.extend(trans)
-                egreedy.step(data.numel())
+        collector.set_seed(epoch_seed(r.seed, epoch))
+        collector.reset()
+        parts = []
+        for _ in range(n_chunks):
+            # collect one chunk, store its transitions, anneal epsilon
+            t0 = time.perf_counter()
+            data = next(batches).clone()
+            parts.append(data)
+            t_collect += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            trans = flat_samples(data, envh, ["observation", "action"],
+                                 next_keys=("observation", "reward", "done", "terminated"))
+            if r.reward_scale != 1.0:
+                trans.set(("next", "reward"), trans.get(("next", "reward")) * r.reward_scale)
+            if trans.numel():
+                buffer.extend(trans)
+            egreedy.step(data.numel())
 
-                # gradient steps on replayed minibatches
-                if len(buffer) >= max(d.learning_starts, 1):
-                    for _ in range(math.ceil(d.updates_per_sample * trans.numel())):
-                        batch = buffer.sample()
-                        loss = loss_module(batch)["loss"]
-                        optim.zero_grad(set_to_none=True)
-                        loss.backward()
-                        if d.max_grad_norm > 0:
-                            torch.nn.utils.clip_grad_norm_(q_net.parameters(), d.max_grad_norm)
-                        optim.step()
-                        counters.grad_steps += 1
-                        if d.target_update == "soft" or counters.grad_steps % d.hard_update_period == 0:
-                            updater.step()
-                        td_sum += loss.item()
-                        with torch.no_grad():
-                            q_sum += float(q_net(batch["observation"]).max(-1).values.mean())
-                        n_upd += 1
-                collector.update_policy_weights_()
-                t_update += time.perf_counter() - t0
+            # gradient steps on replayed minibatches
+            if len(buffer) >= max(d.learning_starts, 1):
+                for _ in range(math.ceil(d.updates_per_sample * trans.numel())):
+                    batch = buffer.sample()
+                    loss = loss_module(batch)["loss"]
+                    optim.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if d.max_grad_norm > 0:
+                        torch.nn.utils.clip_grad_norm_(q_net.parameters(), d.max_grad_norm)
+                    optim.step()
+                    counters.grad_steps += 1
+                    if d.target_update == "soft" or counters.grad_steps % d.hard_update_period == 0:
+                        updater.step()
+                    td_sum += loss.item()
+                    with torch.no_grad():
+                        q_sum += float(q_net(batch["observation"]).max(-1).values.mean())
+                    n_upd += 1
+            collector.update_policy_weights_()
+            t_update += time.perf_counter() - t0
 
-            data = torch.cat(parts, dim=data.ndim - 1)
-            stats = episode_metrics(data, envh)
+        data = torch.cat(parts, dim=data.ndim - 1)
+        stats = episode_metrics(data, envh)
 
-            # log and checkpoint
-            counters.epoch = epoch
-            counters.sim_steps += stats["epoch_sim_steps"]
-            counters.env_steps += data.numel()
-            counters.episodes += stats["episodes"]
-            t_epoch = time.perf_counter() - t_epoch
-            counters.wall_s += t_epoch
-            row = {
-                "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
-                "episodes_total": counters.episodes,
-                **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
-                "loss_td": td_sum / n_upd if n_upd else math.nan,
-                "q_mean": q_sum / n_upd if n_upd else math.nan,
-                "epsilon": float(egreedy.eps), "grad_steps": counters.grad_steps,
-                "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
-                "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
-            }
-            improved = is_improvement(counters, stats["ep_return"])
-            finish_epoch(run, log, row, state(), improved)
-            if progress.bar is not None:
-                progress.bar.write(summary_line(row, envh.rule_names))
+        # log and checkpoint
+        counters.epoch = epoch
+        counters.sim_steps += stats["epoch_sim_steps"]
+        counters.env_steps += data.numel()
+        counters.episodes += stats["episodes"]
+        t_epoch = time.perf_counter() - t_epoch
+        counters.wall_s += t_epoch
+        row = {
+            "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
+            "episodes_total": counters.episodes,
+            **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
+            "loss_td": td_sum / n_upd if n_upd else math.nan,
+            "q_mean": q_sum / n_upd if n_upd else math.nan,
+            "epsilon": float(egreedy.eps), "grad_steps": counters.grad_steps,
+            "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
+            "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
+        }
+        improved = is_improvement(counters, stats["ep_return"])
+        finish_epoch(run, log, row, state(), improved)
+        if progress.bar is not None:
+            progress.bar.write(summary_line(row, envh.rule_names))
 
-        # ---- final policy
-        atomic_torch_save(record(), run.policy)
-    finally:
-        progress.close()
-        log.close()
-        collector.shutdown()
-        envh.close()
+    # ---- final policy
+    atomic_torch_save(record(), run.policy)
     return {"run_dir": str(run.root), "epochs": counters.epoch, "sim_steps": counters.sim_steps,
             "best_return": counters.best_return, "policy": str(run.policy),
             "last": log.read()[-1] if counters.epoch else {}}

@@ -20,6 +20,7 @@ buffer is rebuilt each epoch (PPO is on-policy).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from typing import Any
@@ -67,11 +68,18 @@ def approx_kl(policy_net: torch.nn.Module, batch) -> float:
 
 def train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any]:
     """Train PPO into `run` (fresh when `ckpt` is None, else continuing after `ckpt["epoch"]`)."""
+    with contextlib.ExitStack() as cleanup:  # closes what was opened, also on errors and Ctrl-C
+        return _train_ppo(cfg, run, ckpt, cleanup)
+
+
+def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
+               cleanup: contextlib.ExitStack) -> dict[str, Any]:
     c, r = cfg.ppo, cfg.run
     seed_everything(r.seed)
 
     # ---- env: one SUMO per worker; epochs start with a reset seeded from (seed, epoch)
     envh: EnvHandle = build_env(cfg)
+    cleanup.callback(envh.close)
     torch.set_num_threads(r.torch_threads)
     frames = envh.frames_per_epoch(r.steps_per_epoch)
     g = envh.group
@@ -87,6 +95,7 @@ def train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any
     # ---- collector: one batch = one epoch of env steps
     collector = Collector(envh.env, actor, frames_per_batch=frames, total_frames=-1,
                           auto_register_policy_transforms=False)
+    cleanup.callback(collector.shutdown)
     batches = iter(collector)
 
     # ---- loss: GAE per agent on the collected batch, clipped PPO on flat samples
@@ -103,6 +112,7 @@ def train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any
 
     # ---- logger and run state (resume: weights, optimiser, counters, then the RNG states last)
     log = MetricsLog(run, envh.rule_names, r.tensorboard)
+    cleanup.callback(log.close)
     counters = Counters()
     if ckpt is not None:
         policy_net.load_state_dict(ckpt["modules"]["policy"])
@@ -124,101 +134,97 @@ def train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any
 
     if ckpt is None:
         atomic_torch_save(state(), run.latest)  # epoch 0: resumable from the very start
-    progress = Progress(r.progress, total=r.epochs * frames * envh.sim_per_env_step, initial=counters.sim_steps, envh=envh)
+    progress = Progress(r.progress, total=r.epochs * frames * envh.sim_per_env_step,
+                        initial=counters.sim_steps, envh=envh)
+    cleanup.callback(progress.close)
     policy_time = PolicyTimer(actor)
     reward_key = ("next",) + ((g, "reward") if g else ("reward",))
 
-    try:
-        # ---- loop
-        while counters.epoch < r.epochs:
-            epoch = counters.epoch + 1
-            t_epoch = time.perf_counter()
-            progress.new_epoch(epoch)
+    # ---- loop
+    while counters.epoch < r.epochs:
+        epoch = counters.epoch + 1
+        t_epoch = time.perf_counter()
+        progress.new_epoch(epoch)
 
-            # collect one epoch from a fresh, seeded reset
-            envh.meter.env_s, policy_time.s = 0.0, 0.0
-            collector.set_seed(epoch_seed(r.seed, epoch))
-            collector.reset()
-            data = next(batches).clone()
-            t_collect = time.perf_counter() - t_epoch
-            stats = episode_metrics(data, envh)
+        # collect one epoch from a fresh, seeded reset
+        envh.meter.env_s, policy_time.s = 0.0, 0.0
+        collector.set_seed(epoch_seed(r.seed, epoch))
+        collector.reset()
+        data = next(batches).clone()
+        t_collect = time.perf_counter() - t_epoch
+        stats = episode_metrics(data, envh)
 
-            # advantages (GAE per agent, on the learner's reward scale)
-            t_update = time.perf_counter()
-            if r.reward_scale != 1.0:
-                data.set(reward_key, data.get(reward_key) * r.reward_scale)
-            with torch.no_grad():
-                gae(data)
-            samples = flat_samples(data, envh, ["observation", "action", "action_log_prob", "advantage",
-                                                "value_target"])
-            n = samples.numel()
-            if c.normalize_advantage and n > 1:
-                adv = samples["advantage"]
-                samples.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
+        # advantages (GAE per agent, on the learner's reward scale)
+        t_update = time.perf_counter()
+        if r.reward_scale != 1.0:
+            data.set(reward_key, data.get(reward_key) * r.reward_scale)
+        with torch.no_grad():
+            gae(data)
+        samples = flat_samples(data, envh, ["observation", "action", "action_log_prob", "advantage",
+                                            "value_target"])
+        n = samples.numel()
+        if c.normalize_advantage and n > 1:
+            adv = samples["advantage"]
+            samples.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
 
-            # update: train_iters gradient steps on minibatches of the epoch's samples
-            sums = {"loss_policy": 0.0, "loss_value": 0.0, "entropy": 0.0, "clip_fraction": 0.0}
-            policy_steps, stop_policy = 0, n == 0
-            if n:
-                rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(drop_last=True),
-                                  batch_size=min(c.minibatch, n))
-                rb.extend(samples)
-                for _ in range(c.train_iters):
-                    if (c.target_kl > 0 and not stop_policy
-                            and approx_kl(policy_net, samples) > 1.5 * c.target_kl):
-                        stop_policy = True  # Spinning Up: no more policy steps this epoch; value goes on
-                    out = loss_module(rb.sample())
-                    loss = out["loss_critic"]
-                    if not stop_policy:
-                        loss = loss + out["loss_objective"] + out["loss_entropy"]
-                        policy_steps += 1
-                        sums["loss_policy"] += out["loss_objective"].item()
-                        sums["entropy"] += out["entropy"].item()
-                        sums["clip_fraction"] += out["clip_fraction"].item()
-                    sums["loss_value"] += out["loss_critic"].item()
-                    optim.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if c.max_grad_norm > 0:
-                        torch.nn.utils.clip_grad_norm_(policy_net.parameters(), c.max_grad_norm)
-                        torch.nn.utils.clip_grad_norm_(value_net.parameters(), c.max_grad_norm)
-                    optim.step()
-                    counters.grad_steps += 1
-            collector.update_policy_weights_()
-            kl = approx_kl(policy_net, samples) if n else float("nan")
-            t_update = time.perf_counter() - t_update
+        # update: train_iters gradient steps on minibatches of the epoch's samples
+        sums = {"loss_policy": 0.0, "loss_value": 0.0, "entropy": 0.0, "clip_fraction": 0.0}
+        policy_steps, stop_policy = 0, n == 0
+        if n:
+            rb = ReplayBuffer(storage=LazyTensorStorage(n), sampler=SamplerWithoutReplacement(drop_last=True),
+                              batch_size=min(c.minibatch, n))
+            rb.extend(samples)
+            for _ in range(c.train_iters):
+                if (c.target_kl > 0 and not stop_policy
+                        and approx_kl(policy_net, samples) > 1.5 * c.target_kl):
+                    stop_policy = True  # Spinning Up: no more policy steps this epoch; value goes on
+                out = loss_module(rb.sample())
+                loss = out["loss_critic"]
+                if not stop_policy:
+                    loss = loss + out["loss_objective"] + out["loss_entropy"]
+                    policy_steps += 1
+                    sums["loss_policy"] += out["loss_objective"].item()
+                    sums["entropy"] += out["entropy"].item()
+                    sums["clip_fraction"] += out["clip_fraction"].item()
+                sums["loss_value"] += out["loss_critic"].item()
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                if c.max_grad_norm > 0:
+                    torch.nn.utils.clip_grad_norm_(policy_net.parameters(), c.max_grad_norm)
+                    torch.nn.utils.clip_grad_norm_(value_net.parameters(), c.max_grad_norm)
+                optim.step()
+                counters.grad_steps += 1
+        collector.update_policy_weights_()
+        kl = approx_kl(policy_net, samples) if n else float("nan")
+        t_update = time.perf_counter() - t_update
 
-            # log and checkpoint
-            counters.epoch = epoch
-            counters.sim_steps += stats["epoch_sim_steps"]
-            counters.env_steps += data.numel()
-            counters.episodes += stats["episodes"]
-            t_epoch = time.perf_counter() - t_epoch
-            counters.wall_s += t_epoch
-            ps = max(policy_steps, 1)
-            row = {
-                "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
-                "episodes_total": counters.episodes,
-                **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
-                "loss_policy": sums["loss_policy"] / ps if policy_steps else math.nan,
-                "loss_value": sums["loss_value"] / c.train_iters if n else math.nan,
-                "entropy": sums["entropy"] / ps if policy_steps else math.nan,
-                "clip_fraction": sums["clip_fraction"] / ps if policy_steps else math.nan,
-                "kl": kl, "policy_steps": policy_steps, "grad_steps": counters.grad_steps,
-                "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
-                "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
-            }
-            improved = is_improvement(counters, stats["ep_return"])
-            finish_epoch(run, log, row, state(), improved)
-            if progress.bar is not None:
-                progress.bar.write(summary_line(row, envh.rule_names))
+        # log and checkpoint
+        counters.epoch = epoch
+        counters.sim_steps += stats["epoch_sim_steps"]
+        counters.env_steps += data.numel()
+        counters.episodes += stats["episodes"]
+        t_epoch = time.perf_counter() - t_epoch
+        counters.wall_s += t_epoch
+        ps = max(policy_steps, 1)
+        row = {
+            "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
+            "episodes_total": counters.episodes,
+            **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
+            "loss_policy": sums["loss_policy"] / ps if policy_steps else math.nan,
+            "loss_value": sums["loss_value"] / c.train_iters if n else math.nan,
+            "entropy": sums["entropy"] / ps if policy_steps else math.nan,
+            "clip_fraction": sums["clip_fraction"] / ps if policy_steps else math.nan,
+            "kl": kl, "policy_steps": policy_steps, "grad_steps": counters.grad_steps,
+            "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
+            "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
+        }
+        improved = is_improvement(counters, stats["ep_return"])
+        finish_epoch(run, log, row, state(), improved)
+        if progress.bar is not None:
+            progress.bar.write(summary_line(row, envh.rule_names))
 
-        # ---- final policy
-        atomic_torch_save(record(), run.policy)
-    finally:
-        progress.close()
-        log.close()
-        collector.shutdown()
-        envh.close()
+    # ---- final policy
+    atomic_torch_save(record(), run.policy)
     return {"run_dir": str(run.root), "epochs": counters.epoch, "sim_steps": counters.sim_steps,
             "best_return": counters.best_return, "policy": str(run.policy),
             "last": log.read()[-1] if counters.epoch else {}}

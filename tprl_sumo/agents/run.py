@@ -123,6 +123,18 @@ class RunDir:
     def tb(self) -> Path:
         return self.root / "tb"
 
+    def remove_unstarted(self, keep_root: bool) -> None:
+        """Remove what `prepare` created for a new run that never wrote a checkpoint."""
+        import shutil
+
+        for p in (self.config, self.metrics):
+            p.unlink(missing_ok=True)
+        for d in (self.tb, self.checkpoints):
+            shutil.rmtree(d, ignore_errors=True)
+        if not keep_root:
+            with contextlib.suppress(OSError):
+                self.root.rmdir()
+
     # --------------------------------------------------------------------------------------------- setup
     @classmethod
     def prepare(cls, out: str | Path, config: TrainConfig, resume: bool) -> tuple["RunDir", dict | None]:
@@ -458,6 +470,10 @@ def check_scenario(cfg: TrainConfig):
     sc = scenario_mod.load(path)
     if not sc.egos:
         raise UserError(f"env.scenario: {path} has no ego vehicle to train")
+    prefixes = sorted({v.id.rsplit("_", 1)[0] for v in sc.egos})  # how PettingZooWrapper groups agents
+    if len(sc.egos) > 1 and len(prefixes) != 1:
+        raise UserError(f"env.scenario: the egos of {path} form the groups {prefixes}; the shared-weight "
+                        f"trainer needs one group (ids <prefix>_<i>, e.g. ego_0, ego_1)")
     return sc
 
 
@@ -476,24 +492,31 @@ def build_env(cfg: TrainConfig) -> EnvHandle:
         overrides["max_time"] = e.max_episode_time
     n_agents = len(sc.egos)
     rule_names = [r.name for r in sc.rules]
-    with workers_ignore_sigint():
-        if n_agents == 1:
-            base = make_torchrl_env(sc, workers=e.workers, **overrides)
-            group = None
-        else:
-            if e.workers > 1:
-                base = ParallelEnv(e.workers, _MultiAgentFactory(sc, overrides))
+    base: EnvBase | None = None
+    try:
+        with workers_ignore_sigint():
+            if n_agents == 1:
+                base = make_torchrl_env(sc, workers=e.workers, **overrides)
+                group = None
             else:
-                base = make_multiagent_env(sc, **overrides)
-            groups = list(base.group_map) if hasattr(base, "group_map") else _groups_of(base)
-            if len(groups) != 1:
-                raise UserError(f"env.scenario: the egos of {path} form groups {groups}; the shared-weight trainer "
-                                f"needs one group (name them <prefix>_<i>)")
-            group = groups[0]
-        meter = StepMeter()
-        env = TransformedEnv(base, meter)
-        if isinstance(base, ParallelEnv) and base.is_closed:
-            base.start()  # start the workers now, while SIGINT is ignored
+                if e.workers > 1:
+                    base = ParallelEnv(e.workers, _MultiAgentFactory(sc, overrides))
+                else:
+                    base = make_multiagent_env(sc, **overrides)
+                groups = _groups_of(base)  # (not `group_map`: a ParallelEnv forwards attributes to its workers)
+                if len(groups) != 1:
+                    raise UserError(f"env.scenario: the egos of {path} form the groups {groups}; the "
+                                    f"shared-weight trainer needs one group")
+                group = groups[0]
+            meter = StepMeter()
+            env = TransformedEnv(base, meter)
+            if isinstance(base, ParallelEnv) and base.is_closed:
+                base.start()  # start the workers now, while SIGINT is ignored
+    except BaseException:
+        if base is not None:
+            with contextlib.suppress(Exception):
+                base.close(raise_if_closed=False)
+        raise
     variant = e.variant
     return EnvHandle(env=env, meter=meter, group=group, n_agents=n_agents, workers=e.workers,
                      obs_size=observation_size(EnvConfig(observation=e.observation)), rule_names=rule_names,
@@ -502,7 +525,7 @@ def build_env(cfg: TrainConfig) -> EnvHandle:
 
 
 def _groups_of(env: EnvBase) -> list[str]:
-    """Agent groups of a batched multi-agent env (the nested keys of its action spec)."""
+    """Agent groups of a (batched) multi-agent env: the top-level keys of its action spec."""
     return [k for k in env.full_action_spec.keys() if isinstance(k, str)]
 
 
@@ -658,16 +681,22 @@ def train(config: TrainConfig, out: str | Path, resume: bool = False) -> dict[st
     KeyboardInterrupt after closing the envs; checkpoints/latest.pt (the last finished epoch) resumes the run."""
     config.validate()
     check_scenario(config)  # before the run dir is created: a bad scenario leaves nothing behind
+    existed = Path(out).exists()
     run, ckpt = RunDir.prepare(out, config, resume)
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its per-buffer INFO lines would drown the bar
-    with termination_as_interrupt():
-        if config.run.algo == "ppo":
-            from tprl_sumo.agents.ppo import train_ppo
+    try:
+        with termination_as_interrupt():
+            if config.run.algo == "ppo":
+                from tprl_sumo.agents.ppo import train_ppo
 
-            return train_ppo(config, run, ckpt)
-        from tprl_sumo.agents.ddqn import train_ddqn
+                return train_ppo(config, run, ckpt)
+            from tprl_sumo.agents.ddqn import train_ddqn
 
-        return train_ddqn(config, run, ckpt)
+            return train_ddqn(config, run, ckpt)
+    except BaseException:
+        if ckpt is None and not run.latest.exists():
+            run.remove_unstarted(existed)  # failed before the first checkpoint: leave no half-made run behind
+        raise
 
 
 @dataclass

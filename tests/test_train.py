@@ -89,6 +89,25 @@ def test_cli_end_to_end_writes_the_run_dir(tmp_path):
     assert latest["epoch"] == 2 and latest["config"] == cfg.to_dict()
 
 
+def test_tensorboard_events_only_when_installed(tmp_path):
+    import importlib.util
+
+    train(tiny_config(**{"run.tensorboard": True, "run.epochs": 1}), tmp_path / "r")
+    events = list((tmp_path / "r" / "tb").glob("events.out.tfevents.*"))
+    if importlib.util.find_spec("tensorboard") is None:
+        assert not (tmp_path / "r" / "tb").exists()  # optional dependency: silently skipped
+        return
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    assert len(events) == 1
+    acc = EventAccumulator(str(tmp_path / "r" / "tb"))
+    acc.Reload()
+    assert {"charts/ep_return", "charts/ep_R1", "losses/kl", "time/time_epoch_s"} <= set(acc.Tags()["scalars"])
+    (row,) = rows(tmp_path / "r")
+    (ev,) = acc.Scalars("charts/reward_per_ksim")
+    assert ev.step == int(row["sim_steps"]) and ev.value == pytest.approx(float(row["reward_per_ksim"]))
+
+
 def test_same_seed_same_run_other_seed_other_run(tmp_path):
     train(tiny_config(), tmp_path / "a")
     train(tiny_config(), tmp_path / "b")
@@ -307,6 +326,28 @@ def test_episode_metrics_of_a_known_batch():
     assert m["ep_len_sim"] == 900.0 and m["epoch_sim_steps"] == 1200
     assert m["samples"] == 6 and m["refusals"] == 2
     assert m["reward_per_ksim"] == pytest.approx((-10 - 30) / 2 / 1200 * 1000)
+
+
+def test_acting_policy_matches_the_loss_actor():
+    """The collector's SampleCategorical samples from, and logs the log-prob of, the loss's ProbabilisticActor."""
+    from torchrl.data import Categorical
+
+    from tprl_sumo.agents.policy import build_mlp
+    from tprl_sumo.agents.ppo import SampleCategorical, make_actor
+
+    torch.manual_seed(0)
+    net = build_mlp(5, 3, [64, 32], "tanh")
+    with torch.no_grad():
+        net[-1].bias.copy_(torch.tensor([1.0, 0.0, -1.0]))  # distinct action probabilities
+    obs = torch.randn(4, 5).repeat(5000, 1)  # 4 observations x 5000 draws
+    td = SampleCategorical(net, "ego")(TensorDict({"ego": {"observation": obs}}, batch_size=[]))
+    loss_actor = make_actor(net, Categorical(n=3, shape=(), dtype=torch.int64))
+    with torch.no_grad():
+        dist = loss_actor.get_dist(TensorDict({"observation": obs}, batch_size=[obs.shape[0]]))
+    assert torch.allclose(td["ego", "action_log_prob"], dist.log_prob(td["ego", "action"]), atol=1e-6)
+    probs = dist.probs[:4]
+    freq = torch.stack([torch.bincount(td["ego", "action"][i::4], minlength=3) / 5000.0 for i in range(4)])
+    assert torch.allclose(freq, probs, atol=0.03)  # 5000 draws: sd of a frequency <= 0.007
 
 
 # ------------------------------------------------------------------------------------------ other paths

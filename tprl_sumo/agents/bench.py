@@ -26,11 +26,11 @@ def bench_train(scenario: str = "scenarios/oval_train.toml", variant: str = "tpr
     """Time `epochs` PPO epochs (numbers are means per epoch) plus an env-internal split over
     `env_split_steps` env steps. Returns `collect_sim_steps_per_s`, `update_s_per_epoch`, `epoch_s` and a
     `breakdown` (seconds per epoch) — see the module docstring."""
-    from tprl_sumo.agents.cli import _scenario_path
+    from tprl_sumo.agents.cli import resolve_scenario_path
     from tprl_sumo.agents.config import TrainConfig
     from tprl_sumo.agents.run import MetricsLog, RunDir, train
 
-    path = _scenario_path(scenario)
+    path = resolve_scenario_path(scenario)
     cfg = TrainConfig().with_overrides({
         "env.scenario": str(path), "env.variant": variant, "env.workers": workers, "run.seed": seed,
         "run.epochs": epochs, "run.steps_per_epoch": steps_per_epoch, "run.progress": False,

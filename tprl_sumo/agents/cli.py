@@ -15,7 +15,7 @@ from typing import Any
 from tprl_sumo.agents.config import ALGOS, VARIANTS, TrainConfig, load_config, parse_value
 from tprl_sumo.errors import UserError
 
-__all__ = ["register", "register_bench", "config_from_args", "cmd_train", "cmd_bench_train"]
+__all__ = ["register", "register_bench", "config_from_args", "resolve_scenario_path", "cmd_train", "cmd_bench_train", "main"]
 
 #: flag -> dotted config key
 FLAG_KEYS = {
@@ -103,11 +103,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     pairs.update(_parse_set(args.set))
     cfg = base.with_overrides(pairs, source="command line") if pairs else base.validate()
     if not args.resume or "env.scenario" in pairs:
-        cfg = cfg.with_overrides({"env.scenario": str(_scenario_path(cfg.env.scenario))})
+        cfg = cfg.with_overrides({"env.scenario": str(resolve_scenario_path(cfg.env.scenario))})
     return cfg
 
 
-def _scenario_path(text: str) -> Path:
+def resolve_scenario_path(text: str) -> Path:
     """Absolute scenario path: as given from the working directory, else relative to the repository (so the
     default `scenarios/oval_train.toml` works from anywhere)."""
     from tprl_sumo.scenario import SCENARIOS_DIR

@@ -73,7 +73,7 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     q_actor = QValueActor(q_net, in_keys=["observation"], spec=envh.action_spec)
 
     # ---- collector: one batch = one chunk
-    collector = Collector(envh.env, policy, frames_per_batch=chunk, total_frames=-1,
+    collector = Collector(envh.env, policy, frames_per_batch=chunk, total_frames=-1, track_traj_ids=False,
                           auto_register_policy_transforms=False)
     cleanup.callback(collector.shutdown)
     batches = iter(collector)

@@ -15,7 +15,8 @@ Several egos: independent PPO with shared parameters. The same nets act for ever
 per agent; only agent-steps that are alive and active (departed, laps not done) enter the loss.
 
 Reads top to bottom: env -> models -> collector -> loss -> optimiser -> logger -> loop. The epoch's minibatch
-buffer is rebuilt each epoch (PPO is on-policy).
+buffer is rebuilt each epoch (PPO is on-policy). The collector acts through `SampleCategorical`, the same
+categorical distribution over the same logits as the loss's ProbabilisticActor, at half the cost per call.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import time
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
@@ -40,7 +41,7 @@ from tprl_sumo.agents.run import (Counters, EnvHandle, MetricsLog, PolicyTimer, 
                                   build_env, checkpoint, episode_metrics, epoch_seed, finish_epoch, flat_samples,
                                   is_improvement, restore_rng, seed_everything, summary_line)
 
-__all__ = ["train_ppo", "make_actor"]
+__all__ = ["train_ppo", "make_actor", "SampleCategorical"]
 
 
 def make_actor(net: torch.nn.Module, spec: Any, group: str | None = None) -> ProbabilisticActor:
@@ -57,6 +58,31 @@ def make_actor(net: torch.nn.Module, spec: Any, group: str | None = None) -> Pro
         return_log_prob=True,
         log_prob_key=k("action_log_prob"),
     )
+
+
+class SampleCategorical(TensorDictModuleBase):
+    """The collector's acting policy: logits of `net` -> a sampled action and its log-probability.
+
+    The same distribution as `make_actor`'s ProbabilisticActor (which the loss uses) without its per-call
+    overhead: about half of the policy time per env step, which counts for no-skip's 20000 env steps an epoch.
+    """
+
+    def __init__(self, net: torch.nn.Module, group: str | None = None) -> None:
+        super().__init__()
+        self.net = net
+        k = (lambda n: n) if group is None else (lambda n: (group, n))
+        self.in_keys = [k("observation")]
+        self.out_keys = [k("logits"), k("action"), k("action_log_prob")]
+
+    def forward(self, tensordict):
+        with torch.no_grad():
+            logits = self.net(tensordict.get(self.in_keys[0]))
+            logp = torch.log_softmax(logits, dim=-1)
+            action = torch.multinomial(logp.reshape(-1, logp.shape[-1]).exp(), 1).reshape(logp.shape[:-1])
+            tensordict.set(self.out_keys[0], logits)
+            tensordict.set(self.out_keys[1], action)
+            tensordict.set(self.out_keys[2], logp.gather(-1, action.unsqueeze(-1)).squeeze(-1))
+        return tensordict
 
 
 def approx_kl(policy_net: torch.nn.Module, batch) -> float:
@@ -87,13 +113,13 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     # ---- models: policy logits MLP and value MLP, both obs -> 64 -> 32 (tanh)
     policy_net = build_mlp(envh.obs_size, N_ACTIONS, c.hidden, c.activation)
     value_net = build_mlp(envh.obs_size, 1, c.value_hidden, c.activation)
-    actor = make_actor(policy_net, envh.collection_action_spec, g)  # acts in the env (group keys)
+    actor = SampleCategorical(policy_net, g)  # acts in the env (group keys)
     critic = ValueOperator(value_net, in_keys=[envh.key("observation")], out_keys=[envh.key("state_value")])
     loss_actor = make_actor(policy_net, envh.action_spec)  # the same nets on flat samples
     loss_critic = ValueOperator(value_net, in_keys=["observation"])
 
     # ---- collector: one batch = one epoch of env steps
-    collector = Collector(envh.env, actor, frames_per_batch=frames, total_frames=-1,
+    collector = Collector(envh.env, actor, frames_per_batch=frames, total_frames=-1, track_traj_ids=False,
                           auto_register_policy_transforms=False)
     cleanup.callback(collector.shutdown)
     batches = iter(collector)

@@ -23,7 +23,7 @@ from tprl_sumo.planning.hybrid_astar import HybridAStar, PlannerConfig, PlanResu
 from tprl_sumo.planning.mpc import MPCConfig, MPCSolution, MPCTracker
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
 from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig, Neighbour
-from tprl_sumo.planning.vehicle import VehicleParams, step_scalar
+from tprl_sumo.planning.vehicle import VehicleParams, footprint_circles, step_scalar
 from tprl_sumo.scenario import VehicleSpec
 from tprl_sumo.sim.drivers import idm_accel, take_control
 from tprl_sumo.sim.observation import relative_to
@@ -257,7 +257,7 @@ class PlannerDriver:
                 d_lo, d_hi = min(d_lo, float(seg.min())), max(d_hi, float(seg.max()))
         neigh = [Neighbour(o.id, r_s, o.d, o.speed, o.spec.length, o.spec.width) for o, r_s, _ in others]
         reason = self.brake.threat(st.speed, self.params.emergency_decel, self.params.length, self.params.width,
-                                   d_lo, d_hi, neigh, self.dt)
+                                   d_lo, d_hi, neigh, self.dt) or self._crossing_threat(now, s_rear)
         was = self.brake.active
         if self.brake.update(now, reason):
             a = -self.params.emergency_decel
@@ -276,6 +276,39 @@ class PlannerDriver:
         return Pose(x + front * math.cos(psi), y + front * math.sin(psi), psi, v)
 
     # ------------------------------------------------------------------------------------------ internals
+    def _crossing_threat(self, now: float, s_rear: float) -> str:
+        """Footprint prediction against every vehicle physically near, each along its own lane (junctions)."""
+        assert self.world is not None
+        bc = self.config.brake
+        me = self.world.states[self.vid]
+        near = [o for o in self.world.others(self.vid)
+                if (o.x - me.x) ** 2 + (o.y - me.y) ** 2 < bc.predict_range * bc.predict_range]
+        if not near:
+            return ""
+        times = bc.predict_dt * np.arange(1, int(bc.predict_horizon / bc.predict_dt) + 1)
+        v = max(float(self._xyzv[3]), 0.0)
+        if self.trajectory is not None:
+            traj = self.trajectory.sample(now + times)  # rear axle [x, y, psi, v]
+            s_path = None
+        else:
+            d = self.geometry.lane_centre_d(self.lane)
+            s_path = s_rear + v * times
+            xy = self.frame.xy(s_path, np.full(len(times), d))
+            psi = np.asarray(self.frame.heading(s_path + 0.05), dtype=float)
+            traj = np.column_stack([xy, psi, np.full(len(times), v)])
+        ego_c, r_e = footprint_circles(traj, self.params)
+        for o in near:
+            g = o.geometry
+            s_o = o.s + o.speed * times
+            xy_o = g.frame.xy(s_o, np.full(len(times), o.d))
+            psi_o = np.asarray(g.frame.heading(s_o), dtype=float)
+            centre_o = np.column_stack([xy_o, psi_o])
+            other_c, r_o = _box_circles(centre_o, o.spec.length, o.spec.width)
+            why = self.brake.overlap_threat(ego_c, other_c, r_e, r_o, times, v, self.params.emergency_decel, o.id)
+            if why:
+                return why
+        return ""
+
     def _others(self) -> list[tuple]:
         """(state, r_s, r_d) of the other present vehicles within sensing range on the ego's road."""
         assert self.world is not None
@@ -375,6 +408,17 @@ class PlannerDriver:
         xy = self.frame.xy(s, np.full(n, d))
         psi = np.asarray(self.frame.heading(s + 0.05), dtype=float)
         return np.column_stack([xy, psi, np.full(n, v)])
+
+
+def _box_circles(centre_psi: np.ndarray, length: float, width: float, n: int = 3) -> tuple[np.ndarray, float]:
+    """Covering circles of boxes given by their centre and heading (K, 3) -> ((K, n, 2), radius)."""
+    seg = length / n
+    lon = -0.5 * length + seg * (np.arange(n) + 0.5)
+    c, s = np.cos(centre_psi[:, 2]), np.sin(centre_psi[:, 2])
+    out = np.empty((len(centre_psi), n, 2))
+    out[..., 0] = centre_psi[:, 0, None] + c[:, None] * lon
+    out[..., 1] = centre_psi[:, 1, None] + s[:, None] * lon
+    return out, math.hypot(seg / 2.0, width / 2.0)
 
 
 def _wrap(a: float) -> float:

@@ -6,6 +6,10 @@ occupy over the next `corridor_horizon` seconds of its plan, and fires when eith
 - the time to collision (gap / closing speed) is below `ttc` [s], or
 - braking with `emergency_decel` (after one step of reaction) no longer stops the ego within the gap plus the
   leader's own braking distance at `other_decel`.
+A second, geometric check covers traffic that is not ahead on the ego's own route -- crossing or merging at a
+junction, possibly on another pass of the same lap: the ego's footprint predicted along its reference path and
+every nearby vehicle's footprint predicted along its own lane (covering circles, every `predict_dt` over
+`predict_horizon`) must not overlap within the ego's stopping time plus `predict_slack`.
 While it fires, full braking overrides the MPC; it releases when no condition holds for `release_steps` steps.
 Every activation (rising edge) is counted and its time recorded: a test metric of the paper.
 """
@@ -27,6 +31,11 @@ class EmergencyBrakeConfig:
     lateral_margin: float = 0.03  # [m] added to both half-widths in the overlap test
     corridor_horizon: float = 1.0  # [s] how far ahead in the plan the ego's lateral corridor reaches
     release_steps: int = 5  # steps without a trigger before the brake lets go
+    predict_range: float = 2.5  # [m] vehicles closer than this (centres) get the footprint prediction check
+    predict_horizon: float = 2.0  # [s]
+    predict_dt: float = 0.1  # [s]
+    predict_slack: float = 0.5  # [s] added to the stopping time within which a predicted overlap triggers
+    predict_margin: float = 0.02  # [m] added to the circles' radii
 
 
 @dataclass(frozen=True)
@@ -79,6 +88,25 @@ class EmergencyBrake:
             stop_other = o.speed * o.speed / (2.0 * c.other_decel)
             if stop_ego > gap - c.min_gap + stop_other:
                 return f"cannot stop behind {o.vid} (gap {gap:.3f} m)"
+        return ""
+
+    def overlap_threat(self, ego_xy, other_xy, radius_ego: float, radius_other: float, times, speed: float,
+                       decel: float, vid: str) -> str:
+        """Predicted footprint overlap with one vehicle (see the module docstring); '' if none soon enough.
+
+        ego_xy (K, n, 2) and other_xy (K, m, 2): covering-circle centres at `times` (K,) [s from now].
+        """
+        import numpy as np
+
+        c = self.config
+        d2 = np.sum((ego_xy[:, :, None, :] - other_xy[:, None, :, :]) ** 2, axis=-1)
+        reach = radius_ego + radius_other + c.predict_margin
+        hit = np.nonzero((d2 < reach * reach).any(axis=(1, 2)))[0]
+        if not len(hit):
+            return ""
+        t_hit = float(times[hit[0]])
+        if t_hit <= speed / decel + c.predict_slack:
+            return f"predicted overlap with {vid} in {t_hit:.1f} s"
         return ""
 
     def update(self, now: float, reason: str) -> bool:

@@ -15,7 +15,8 @@ from typing import Any
 from tprl_sumo.agents.config import ALGOS, VARIANTS, TrainConfig, load_config, parse_value
 from tprl_sumo.errors import UserError
 
-__all__ = ["register", "register_bench", "config_from_args", "resolve_scenario_path", "cmd_train", "cmd_bench_train", "main"]
+__all__ = ["register", "register_bench", "config_from_args", "resolve_scenario_path", "cmd_train", "cmd_bench_train",
+           "main"]
 
 #: flag -> dotted config key
 FLAG_KEYS = {

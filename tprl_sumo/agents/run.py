@@ -660,8 +660,8 @@ class Progress:
         for i in np.flatnonzero(done.numpy()):
             self.last_return = float(self._ret[i])
             self._ret[i] = 0.0
-        self.bar.update(int(sim.sum().item()))
         self.bar.set_postfix(epoch=self.epoch, ep_return=f"{self.last_return:.1f}", refresh=False)
+        self.bar.update(int(sim.sum().item()))
 
     def new_epoch(self, epoch: int) -> None:
         self.epoch = epoch

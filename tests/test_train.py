@@ -512,3 +512,22 @@ def test_ppo_beats_the_uniform_random_policy(tmp_path):
     assert random_ret < -200.0  # the comparison means something: random really leaves the right lane
     assert learned_ret > random_ret + 0.75 * abs(random_ret)
     assert float(rs[-1]["ep_return"]) > 0.5 * float(rs[0]["ep_return"])  # the training return improved too
+
+
+@pytest.mark.slow
+def test_record_every_k_epochs_writes_replayable_episodes(tmp_path):
+    """run.record_every = 2: greedy episodes of epochs 2 and 4 under RUN_DIR/episodes/, exportable as replays."""
+    from tprl_sumo.cli import main
+
+    run = tmp_path / "run"
+    assert main(["train", "--algo", "ppo", "--variant", "tprl", "--seed", "0", "--epochs", "4",
+                 "--steps-per-epoch", "600", "--max-episode-time", "30", "--set", "run.record_every=2",
+                 "--out", str(run), "--no-progress"]) == 0
+    eps = run / "episodes"
+    assert sorted(p.name for p in eps.iterdir() if p.is_dir()) == ["epoch_2", "epoch_4"]
+    for k in (2, 4):
+        assert (eps / f"epoch_{k}" / "recording" / "steps.csv").is_file()
+        assert (eps / f"epoch_{k}" / "trace.csv").is_file()
+    bundle = tmp_path / "bundle"
+    assert main(["replay", "export", str(run), "--episode", "2", "--out", str(bundle)]) == 0
+    assert (bundle / "replay.sumocfg").is_file()

@@ -77,9 +77,13 @@ class RunSection:
     """show a tqdm progress bar over simulation steps"""
     tensorboard: bool = True
     """also write TensorBoard events to RUN_DIR/tb when the optional `tensorboard` package is installed"""
+    record_every: int = 0
+    """record one greedy episode of the training scenario every K epochs into RUN_DIR/episodes/epoch_<K>/
+    (for `tprl replay export RUN_DIR --episode K`); 0 = never"""
 
     def validate(self) -> None:
         _choice("run.algo", self.algo, ALGOS)
+        _int_range("run.record_every", self.record_every, 0)
         _int_range("run.seed", self.seed, 0, 2**31 - 1)
         _int_range("run.epochs", self.epochs, 1)
         _int_range("run.steps_per_epoch", self.steps_per_epoch, 1)

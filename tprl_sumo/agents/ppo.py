@@ -37,9 +37,10 @@ from torchrl.objectives.value import GAE
 
 from tprl_sumo.agents.config import TrainConfig
 from tprl_sumo.agents.policy import N_ACTIONS, build_mlp, policy_record
-from tprl_sumo.agents.run import (Counters, EnvHandle, MetricsLog, PolicyTimer, Progress, RunDir, atomic_torch_save,
-                                  build_env, checkpoint, episode_metrics, epoch_seed, finish_epoch, flat_samples,
-                                  is_improvement, restore_rng, seed_everything, summary_line)
+from tprl_sumo.agents.run import (Counters, EnvHandle, EpisodeRecorder, MetricsLog, PolicyTimer, Progress, RunDir,
+                                  atomic_torch_save, build_env, checkpoint, episode_metrics, epoch_seed,
+                                  finish_epoch, flat_samples, is_improvement, restore_rng, seed_everything,
+                                  summary_line)
 
 __all__ = ["train_ppo", "make_actor", "SampleCategorical"]
 
@@ -163,6 +164,8 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     progress = Progress(r.progress, total=r.epochs * frames * envh.sim_per_env_step,
                         initial=counters.sim_steps, envh=envh)
     cleanup.callback(progress.close)
+    recorder = EpisodeRecorder(cfg, run)  # a greedy episode every run.record_every epochs, in a child process
+    cleanup.callback(recorder.close)
     policy_time = PolicyTimer(actor)
     reward_key = ("next",) + ((g, "reward") if g else ("reward",))
 
@@ -246,6 +249,7 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
         }
         improved = is_improvement(counters, stats["ep_return"])
         finish_epoch(run, log, row, state(), improved)
+        recorder(epoch)
         if progress.bar is not None:
             progress.bar.write(summary_line(row, envh.rule_names))
 

@@ -25,7 +25,10 @@ import logging
 import math
 import os
 import random
+import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -744,6 +747,50 @@ def finish_epoch(run: RunDir, log: MetricsLog, row: dict[str, Any], ckpt: dict[s
         atomic_torch_save(ckpt, run.latest)
         if improved or not run.best.exists():
             atomic_torch_save(ckpt, run.best)
+
+
+class EpisodeRecorder:
+    """Records a greedy episode of the latest policy every `run.record_every` epochs, in a child process.
+
+    The child runs `tprl evaluate RUN_DIR/checkpoints/latest.pt` on the training scenario (one SUMO per process:
+    the training env keeps this process's libsumo) into RUN_DIR/episodes/epoch_<k>/ (recording/, trace.csv,
+    events.json, plans.json, metrics.json); training goes on meanwhile. `close()` waits for it.
+    """
+
+    def __init__(self, cfg: TrainConfig, run: RunDir) -> None:
+        self.every = cfg.run.record_every
+        self.cfg, self.run = cfg, run
+        self.proc: subprocess.Popen | None = None
+
+    def __call__(self, epoch: int) -> None:
+        if self.every <= 0 or epoch % self.every:
+            return
+        self.close()
+        out = self.run.root / "episodes" / f"epoch_{epoch}"
+        if out.exists():
+            shutil.rmtree(out)  # a recording cut short by an interruption is redone
+        out.parent.mkdir(parents=True, exist_ok=True)
+        snapshot = out.parent / f".epoch_{epoch}.pt"
+        shutil.copyfile(self.run.latest, snapshot)  # latest.pt moves on while the child runs
+        cmd = [sys.executable, "-m", "tprl_sumo.cli", "evaluate", str(snapshot), "--scenario",
+               str(self.cfg.env.scenario), "--laps", str(_scenario_laps(self.cfg.env.scenario)),
+               "--seed", str(epoch_seed(self.cfg.run.seed, epoch)), "--out", str(out), "--json"]
+        log = (out.parent / f"epoch_{epoch}.log").open("w")
+        self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        self._snapshot, self._log = snapshot, log
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.wait()
+            self._log.close()
+            self._snapshot.unlink(missing_ok=True)
+            self.proc = None
+
+
+def _scenario_laps(path: str) -> int:
+    from tprl_sumo import scenario as scenario_mod
+
+    return scenario_mod.load(path).episode.ego_laps or 1
 
 
 def is_improvement(counters: Counters, ep_return: float) -> bool:

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
-from tprl_sumo.errors import UserError
+from tprl_sumo.errors import UserError, exit_status
 
 __all__ = ["main", "build_parser"]
 
@@ -375,14 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"tprl: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("tprl: interrupted", file=sys.stderr)
-        return 130
+    return exit_status(args.func, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

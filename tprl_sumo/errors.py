@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
 
 
 class UserError(Exception):
@@ -30,3 +32,16 @@ class SimulationError(RuntimeError):
 
 class DisplayError(UserError, RuntimeError):
     """A GUI was requested but there is no X display."""
+
+
+def exit_status(fn: Callable[..., Any], *args: Any) -> int:
+    """Run a command function the CLI way: its int result, or 2 with the message for a UserError (no
+    traceback), or 130 on Ctrl-C."""
+    try:
+        return int(fn(*args) or 0)
+    except UserError as exc:
+        print(f"tprl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tprl: interrupted", file=sys.stderr)
+        return 130

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from tprl_sumo.agents.config import ALGOS, VARIANTS, TrainConfig, load_config, parse_value
-from tprl_sumo.errors import UserError
+from tprl_sumo.errors import UserError, exit_status
 
 __all__ = ["register", "register_bench", "config_from_args", "resolve_scenario_path", "cmd_train", "cmd_bench_train",
            "main"]
@@ -159,14 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     bench_sub.required = True
     register_bench(bench_sub)
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"tprl: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("tprl: interrupted", file=sys.stderr)
-        return 130
+    return exit_status(args.func, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

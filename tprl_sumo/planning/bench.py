@@ -41,9 +41,7 @@ def bench_env(scenario: Scenario, steps: int = 20000, repeats: int = 3) -> dict[
     world = World(scenario, {vid: PlannerDriver(policy=RulePolicy()) for vid in egos})
     try:
         for _ in range(repeats):
-            world.reset()
-            while not all(s.present for s in world.states.values()):
-                world.step()
+            world.reset_until_departed()
             t0 = time.perf_counter()
             for _ in range(steps):
                 world.session.step()
@@ -51,9 +49,7 @@ def bench_env(scenario: Scenario, steps: int = 20000, repeats: int = 3) -> dict[
 
             drivers = {vid: PlannerDriver(policy=RulePolicy()) for vid in egos}
             world.drivers.update(drivers)
-            world.reset()
-            while not all(s.present for s in world.states.values()):
-                world.step()
+            world.reset_until_departed()
             sumo_step = _Timed(world.session.traci.simulationStep)
             world.session.traci.simulationStep = sumo_step  # type: ignore[assignment]
             ctl = {vid: _Timed(d.control) for vid, d in drivers.items()}

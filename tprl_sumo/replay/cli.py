@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from tprl_sumo.errors import UserError
+from tprl_sumo.errors import UserError, exit_status
 from tprl_sumo.replay import bundle_play as bp
 
 __all__ = ["register", "main"]
@@ -126,14 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub.required = True
     register(sub)
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"tprl: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("tprl: interrupted", file=sys.stderr)
-        return 130
+    return exit_status(args.func, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

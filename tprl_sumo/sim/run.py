@@ -108,16 +108,12 @@ def bench_sim(scenario: Scenario, steps: int = 20000, repeats: int = 5) -> dict[
     bare, full = [], []
     try:
         for r in range(repeats):
-            world.reset()
-            while not all(s.present for s in world.states.values()):
-                world.step()
+            world.reset_until_departed()
             t0 = time.perf_counter()
             for _ in range(steps):
                 world.session.step()
             bare.append(steps / (time.perf_counter() - t0))
-            world.reset()
-            while not all(s.present for s in world.states.values()):
-                world.step()
+            world.reset_until_departed()
             t0 = time.perf_counter()
             for _ in range(steps):
                 world.step()

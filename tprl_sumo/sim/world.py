@@ -174,6 +174,12 @@ class World:
         self._touching = set()
         self._pending = {}
 
+    def reset_until_departed(self, seed: int | None = None) -> None:
+        """`reset`, then step until every vehicle has departed (the state benchmarks start from)."""
+        self.reset(seed)
+        while not all(s.present for s in self.states.values()):
+            self.step()
+
     def close(self) -> None:
         self.session.close()
 

@@ -33,7 +33,7 @@ from tprl_sumo.errors import UserError
 from tprl_sumo.planning.driver import DriverConfig, PlannerDriver
 from tprl_sumo.rules.reward import RuleBook
 from tprl_sumo.scenario import Scenario
-from tprl_sumo.sim.observation import relative_to
+from tprl_sumo.sim.observation import nearest_vehicles, paper_observation
 from tprl_sumo.sim.world import SumoDriver, World
 
 __all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size"]
@@ -297,23 +297,12 @@ class TPRLParallelEnv(ParallelEnv):
         """The unscaled observation of agent `a` (SI units; see tprl_sumo.sim.observation)."""
         world = self._world
         assert world is not None
-        ego = world.states[a]
-        rng_s = self.config.sensing_range
-        rel = []
-        for o in world.others(a):
-            r = relative_to(ego, o)
-            if r is not None and abs(r[0]) <= rng_s:
-                rel.append((abs(r[0]), r[0], r[1], o.speed - ego.speed))
-        rel.sort()
-        if rel:
-            r_s, r_d = rel[0][1], rel[0][2]
-        else:
-            r_s, r_d = rng_s, 0.0
-        right, left = ego.geometry.lane_bounds(ego.lane)
-        vec = [r_s, r_d, left - ego.d, ego.d - right, ego.speed]
-        if self.config.observation == "extended":
-            for k in range(self.config.k_nearest):
-                vec += list(rel[k][1:]) if k < len(rel) else [rng_s, 0.0, 0.0]
+        cfg = self.config
+        near = nearest_vehicles(world, a, cfg.sensing_range)
+        vec = list(paper_observation(world, a, cfg.sensing_range, near=near).astype(np.float64))
+        if cfg.observation == "extended":
+            for k in range(cfg.k_nearest):
+                vec += list(near[k]) if k < len(near) else [cfg.sensing_range, 0.0, 0.0]
         return np.asarray(vec, dtype=np.float64)
 
     def _info(self, a: str, result) -> dict[str, Any]:

@@ -228,7 +228,7 @@ class PlannerDriver:
         others = self._others()
         cfg = self.config
         # lane-change completion
-        s_rear, d_rear = self.frame.project_point(self._xyzv[0], self._xyzv[1], self._s_rear)
+        s_rear = self.frame.project_point(self._xyzv[0], self._xyzv[1], self._s_rear)[0]
         self._s_rear = s_rear
         if self.trajectory is not None:
             d_goal = self.geometry.lane_centre_d(self.target_lane)
@@ -364,7 +364,7 @@ class PlannerDriver:
             past = times > self.trajectory.t[-1]
             if past.any():  # continue along the target lane centre at the final speed
                 tail = self._lane_ref(float(self.trajectory.s[-1]), self.target_lane, float(self.trajectory.v[-1]),
-                                      int(past.sum()), dt, offset=dt * (times[past][0] - self.trajectory.t[-1]) / dt)
+                                      int(past.sum()), dt, offset=(times[past][0] - self.trajectory.t[-1]) / dt)
                 ref[past] = tail
             return ref
         # lane keeping: car-following (IDM) speed profile on the lane centre, the leader at constant speed

@@ -17,7 +17,7 @@ import numpy as np
 
 from tprl_sumo.sim.world import VehicleState, World
 
-__all__ = ["OBS_NAMES", "relative_to", "relevant_vehicle", "paper_observation"]
+__all__ = ["OBS_NAMES", "relative_to", "nearest_vehicles", "paper_observation"]
 
 OBS_NAMES = ("r_s", "r_d", "d_l", "d_r", "v")
 LOCAL_RANGE = 4.0  # [m] other vehicles closer than this (Euclidean) are also located on the road near the ego
@@ -53,24 +53,24 @@ def relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] |
     return g.frame.signed_gap(ego.s, s_loc), d_loc - ego.d
 
 
-def relevant_vehicle(world: World, vid: str, sensing_range: float = 10.0):
-    """(state, r_s, r_d) of the nearest vehicle by |r_s| within range, or (None, None, None)."""
+def nearest_vehicles(world: World, vid: str, sensing_range: float = 10.0) -> list[tuple[float, float, float]]:
+    """(r_s, r_d, relative speed) of every vehicle on the ego's road within range, nearest |r_s| first [m, m, m/s]."""
     ego = world.states[vid]
-    best = (None, None, None)
+    out = []
     for o in world.others(vid):
         rel = relative_to(ego, o)
-        if rel is None or abs(rel[0]) > sensing_range:
-            continue
-        if best[0] is None or abs(rel[0]) < abs(best[1]):
-            best = (o, rel[0], rel[1])
-    return best
+        if rel is not None and abs(rel[0]) <= sensing_range:
+            out.append((rel[0], rel[1], o.speed - ego.speed))
+    out.sort(key=lambda r: abs(r[0]))
+    return out
 
 
-def paper_observation(world: World, vid: str, sensing_range: float = 10.0) -> np.ndarray:
-    """o = [r_s, r_d, d_l, d_r, v] in SI units (see module docstring); float32."""
+def paper_observation(world: World, vid: str, sensing_range: float = 10.0,
+                      near: list[tuple[float, float, float]] | None = None) -> np.ndarray:
+    """o = [r_s, r_d, d_l, d_r, v] in SI units (see module docstring); float32. `near`: precomputed
+    `nearest_vehicles` (so callers that need them too compute them once)."""
     ego = world.states[vid]
-    _, r_s, r_d = relevant_vehicle(world, vid, sensing_range)
-    if r_s is None:
-        r_s, r_d = sensing_range, 0.0
+    near = nearest_vehicles(world, vid, sensing_range) if near is None else near
+    r_s, r_d = (near[0][0], near[0][1]) if near else (sensing_range, 0.0)
     right, left = ego.geometry.lane_bounds(ego.lane)
     return np.array([r_s, r_d, left - ego.d, ego.d - right, ego.speed], dtype=np.float32)

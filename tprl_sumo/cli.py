@@ -8,29 +8,10 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
+from tprl_sumo.argtypes import positive_float, seed
 from tprl_sumo.errors import UserError, exit_status
 
 __all__ = ["main", "build_parser"]
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= v < 2**31:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2^31), got {text!r}")
-    return v
 
 
 def _print_json(obj) -> None:
@@ -261,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the main job: train TPRL PPO briefly, evaluate, report, replay bundle")
     d.add_argument("--out", type=Path, default=Path("tprl-demo"))
     d.add_argument("--epochs", type=int, default=4, help="training epochs of 20000 simulation steps")
-    d.add_argument("--seed", type=_seed, default=0)
+    d.add_argument("--seed", type=seed, default=0)
     d.set_defaults(func=cmd_demo)
 
     ev = sub.add_parser("evaluate", help="test a frozen policy (run dir, checkpoint, rule, keep, sumo)")
@@ -269,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--scenario", default="scenarios/crossroad_test.toml")
     ev.add_argument("--out", type=Path, required=True, help="new directory for metrics, trace and recording")
     ev.add_argument("--laps", type=int, default=10, help="ego laps to drive")
-    ev.add_argument("--seed", type=_seed, default=None)
+    ev.add_argument("--seed", type=seed, default=None)
     ev.add_argument("--json", action="store_true", help="print metrics.json")
     ev.set_defaults(func=cmd_evaluate)
 
@@ -296,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     nets_sub.required = True
     b = nets_sub.add_parser("build", help="regenerate the *.net.xml from the plain-XML sources with netconvert")
     b.add_argument("names", nargs="*", help="built-in nets to build (default: all)")
-    b.add_argument("--scale", type=_positive_float, default=1.0,
+    b.add_argument("--scale", type=positive_float, default=1.0,
                    help="geometry and speed factor (e.g. 7 = full-size cars); needs --out")
     b.add_argument("--out", type=Path, default=None, help="output directory for a scaled build")
     b.add_argument("--check", action="store_true", help="only check that a fresh build equals the committed nets")
@@ -315,8 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "planner: hybrid A* + MPC + emergency brake, never changing lanes unless a policy asks")
     r.add_argument("--policy", choices=["rule", "keep"], default=None,
                    help="high-level policy of the planner: rule = the hand-crafted reference, keep = never change")
-    r.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds to run [s]")
-    r.add_argument("--seed", type=_seed, default=None)
+    r.add_argument("--duration", type=positive_float, default=None, help="simulated seconds to run [s]")
+    r.add_argument("--seed", type=seed, default=None)
     r.add_argument("--record", type=Path, default=None, help="write a recording (steps.csv, fcd.xml) to DIR")
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.add_argument("--no-progress", action="store_true")
@@ -338,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--json", action="store_true")
     be.set_defaults(func=cmd_bench_env)
     bm = bench_sub.add_parser("mpc", help="MPC solve time and tracking error (lane change, curve, junction turn)")
-    bm.add_argument("--seed", type=_seed, default=0)
+    bm.add_argument("--seed", type=seed, default=0)
     bm.add_argument("--verbose", action="store_true", help="include the per-scenario breakdown")
     bm.add_argument("--json", action="store_true")
     bm.set_defaults(func=cmd_bench_mpc)
@@ -346,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--scenarios", nargs="+", default=["scenarios/oval_train.toml", "scenarios/crossroad_test.toml"],
                     help="the ego routes of these scenarios give the maps")
     bp.add_argument("-n", type=int, default=240, help="situations (cycled over the maps)")
-    bp.add_argument("--seed", type=_seed, default=0)
+    bp.add_argument("--seed", type=seed, default=0)
     bp.add_argument("--json", action="store_true")
     bp.set_defaults(func=cmd_bench_planner)
     from tprl_sumo.agents.cli import register_bench as register_bench_train
@@ -364,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot_sub.required = True
     pp = plot_sub.add_parser("plan", help="a planned lane change: road, predictions, plan and tracked path (PNG)")
     pp.add_argument("--scenario", default="scenarios/oval_train.toml")
-    pp.add_argument("--at", type=_positive_float, default=20.0, help="simulated time of the command [s]")
+    pp.add_argument("--at", type=positive_float, default=20.0, help="simulated time of the command [s]")
     pp.add_argument("--direction", choices=["left", "right"], default="left")
     pp.add_argument("--out", type=Path, default=Path("plan.png"))
     pp.add_argument("--json", action="store_true")

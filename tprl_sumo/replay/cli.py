@@ -12,30 +12,11 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from tprl_sumo.argtypes import int_at_least, positive_float
 from tprl_sumo.errors import UserError, exit_status
 from tprl_sumo.replay import bundle_play as bp
 
 __all__ = ["register", "main"]
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -90,7 +71,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                                    "level above it.")
     e.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     e.add_argument("--out", type=Path, required=True, metavar="BUNDLE", help="bundle directory to create")
-    e.add_argument("--episode", type=_nonneg_int, default=None, metavar="K",
+    e.add_argument("--episode", type=int_at_least(0), default=None, metavar="K",
                    help="training runs: the episode recorded at epoch K (default: the latest)")
     e.add_argument("--net", type=Path, default=None, help="net file, if the one named in meta.json moved")
     e.add_argument("--force", action="store_true", help="replace an existing BUNDLE")
@@ -106,8 +87,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     v = sub.add_parser("video", help="render a bundle as a top-down video (.mp4 or .gif), no display needed")
     v.add_argument("bundle", type=Path, metavar="BUNDLE")
     v.add_argument("--out", type=Path, required=True, metavar="FILE", help="FILE.mp4 or FILE.gif")
-    v.add_argument("--fps", type=_positive, default=None, help="frames per second (default: mp4 25, gif 10)")
-    v.add_argument("--speed", type=_positive, default=1.0,
+    v.add_argument("--fps", type=positive_float, default=None, help="frames per second (default: mp4 25, gif 10)")
+    v.add_argument("--speed", type=positive_float, default=1.0,
                    help="playback speed, x real time (default 1): one frame every "
                         "round(speed / (fps * step_length)) simulation steps")
     v.add_argument("--size", default=None, metavar="WxH", help="frame size [px] (default: mp4 1280x720, gif 640x360)")

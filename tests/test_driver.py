@@ -174,3 +174,30 @@ def test_rule_policy_200_episodes_no_collision() -> None:
             changes += stats["lane_changes_completed"]
     assert total == 0
     assert changes > 100
+
+
+def _line(start, velocity, times):
+    """Covering circles (3 per car, 0.5 m x 0.25 m) of a car moving straight: (K, 3, 2)."""
+    import numpy as np
+
+    start, velocity = np.asarray(start, float), np.asarray(velocity, float)
+    heading = velocity / np.linalg.norm(velocity)
+    lon = np.array([-1 / 3, 0.0, 1 / 3]) * 0.5
+    centres = start + velocity * times[:, None]
+    return centres[:, None, :] + lon[None, :, None] * heading[None, None, :]
+
+
+def test_emergency_brake_predicts_crossing_traffic() -> None:
+    """Footprint prediction: a car crossing the ego's path soon triggers; later, or in a parallel lane, not."""
+    import numpy as np
+
+    eb = EmergencyBrake()
+    times = 0.1 * np.arange(1, 21)
+    r = float(np.hypot(0.5 / 6, 0.125))
+    ego = _line((0.0, 0.0), (0.5, 0.0), times)  # eastbound at 0.5 m/s; stopping time 0.25 s + slack 0.5 s
+    soon = _line((0.35, -0.6), (0.0, 1.0), times)  # crosses the ego's path at x = 0.35 m in ~0.6 s
+    late = _line((1.0, -2.0), (0.0, 1.0), times)  # reaches the ego's path after ~1.9 s
+    parallel = _line((0.0, 0.5), (0.5, 0.0), times)  # the lane beside, same speed
+    assert "predicted overlap with x" in eb.overlap_threat(ego, soon, r, r, times, 0.5, 2.0, "x")
+    assert eb.overlap_threat(ego, late, r, r, times, 0.5, 2.0, "x") == ""
+    assert eb.overlap_threat(ego, parallel, r, r, times, 0.5, 2.0, "x") == ""

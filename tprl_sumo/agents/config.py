@@ -189,6 +189,9 @@ class DDQNSection:
     """no gradient step before the buffer holds this many samples"""
     updates_per_sample: float = 1.0
     """gradient steps per new sample (update-to-data ratio), done after each collection chunk"""
+    max_updates_per_chunk: int = 250
+    """cap on the gradient steps after one chunk (0 = no cap): per-step variants store a sample every sim step,
+    so without it their update cost grows 300-fold over tprl's (6.4 ms per step; 20k steps = 128 s per epoch)"""
     collect_sim_steps: int = 2000
     """[sim steps] about this much collection between update phases (an epoch is cut into equal chunks)"""
     eps_init: float = 1.0
@@ -219,6 +222,7 @@ class DDQNSection:
         _int_range("ddqn.buffer_size", self.buffer_size, 1)
         _int_range("ddqn.learning_starts", self.learning_starts, 0)
         _nonneg("ddqn.updates_per_sample", self.updates_per_sample)
+        _int_range("ddqn.max_updates_per_chunk", self.max_updates_per_chunk, 0)
         _int_range("ddqn.collect_sim_steps", self.collect_sim_steps, 1)
         _unit("ddqn.eps_init", self.eps_init, closed=True)
         _unit("ddqn.eps_end", self.eps_end, closed=True)

@@ -6,8 +6,9 @@ epsilon annealed linearly over simulation steps, uniform replay of 100k samples)
 
 Sample accounting as PPO: an epoch is ceil(steps_per_epoch / sim steps per env step) env steps (= samples), here
 collected in chunks of `ddqn.collect_sim_steps` simulation steps (an epoch is a whole number of chunks, so it
-may be up to one chunk longer); after each chunk, `updates_per_sample` gradient steps per new sample (once the
-buffer holds `learning_starts`) and epsilon steps down. The TD target discounts by `ddqn.gamma` per sample
+may be up to one chunk longer); after each chunk, `updates_per_sample` gradient steps per new sample, at most
+`max_updates_per_chunk` (once the buffer holds `learning_starts`), and epsilon steps down. The cap bounds the
+update cost per simulated second: tprl stores ~7 samples per 2000-step chunk, no-skip 2000. The TD target discounts by `ddqn.gamma` per sample
 (for tprl one decision; the in-period discount happened in the env).
 
 Several egos: one shared Q net; each alive and active agent-step is a transition.
@@ -157,7 +158,10 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
 
             # gradient steps on replayed minibatches
             if len(buffer) >= max(d.learning_starts, 1):
-                for _ in range(math.ceil(d.updates_per_sample * trans.numel())):
+                n_updates = math.ceil(d.updates_per_sample * trans.numel())
+                if d.max_updates_per_chunk:
+                    n_updates = min(n_updates, d.max_updates_per_chunk)
+                for _ in range(n_updates):
                     batch = buffer.sample()
                     loss = loss_module(batch)["loss"]
                     optim.zero_grad(set_to_none=True)

@@ -33,7 +33,7 @@ from tprl_sumo.sim.frenet import FrenetFrame
 W = 0.5  # lane width [m]
 PARAMS = VehicleParams()
 KMAX = math.tan(PARAMS.max_steer) / PARAMS.wheelbase
-GENEROUS = PlannerConfig(time_budget_ms=3000.0)
+GENEROUS = PlannerConfig(work_budget=1_000_000)
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -69,8 +69,8 @@ def frame_of(kind: str) -> FrenetFrame:
 
 
 @lru_cache(maxsize=None)
-def planner_of(kind: str, budget_ms: float = 3000.0) -> HybridAStar:
-    return HybridAStar(Corridor(frame_of(kind), W, 2), PARAMS, PlannerConfig(time_budget_ms=budget_ms))
+def planner_of(kind: str, work_budget: int = 1_000_000) -> HybridAStar:
+    return HybridAStar(Corridor(frame_of(kind), W, 2), PARAMS, PlannerConfig(work_budget=work_budget))
 
 
 def ego_state(frame: FrenetFrame, s_centre: float, d: float, v: float) -> np.ndarray:
@@ -195,7 +195,7 @@ def test_blocked_target_lane_is_refused() -> None:
     fr = frame_of("straight")
     v = 0.5
     platoon = [vehicle(fr, s, 1, v, f"p{k}") for k, s in enumerate(np.arange(-4.0, 16.0, 0.6))]
-    pl = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig(time_budget_ms=60.0))
+    pl = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig())
     res = pl.plan(ego_state(fr, 5.0, 0.0, v), 0.0, 1, platoon, None, 0.556)
     assert not res.ok and res.reason in ("no path", "timeout") and res.trajectory is None
 
@@ -239,7 +239,7 @@ def test_property_plans_are_safe_and_feasible(sit) -> None:
     obstacles = [vehicle(fr, s, ln, v, vid) for vid, s, ln, v in spec
                  if fr.closed or 0.0 <= s <= fr.length]
     leader = next((o for o in obstacles if o.vid == "leader"), None)
-    res = planner_of(kind, 50.0).plan(ego_state(fr, s0, lane * W, v0), 0.0, 1 - lane, obstacles,
+    res = planner_of(kind, 30_000).plan(ego_state(fr, s0, lane * W, v0), 0.0, 1 - lane, obstacles,
                                       None if leader is None else float(spec[0][3]), 0.556)
     assert isinstance(res, PlanResult)
     assert res.reason in ("ok", "unsafe", "no path", "timeout")
@@ -303,3 +303,18 @@ def test_plot_plan(tmp_path) -> None:
     assert out.exists() and out.stat().st_size > 5000
     failed = pl.plan(ego_state(fr, 2.5, 0.0, 0.5), 0.0, 3, [lead], 0.278, 0.556)
     assert plot_plan(failed, pl.corridor, [lead], tmp_path / "failed.png").exists()
+
+
+def test_budget_is_counted_not_timed() -> None:
+    """The default budget counts checked samples: the same request gives the same result and work every time,
+    and a budget smaller than a search needs fails with 'timeout' after spending at most that budget."""
+    fr = frame_of("straight")
+    platoon = [vehicle(fr, s, 1, 0.5, f"p{k}") for k, s in enumerate(np.arange(-4.0, 16.0, 0.6))]
+    pl = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig(work_budget=5000))
+    runs = [pl.plan(ego_state(fr, 5.0, 0.0, 0.5), 0.0, 1, platoon, None, 0.556) for _ in range(3)]
+    assert {(r.reason, r.work, r.expansions) for r in runs} == {(runs[0].reason, runs[0].work, runs[0].expansions)}
+    assert runs[0].reason == "timeout" and 0 < runs[0].work <= 5000 and "work budget" in runs[0].detail
+    free = pl.plan(ego_state(fr, 5.0, 0.0, 0.5), 0.0, 1, [], None, 0.556)
+    assert free.ok and 0 < free.work <= 5000
+    with pytest.raises(ValueError, match="work_budget"):
+        PlannerConfig(work_budget=0)

@@ -75,7 +75,7 @@ class DriverConfig:
     alongside_margin: float = 0.05  # [m] quick 'unsafe' check: a vehicle overlapping the target lane alongside
     completion_d_tol: float = 0.06  # [m] lane change complete when this close to the target lane centre ...
     completion_heading_tol: float = 0.08  # [rad] ... and this aligned with the lane
-    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(time_budget_ms=150.0))
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     brake: EmergencyBrakeConfig = field(default_factory=EmergencyBrakeConfig)
 

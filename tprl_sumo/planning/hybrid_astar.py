@@ -100,8 +100,14 @@ def _gather(a: np.ndarray, idx: tuple[np.ndarray, ...]) -> np.ndarray:
 class PlannerConfig:
     """Hybrid A* settings (defaults tuned for the 1:8 model cars: 0.5 m lanes, 0.28-0.56 m/s)."""
 
-    time_budget_ms: float = 50.0
-    """Wall-clock budget per plan [ms]; on expiry the plan fails with reason 'timeout'."""
+    work_budget: int = 30_000
+    """Search budget per plan [checked candidate samples: one sample = one pose of one candidate motion tested
+    against the road and the obstacle table]; when the next step would exceed it the plan fails with reason
+    'timeout'. Counted, not timed, so that one seed gives one trajectory on a loaded machine too. A median plan
+    uses ~1.8k samples (4 ms); spending all 30k takes ~150 ms here (`tprl bench planner` prints both)."""
+    time_budget_ms: float | None = None
+    """Optional wall-clock cap per plan [ms] on top of the work budget (None: off). With a cap, plans depend on
+    the machine's speed and load; use it only where a real-time bound matters more than reproducibility."""
     heading_bins: int = 72
     """Heading bins of the closed set (72 = 5 deg)."""
     xy_cell: float = 0.1
@@ -199,8 +205,11 @@ class PlannerConfig:
         if self.goal_s_max <= self.goal_s_min:
             raise ValueError(f"PlannerConfig.goal_s_max ({self.goal_s_max!r}) must exceed goal_s_min "
                              f"({self.goal_s_min!r})")
-        if self.time_budget_ms <= 0 or self.horizon <= 0 or self.obstacle_dt <= 0 or self.output_dt <= 0:
-            raise ValueError("PlannerConfig time_budget_ms, horizon, obstacle_dt and output_dt must be > 0")
+        if self.work_budget <= 0 or (self.time_budget_ms is not None and self.time_budget_ms <= 0) or \
+                self.horizon <= 0 or self.obstacle_dt <= 0 or self.output_dt <= 0:
+            raise ValueError("PlannerConfig work_budget, time_budget_ms, horizon, obstacle_dt and output_dt must be "
+                             f"> 0, got {self.work_budget!r}, {self.time_budget_ms!r}, {self.horizon!r}, "
+                             f"{self.obstacle_dt!r}, {self.output_dt!r}")
 
 
 # ============================================================================================== results
@@ -254,6 +263,7 @@ class PlanResult:
     plan_ms: float = 0.0
     shots: int = 0
     detail: str = ""
+    work: int = 0  #: checked candidate samples spent (what `PlannerConfig.work_budget` counts)
     start_state: np.ndarray | None = None
     t0: float | None = None
 
@@ -295,7 +305,9 @@ class _Search:
     v_hi: float
     v_follow: float
     t_max: float
-    deadline: float
+    deadline: float  # wall-clock deadline [perf_counter s]; inf without a time cap
+    work_budget: int
+    work: int = 0  # checked candidate samples so far (deterministic budget)
     step_est: float = 0.0  # running estimate of one search step (a batch or a shot) [s], to stop before the deadline
     # node storage (lists are faster than numpy for append-heavy use)
     nx: list = field(default_factory=list)
@@ -389,7 +401,9 @@ class HybridAStar:
         routes that drive the same road twice (the crossroad lap), where a global projection is ambiguous.
         Never raises for an infeasible request: returns ok=False with the reason.
         """
+        self._search_state: _Search | None = None
         res = self._plan(start_state, t0, target_lane, obstacles, leader_speed, desired_speed, s_hint)
+        res.work = self._search_state.work if self._search_state is not None else 0
         res.start_state = np.asarray(start_state, dtype=float)[:4].copy()
         res.t0 = float(t0)
         return res
@@ -425,7 +439,9 @@ class HybridAStar:
         S = _Search(obs=obs, t0=t0, s_start=s0, start_lane=start_lane,
                     start_blo=(start_lane - 0.5) * cor.lane_width, d_goal=cor.lane_centre_d(int(target_lane)),
                     v_des=v_des, v_hi=v_hi, v_follow=v_follow, t_max=t0 + cfg.horizon,
-                    deadline=clock0 + cfg.time_budget_ms * 1e-3)
+                    deadline=clock0 + cfg.time_budget_ms * 1e-3 if cfg.time_budget_ms is not None else math.inf,
+                    work_budget=cfg.work_budget)
+        self._search_state = S
         # ---- start state checks
         circ0 = self._circles_world(x0, y0, psi0)  # (C, 2)
         cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, 0.4, 0.4)
@@ -744,9 +760,9 @@ class HybridAStar:
         shots = 0
         rounds = 0
         while open_heap:
-            if self._out_of_time(S):
+            if self._out_of_budget(S, self._expand_work(cfg.batch)):
                 return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
-                                  detail=f"budget {cfg.time_budget_ms} ms spent after {expansions} expansions")
+                                  detail=f"{self._budget_text(S)} after {expansions} expansions")
             batch: list[int] = []
             while open_heap and len(batch) < cfg.batch:
                 _, i = heapq.heappop(open_heap)
@@ -766,17 +782,19 @@ class HybridAStar:
                 if batch[0] == 0:
                     shot = self._analytic_root(S)
                 else:
+                    S.work += self._shot_work(3, 0.0)
                     shot = self._analytic(S, batch[0], cfg.shot_length_factors[:3])
                 if shot is not None:
                     traj = self._reconstruct(S, batch[0], shot)
                     return PlanResult(True, "ok", traj, expansions, self._ms(clock0), shots)
                 if batch[0] != 0:
                     self._note_step(S, time.perf_counter() - tic)
-                if self._out_of_time(S):
+                if self._out_of_budget(S, self._expand_work(len(batch))):
                     return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0),
-                                      shots=shots, detail=f"budget {cfg.time_budget_ms} ms spent")
+                                      shots=shots, detail=self._budget_text(S))
             rounds += 1
             expansions += len(batch)
+            S.work += self._expand_work(len(batch))
             tic = time.perf_counter()
             children = self._expand(S, batch)
             self._note_step(S, time.perf_counter() - tic)
@@ -797,10 +815,29 @@ class HybridAStar:
     def _note_step(S: _Search, dt: float) -> None:
         S.step_est = max(dt, 0.8 * S.step_est + 0.2 * dt)
 
+    def _expand_work(self, n_nodes: int) -> int:
+        """Checked samples of expanding `n_nodes` nodes: curvatures x speeds x samples per primitive."""
+        return n_nodes * len(self.config.curvature_offsets) * 3 * self.config.primitive_samples
+
+    def _shot_work(self, n_lengths: int, delay: float) -> int:
+        """Checked samples of an analytic shot with `n_lengths` lengths after `delay` [m] of lane keeping."""
+        cfg = self.config
+        n_prof = 7 if delay > 0 else 5
+        span = delay + cfg.lane_change_length * max(cfg.shot_length_factors)
+        return int(n_lengths * n_prof * math.ceil(span / cfg.shot_ds))
+
     @staticmethod
-    def _out_of_time(S: _Search) -> bool:
-        """True when the next step would probably end after the deadline."""
-        return time.perf_counter() + 1.5 * S.step_est > S.deadline
+    def _out_of_budget(S: _Search, next_work: int) -> bool:
+        """True when the next step (`next_work` samples) would exceed the work budget, or would probably end
+        after the wall-clock deadline (only with a time cap)."""
+        if S.work + next_work > S.work_budget:
+            return True
+        return S.deadline != math.inf and time.perf_counter() + 1.5 * S.step_est > S.deadline
+
+    def _budget_text(self, S: _Search) -> str:
+        if S.work + self._expand_work(1) > S.work_budget:
+            return f"work budget {S.work_budget} samples spent ({S.work} used)"
+        return f"time budget {self.config.time_budget_ms} ms spent"
 
     @staticmethod
     def _add_node(S: _Search, x: float, y: float, psi: float, v: float, t: float, s: float, d: float, g: float,
@@ -914,26 +951,24 @@ class HybridAStar:
         """Analytic expansions from the start node: immediate lane changes of every length, then delayed ones
         (keep the lane for `shot_delays` metres first), tried in increasing delay until one is acceptable."""
         cfg = self.config
-
-        def work(n_len: int, delay: float) -> float:  # ~ candidates x samples, what a shot's cost scales with
-            n_prof = 7 if delay > 0 else 5
-            return n_len * n_prof * (delay + cfg.lane_change_length * max(cfg.shot_length_factors)) / cfg.shot_ds
-
+        n_all, n3 = len(cfg.shot_length_factors), len(cfg.shot_length_factors[:3])
+        S.work += self._shot_work(n_all, 0.0)
         tic = time.perf_counter()
         shot = self._analytic(S, 0, cfg.shot_length_factors, 0.0)
         elapsed = time.perf_counter() - tic
         self._note_step(S, elapsed)
-        if shot is not None or self._out_of_time(S):
+        if shot is not None:
             return shot
-        rate = elapsed / work(len(cfg.shot_length_factors), 0.0)  # [s per unit of work]
-        n3 = len(cfg.shot_length_factors[:3])
+        rate = elapsed / self._shot_work(n_all, 0.0)  # [s per sample], for the optional wall-clock cap
         for delay in cfg.shot_delays:
-            if time.perf_counter() + 1.5 * rate * work(n3, delay) > S.deadline:
+            w = self._shot_work(n3, delay)
+            if S.work + w > S.work_budget or time.perf_counter() + 1.5 * rate * w > S.deadline:
                 return None
+            S.work += w
             tic = time.perf_counter()
             shot = self._analytic(S, 0, cfg.shot_length_factors[:3], delay)
             elapsed = time.perf_counter() - tic
-            rate = max(rate, elapsed / work(n3, delay))
+            rate = max(rate, elapsed / w)
             if shot is not None:
                 return shot
         return None
@@ -1496,7 +1531,7 @@ def bench_planner(n: int = 200, seed: int = 0, config: PlannerConfig | None = No
         if res.ok:
             invalid = validate_trajectory(res.trajectory, corridors_k, case["obstacles"], p)
         rows.append({"kind": kind, "ok": res.ok, "reason": res.reason, "ms": res.plan_ms,
-                     "expansions": res.expansions, "feasible": feasible, "blocked": case["blocked"],
+                     "expansions": res.expansions, "work": res.work, "feasible": feasible, "blocked": case["blocked"],
                      "invalid": invalid,
                      "duration": res.trajectory.duration if res.ok else None,
                      "length": float(np.sum(np.hypot(np.diff(res.trajectory.x), np.diff(res.trajectory.y))))
@@ -1533,10 +1568,15 @@ def bench_planner(n: int = 200, seed: int = 0, config: PlannerConfig | None = No
         "feasible_median_ms": float(np.median([r["ms"] for r in feas])) if feas else None,
         "feasible_p95_ms": float(np.percentile([r["ms"] for r in feas], 95)) if feas else None,
         "median_expansions": float(np.median([r["expansions"] for r in rows])),
+        "median_work": float(np.median([r["work"] for r in rows])),
+        "p95_work": float(np.percentile([r["work"] for r in rows], 95)),
+        "max_work": int(max(r["work"] for r in rows)),
+        "us_per_work_sample": float(1e3 * ms.sum() / max(sum(r["work"] for r in rows), 1)),
         "median_duration_s": float(np.median([r["duration"] for r in ok_rows])) if ok_rows else None,
         "median_path_m": float(np.median([r["length"] for r in ok_rows])) if ok_rows else None,
         "reasons": reasons,
         "by_kind": by_kind,
         "time_budget_ms": cfg.time_budget_ms,
+        "work_budget": cfg.work_budget,
         "seed": seed,
     }

@@ -299,7 +299,7 @@ def _ma_batch() -> TensorDict:
     rules = torch.stack([reward, torch.zeros(T, A)], -1)
     done = torch.tensor([False, False, True, False])
     sim = torch.full((T, A), 300.0) * active
-    info = lambda: {"active": active, "rule_reward": rules, "sim_steps": sim,  # noqa: E731
+    info = lambda: {"active": active, "rule_reward": rules, "sim_steps": sim, "progress": 0.5 * active,  # noqa: E731
                     "refused": torch.tensor([[1.0, 0], [0, 0], [0, 1], [0, 0]]), "emergency_brakes": torch.zeros(T, A)}
     ego = TensorDict({"observation": torch.arange(T * A * 5, dtype=torch.float32).reshape(T, A, 5),
                       "action": torch.arange(T * A).reshape(T, A) % 3, "mask": torch.ones(T, A, dtype=torch.bool),
@@ -326,6 +326,9 @@ def test_episode_metrics_of_a_known_batch():
     assert m["ep_len_sim"] == 900.0 and m["epoch_sim_steps"] == 1200
     assert m["samples"] == 6 and m["refusals"] == 2
     assert m["reward_per_ksim"] == pytest.approx((-10 - 30) / 2 / 1200 * 1000)
+    # the env's per-step reward: rules + progress (6 active agent-steps x 0.5), not the learner's reward
+    assert m["step_reward_per_ksim"] == pytest.approx((-10 - 30 + 3.0) / 2 / 1200 * 1000)
+    assert m["ksim_R1"] == pytest.approx(-40 / 2 / 1200 * 1000) and m["ksim_R2"] == 0.0
 
 
 def test_acting_policy_matches_the_loss_actor():

@@ -79,7 +79,10 @@ METRIC_COLUMNS = (
     "ep_return",      # mean return of the finished episodes (per agent), unscaled
     "ep_len_sim",     # mean length of the finished episodes [sim steps]
     # ep_<rule>: mean per-episode reward of each rule (e.g. ep_R1, ep_R2)
-    "reward_per_ksim",  # all reward of the epoch per 1000 sim steps (defined even when no episode finished)
+    "reward_per_ksim",  # the learner's reward of the epoch per 1000 sim steps (defined even when no episode finished)
+    "step_reward_per_ksim",  # the env's per-step reward (rules + progress, undiscounted) per 1000 sim steps: the
+    #                          one reward curve comparable across variants (tprl discounts, tprl-mean averages)
+    # ksim_<rule>: each rule's per-step reward per 1000 sim steps (e.g. ksim_R1), comparable across variants
     "refusals",       # refused lane-change commands in this epoch
     "emergency_brakes",  # emergency-brake activations in this epoch
     "loss_policy", "loss_value", "entropy", "kl", "clip_fraction", "policy_steps",  # PPO
@@ -237,7 +240,9 @@ class MetricsLog:
     def __init__(self, run: RunDir, rule_names: list[str], tensorboard: bool) -> None:
         cols = list(METRIC_COLUMNS)
         i = cols.index("ep_len_sim") + 1
-        self.columns = cols[:i] + [f"ep_{r}" for r in rule_names] + cols[i:]
+        j = cols.index("step_reward_per_ksim") + 1
+        self.columns = (cols[:i] + [f"ep_{r}" for r in rule_names] + cols[i:j] + [f"ksim_{r}" for r in rule_names]
+                        + cols[j:])
         self.path = run.metrics
         self._tb = None
         if tensorboard and importlib.util.find_spec("tensorboard") is not None:
@@ -546,6 +551,7 @@ def _per_agent(data: TensorDictBase, envh: EnvHandle) -> dict[str, np.ndarray]:
         out = {
             "reward": arr(nxt, "reward")[..., 0][..., None],
             "rules": arr(nxt, "rule_reward")[:, :, None, :],
+            "progress": arr(nxt, "progress")[..., 0][..., None],
             "sim": arr(nxt, "sim_steps")[..., 0][..., None],
             "refused": arr(nxt, "refused")[..., 0][..., None],
             "brakes": arr(nxt, "emergency_brakes")[..., 0][..., None],
@@ -556,6 +562,7 @@ def _per_agent(data: TensorDictBase, envh: EnvHandle) -> dict[str, np.ndarray]:
         out = {
             "reward": arr(nxt, (g, "reward"))[..., 0],
             "rules": arr(nxt, (g, "info", "rule_reward")),
+            "progress": arr(nxt, (g, "info", "progress")),
             "sim": arr(nxt, (g, "info", "sim_steps")),
             "refused": arr(nxt, (g, "info", "refused")),
             "brakes": arr(nxt, (g, "info", "emergency_brakes")),
@@ -606,9 +613,13 @@ def episode_metrics(data: TensorDictBase, envh: EnvHandle) -> dict[str, Any]:
         "refusals": int(np.where(valid, a["refused"], 0).sum()),
         "emergency_brakes": int(np.where(valid, a["brakes"], 0).sum()),
     }
+    progress = np.where(valid, a["progress"], 0.0)
+    per_ksim = 1000.0 / A / total_sim if total_sim else float("nan")
+    out["step_reward_per_ksim"] = float((rules.sum() + progress.sum()) * per_ksim)
     per_rule = np.mean(rule_sums, axis=0) if rule_sums else np.full(len(envh.rule_names), np.nan)
     for i, r in enumerate(envh.rule_names):
         out[f"ep_{r}"] = float(per_rule[i])
+        out[f"ksim_{r}"] = float(rules[..., i].sum() * per_ksim)
     return out
 
 

@@ -110,6 +110,11 @@ def _curve(runs: list[dict], column: str) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.arange(1, n + 1), mean, std
 
 
+def _column(runs: list[dict], new: str, old: str) -> str:
+    """`new` when every run logged it, else `old` (runs from before the column existed)."""
+    return new if runs and all(r["rows"] and new in r["rows"][0] for r in runs) else old
+
+
 def _order(keys):
     def rank(k):
         algo, variant = k
@@ -139,15 +144,19 @@ def report(paths: list[str | Path], out_dir: str | Path) -> dict[str, Any]:
     rules = sorted({x for r in runs for x in r["rules"]})
 
     if groups:
+        # the env's undiscounted per-step reward: tprl's learner sees a discounted period sum and tprl-mean a
+        # period mean, so the learner's own reward is not comparable across variants
+        ret_col = _column(runs, "step_reward_per_ksim", "reward_per_ksim")
         fig, axes = plt.subplots(1, len(algos), figsize=(6 * len(algos), 4), squeeze=False)
         for ax, algo in zip(axes[0], algos):
             for key in _order([k for k in groups if k[0] == algo]):
-                ep, mean, std = _curve(groups[key], "reward_per_ksim")
+                ep, mean, std = _curve(groups[key], ret_col)
                 ax.plot(ep, mean, label=f"{key[1]} (n={len(groups[key])})")
                 ax.fill_between(ep, mean - std, mean + std, alpha=0.2)
             ax.set_title(f"{algo.upper()}: training reward (mean ± std over seeds)")
             ax.set_xlabel("epoch")
-            ax.set_ylabel("reward per 1000 sim steps")
+            ax.set_ylabel("per-step reward per 1000 sim steps" if ret_col == "step_reward_per_ksim"
+                          else "learner reward per 1000 sim steps")
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)
         fig.tight_layout()
@@ -161,12 +170,14 @@ def report(paths: list[str | Path], out_dir: str | Path) -> dict[str, Any]:
             for i, rule in enumerate(rules):
                 for j, algo in enumerate(algos):
                     ax = axes[i][j]
+                    rule_col = _column(runs, f"ksim_{rule}", f"ep_{rule}")
                     for key in _order([k for k in groups if k[0] == algo]):
-                        ep, mean, std = _curve(groups[key], f"ep_{rule}")
+                        ep, mean, std = _curve(groups[key], rule_col)
                         ok = ~np.isnan(mean)
                         ax.plot(ep[ok], mean[ok], marker=".", label=key[1])
                         ax.fill_between(ep[ok], (mean - std)[ok], (mean + std)[ok], alpha=0.2)
-                    ax.set_title(f"{algo.upper()}: {rule} reward per episode")
+                    ax.set_title(f"{algo.upper()}: {rule} reward " + (
+                        "per 1000 sim steps" if rule_col.startswith("ksim_") else "per episode"))
                     ax.set_xlabel("epoch")
                     ax.grid(alpha=0.3)
                     ax.legend(fontsize=8)
@@ -235,14 +246,16 @@ def _table(groups, egroups, learned, baselines, eval_rules, rules) -> str:
     lines = ["# Results", ""]
     if groups:
         lines += ["## Training (last epoch, mean ± std over seeds)", ""]
-        head = ["algorithm", "variant", "seeds", "epochs", "reward / 1000 sim steps"] + [f"{r} / episode" for r in rules]
+        head = ["algorithm", "variant", "seeds", "epochs", "per-step reward / 1000 sim steps",
+                "learner reward / 1000 sim steps"] + [f"{r} / 1000 sim steps" for r in rules]
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for key in _order(list(groups)):
             rs = groups[key]
             last = [r["rows"][-1] for r in rs if r["rows"]]
             cells = [key[0], key[1], str(len(rs)), str(max(len(r["rows"]) for r in rs)),
+                     _ms([_num(x.get("step_reward_per_ksim")) for x in last], "{:.2f}"),
                      _ms([_num(x.get("reward_per_ksim")) for x in last], "{:.2f}")]
-            cells += [_ms([_num(x.get(f"ep_{r}")) for x in last], "{:.1f}") for r in rules]
+            cells += [_ms([_num(x.get(f"ksim_{r}")) for x in last], "{:.2f}") for r in rules]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     if egroups:

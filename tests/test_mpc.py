@@ -20,12 +20,12 @@ from tprl_sumo.planning.mpc import (
     MPCConfig,
     MPCSolution,
     MPCTracker,
-    PolylinePath,
     bench_mpc,
     reference_from_path,
     reference_from_trajectory,
 )
 from tprl_sumo.planning.vehicle import VehicleParams, rollout, step, wrap_angle
+from tprl_sumo.sim.frenet import FrenetFrame
 
 P = VehicleParams()
 CFG = MPCConfig()
@@ -36,7 +36,7 @@ Reference = Callable[[float, np.ndarray], np.ndarray]
 
 
 def closed_loop(tracker: MPCTracker, reference: Reference, x0: np.ndarray, duration: float,
-                path: PolylinePath | None = None, prev_steer: float = 0.0) -> dict[str, np.ndarray]:
+                path: FrenetFrame | None = None, prev_steer: float = 0.0) -> dict[str, np.ndarray]:
     """Exact simulation at 0.02 s, MPC every control period, heading wrapped as SUMO would hand it over."""
     every = int(round(tracker.config.period / SIM_DT))
     x = np.array(x0, dtype=float)
@@ -55,7 +55,7 @@ def closed_loop(tracker: MPCTracker, reference: Reference, x0: np.ndarray, durat
         x = step(x, accel, steer, SIM_DT, P)
         xs.append(x.copy())
         if path is not None:
-            lat.append(path.project(x[:2])[1])
+            lat.append(path.project(x[0], x[1], extend=True)[1])
     return {"u": np.array(applied), "prev": np.array(prevs), "lat": np.abs(np.array(lat)), "x": np.array(xs),
             "status": np.array(statuses), "pred_v": np.array(pred_v)}
 
@@ -69,8 +69,8 @@ def assert_constraints(run: dict[str, np.ndarray], period: float = DT) -> None:
     assert np.all(run["pred_v"] >= 0.0)
 
 
-def lane_keeping(path: PolylinePath, speed: float) -> Reference:
-    return lambda t, x: reference_from_path(path, path.project(x[:2])[0], speed, DT, H)  # type: ignore[arg-type]
+def lane_keeping(path: FrenetFrame, speed: float) -> Reference:
+    return lambda t, x: reference_from_path(path, path.project(x[0], x[1], extend=True)[0], speed, DT, H)
 
 
 # ---------------------------------------------------------------- configuration
@@ -88,7 +88,7 @@ def test_config_validation_names_the_field(kwargs: dict, field: str) -> None:
 
 def test_solution_fields_and_shapes() -> None:
     tracker = MPCTracker(P)
-    line = PolylinePath([[0.0, 0.0], [10.0, 0.0]])
+    line = FrenetFrame([[0.0, 0.0], [10.0, 0.0]])
     sol = tracker.solve([0.0, 0.02, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), 0.0)
     assert isinstance(sol, MPCSolution) and sol.ok
     assert sol.status == "solved"
@@ -170,37 +170,62 @@ def test_reference_from_trajectory_heading_across_pi() -> None:
 def test_reference_from_path_on_a_circle() -> None:
     radius = 2.5
     ang = np.linspace(0.0, math.pi, 400)
-    path = PolylinePath(np.column_stack([radius * np.sin(ang), radius * (1 - np.cos(ang))]))
+    path = FrenetFrame(np.column_stack([radius * np.sin(ang), radius * (1 - np.cos(ang))]))
     ref = reference_from_path(path, 0.5, 0.556, DT, H)
     np.testing.assert_allclose(np.hypot(ref[:, 0], ref[:, 1] - radius), radius, atol=1e-4)
     np.testing.assert_allclose(ref[:, 2], (0.5 + 0.0556 * np.arange(H + 1)) / radius, atol=1e-4)  # tangent
     np.testing.assert_allclose(ref[:, 3], 0.556)
+    np.testing.assert_array_equal(reference_from_path(path.points, 0.5, 0.556, DT, H), ref)  # raw (n, 2) points
     # per-knot speed profile: positions advance by its trapezoidal integral
     speeds = np.linspace(0.5, 0.0, H + 1)
     ref2 = reference_from_path(path, 0.0, speeds, DT, H)
-    s = path.project(ref2[:, :2])[0]
+    s = path.project(ref2[:, 0], ref2[:, 1])[0]
     np.testing.assert_allclose(s[-1], 0.5 * 0.5 * H * DT, atol=1e-3)
 
 
-def test_polyline_projection_signs_and_extension() -> None:
-    path = PolylinePath([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [2.0, 1.0]])  # repeated point dropped
+def test_frame_projection_signs_and_extension() -> None:
+    path = FrenetFrame([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [2.0, 1.0]])  # repeated point dropped
     assert path.length == pytest.approx(1.0 + math.sqrt(2))
-    s, d = path.project([0.5, 0.2])
+    s, d = path.project(0.5, 0.2)
     assert (s, d) == (pytest.approx(0.5), pytest.approx(0.2))  # + = left
-    s, d = path.project([-1.0, -0.1])
+    s, d = path.project(-1.0, -0.1, extend=True)
     assert (s, d) == (pytest.approx(-1.0), pytest.approx(-0.1))  # before the start: straight extension
-    s_arr, d_arr = path.project(np.array([[0.5, 0.2], [0.2, -0.3]]))
+    s, d = path.project(3.0, 2.0, extend=True)
+    assert (s, d) == (pytest.approx(1.0 + 2.0 * math.sqrt(2)), pytest.approx(0.0))  # past the end likewise
+    assert path.project(-1.0, -0.1)[0] == 0.0  # without extend: clipped to the line, as before
+    s_arr, d_arr = path.project(np.array([0.5, 0.2]), np.array([0.2, -0.3]))
     assert s_arr.shape == (2,) and d_arr[1] == pytest.approx(-0.3)
-    np.testing.assert_allclose(path.sample(-1.0), [-1.0, 0.0, 0.0])
-    with pytest.raises(ValueError):
-        PolylinePath([[0.0, 0.0], [0.0, 0.0]])
+    np.testing.assert_allclose(path.poses(-1.0, extend=True), [-1.0, 0.0, 0.0])
+    np.testing.assert_allclose(path.poses(-1.0), [0.0, 0.0, 0.0])  # clipped without extend
+
+
+def test_frame_poses_match_pose_at_and_interpolate_heading() -> None:
+    """`poses` is the vectorised `pose_at`: the heading blends between segment tangents (midpoint to midpoint)."""
+    ang = np.linspace(0.0, 1.5 * math.pi, 60)
+    for closed in (False, True):
+        frame = FrenetFrame(np.column_stack([2.0 * np.cos(ang), np.sin(ang)]), closed=closed)
+        s = np.linspace(-0.5, frame.length + 0.5, 301)
+        d = np.linspace(-0.2, 0.2, 301)
+        np.testing.assert_allclose(frame.poses(s, d), [frame.pose_at(a, b) for a, b in zip(s, d)], atol=1e-12)
+    square = FrenetFrame([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    np.testing.assert_allclose(square.poses([0.25, 0.5, 1.0, 1.5, 1.75])[:, 2],
+                               [0.0, 0.0, math.pi / 4, math.pi / 2, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(square.poses(2.5, extend=True), [1.0, 1.5, math.pi / 2])  # straight off the end
+
+
+@pytest.mark.parametrize("pts, match", [([[0.0, 0.0], [0.0, 0.0]], "distinct"), ([[0.0, 0.0]], "shape"),
+                                        ([[0.0, 0.0], [np.nan, 1.0]], "non-finite"),
+                                        ([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], "shape")])
+def test_frame_rejects_bad_polylines(pts: list, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        FrenetFrame(np.asarray(pts))
 
 
 # ---------------------------------------------------------------- closed-loop tracking
 
 def test_tracks_lane_change_from_planned_trajectory() -> None:
     t, traj = mpc_mod._lane_change_trajectory(0.5, 3.0, 0.556)
-    path = PolylinePath(traj[:, :2])
+    path = FrenetFrame(traj[:, :2])
     run = closed_loop(MPCTracker(P), lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H),
                       traj[0], duration=(path.length - 2.0) / 0.556, path=path)
     assert np.all(run["status"] == "solved")
@@ -212,9 +237,9 @@ def test_tracks_lane_change_from_planned_trajectory() -> None:
 
 def test_tracks_curve_across_heading_wrap() -> None:
     """Radius 2.5 m, 180 deg left from heading pi/2: the heading crosses +-pi mid-curve."""
-    path = PolylinePath(mpc_mod._arc_path((0.0, 0.0), math.pi / 2,
-                                          [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
-    x0 = np.array([*path.sample(0.0), 0.556])
+    path = FrenetFrame(mpc_mod._arc_path((0.0, 0.0), math.pi / 2,
+                                         [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
+    x0 = np.array([*path.pose_at(0.0), 0.556])
     run = closed_loop(MPCTracker(P), lane_keeping(path, 0.556), x0, duration=(path.length - 1.0) / 0.556,
                       path=path)
     assert np.all(run["status"] == "solved")
@@ -227,9 +252,9 @@ def test_tracks_curve_across_heading_wrap() -> None:
 
 def test_tracks_junction_turn_with_faster_control_rate() -> None:
     """90 deg right turn, radius 1.2 m at 0.278 m/s, solving every 0.04 s (control period != dt)."""
-    path = PolylinePath(mpc_mod._arc_path((0.0, 0.0), 0.0, [(0.8, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.0, 0.0)]))
+    path = FrenetFrame(mpc_mod._arc_path((0.0, 0.0), 0.0, [(0.8, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.0, 0.0)]))
     tracker = MPCTracker(P, MPCConfig(control_period=0.04))
-    run = closed_loop(tracker, lane_keeping(path, 0.278), np.array([*path.sample(0.0), 0.278]),
+    run = closed_loop(tracker, lane_keeping(path, 0.278), np.array([*path.pose_at(0.0), 0.278]),
                       duration=(path.length - 0.4) / 0.278, path=path)
     assert np.all(run["status"] == "solved")
     assert run["lat"].max() < 0.01
@@ -239,7 +264,7 @@ def test_tracks_junction_turn_with_faster_control_rate() -> None:
 def test_slow_control_rate_plays_out_the_sequence() -> None:
     """Solving every 0.3 s (> dt) and applying ``input_at`` between solves still tracks the lane change."""
     t, traj = mpc_mod._lane_change_trajectory(0.5, 3.0, 0.556)
-    path = PolylinePath(traj[:, :2])
+    path = FrenetFrame(traj[:, :2])
     tracker = MPCTracker(P, MPCConfig(control_period=0.3))
     x, steer, sol, t_sol = traj[0].copy(), 0.0, None, 0.0
     steers, lat = [0.0], []
@@ -252,7 +277,7 @@ def test_slow_control_rate_plays_out_the_sequence() -> None:
         if i % 5 == 0:  # inputs change at most every dt
             steers.append(steer)
         x = step(x, accel, steer, SIM_DT, P)
-        lat.append(abs(path.project(x[:2])[1]))
+        lat.append(abs(path.project(x[0], x[1], extend=True)[1]))
     assert np.max(np.abs(np.diff(steers))) <= P.max_steer_rate * DT + TOL
     assert max(lat) < 0.01
     assert x[1] == pytest.approx(0.5, abs=0.005)
@@ -260,7 +285,7 @@ def test_slow_control_rate_plays_out_the_sequence() -> None:
 
 def test_heading_wrap_reference_given_on_the_other_branch() -> None:
     """Driving along -x: state heading near -pi, reference headings near +pi (and vice versa)."""
-    line = PolylinePath([[10.0, 0.0], [-10.0, 0.0]])
+    line = FrenetFrame([[10.0, 0.0], [-10.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
     ref[:, 2] = math.pi - 1e-3  # +pi branch
     tracker = MPCTracker(P)
@@ -269,7 +294,7 @@ def test_heading_wrap_reference_given_on_the_other_branch() -> None:
     assert abs(sol.steer) < 0.05  # no attempt to turn around by 2 pi
     assert np.all(np.abs(np.diff(sol.states[:, 2])) < 0.05)
     # alternating branches every call in closed loop stays on the line
-    run = closed_loop(tracker, lambda t, x: reference_from_path(line, line.project(x[:2])[0], 0.5, DT, H)
+    run = closed_loop(tracker, lambda t, x: reference_from_path(line, line.project(x[0], x[1])[0], 0.5, DT, H)
                       * np.array([1, 1, (-1) ** int(t / DT), 1]), np.array([10.0, 0.01, math.pi, 0.5]),
                       duration=4.0, path=line)
     assert np.all(run["status"] == "solved")
@@ -280,7 +305,7 @@ def test_heading_wrap_reference_given_on_the_other_branch() -> None:
 
 def test_constraints_hold_on_lateral_step() -> None:
     """Reference jumps a full lane (0.5 m) sideways: steer and steer rate saturate but hold."""
-    line = PolylinePath([[-10.0, 0.5], [50.0, 0.5]])
+    line = FrenetFrame([[-10.0, 0.5], [50.0, 0.5]])
     run = closed_loop(MPCTracker(P), lane_keeping(line, 0.556), np.array([0.0, 0.0, 0.0, 0.556]), duration=4.0,
                       path=line, prev_steer=0.0)
     assert_constraints(run)
@@ -290,7 +315,7 @@ def test_constraints_hold_on_lateral_step() -> None:
 
 
 def test_speed_limits_hold() -> None:
-    line = PolylinePath([[-10.0, 0.0], [80.0, 0.0]])
+    line = FrenetFrame([[-10.0, 0.0], [80.0, 0.0]])
     fast = closed_loop(MPCTracker(P), lane_keeping(line, 3.0), np.array([0.0, 0.0, 0.0, 0.3]), duration=4.0)
     assert_constraints(fast)
     assert fast["x"][:, 3].max() <= P.max_speed + 1e-6
@@ -306,7 +331,7 @@ def test_speed_limits_hold() -> None:
 
 
 def test_prev_steer_outside_limits_is_clamped() -> None:
-    line = PolylinePath([[-10.0, 0.0], [50.0, 0.0]])
+    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
     sol = MPCTracker(P).solve([0.0, 0.0, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), prev_steer=3.0)
     assert sol.ok
     assert P.max_steer - P.max_steer_rate * DT - TOL <= sol.steer <= P.max_steer + TOL
@@ -315,7 +340,7 @@ def test_prev_steer_outside_limits_is_clamped() -> None:
 # ---------------------------------------------------------------- fallbacks
 
 def test_non_finite_input_falls_back_without_raising() -> None:
-    line = PolylinePath([[-10.0, 0.0], [50.0, 0.0]])
+    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
     tracker = MPCTracker(P)
     sol = tracker.solve([np.nan, 0.0, 0.0, 0.5], ref, 0.1)
@@ -340,7 +365,7 @@ def test_non_finite_input_falls_back_without_raising() -> None:
 
 
 def test_solver_failure_falls_back() -> None:
-    line = PolylinePath([[-10.0, 0.0], [50.0, 0.0]])
+    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
     sol = MPCTracker(P, MPCConfig(max_iter=1)).solve([0.0, 0.1, 0.0, 0.5], ref, 0.0)
     assert sol.status.startswith("fallback_brake") and "maximum iterations" in sol.status
@@ -349,7 +374,7 @@ def test_solver_failure_falls_back() -> None:
 
 
 def test_reset_forgets_previous_plan() -> None:
-    line = PolylinePath([[-10.0, 0.0], [50.0, 0.0]])
+    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
     tracker = MPCTracker(P)
     tracker.solve([0.0, 0.0, 0.0, 0.5], ref, 0.0)

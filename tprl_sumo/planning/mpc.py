@@ -39,12 +39,12 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from tprl_sumo.planning.vehicle import VehicleParams, step, wrap_angle
+from tprl_sumo.sim.frenet import FrenetFrame
 
 __all__ = [
     "MPCConfig",
     "MPCSolution",
     "MPCTracker",
-    "PolylinePath",
     "reference_from_trajectory",
     "reference_from_path",
     "bench_mpc",
@@ -610,113 +610,34 @@ class MPCTracker:
 # ---------------------------------------------------------------------- references
 
 
-class PolylinePath:
-    """A lane centre (or any path) as a polyline, sampled and projected by arc length.
-
-    Headings at the vertices bisect the adjacent segments and are interpolated linearly in arc length, so a
-    finely sampled curve gives a continuous tangent (a plain polyline's heading would jump at each vertex and
-    make the MPC's heading term chatter). Beyond either end the path continues straight.
-    """
-
-    def __init__(self, xy: ArrayLike) -> None:
-        pts = np.asarray(xy, dtype=float)
-        if pts.ndim != 2 or pts.shape[1] != 2:
-            raise ValueError(f"path_xy must have shape (n, 2), got {pts.shape!r}")
-        if not np.all(np.isfinite(pts)):
-            raise ValueError("path_xy contains non-finite values")
-        keep = np.ones(len(pts), dtype=bool)
-        keep[1:] = np.hypot(*(pts[1:] - pts[:-1]).T) > 1e-9  # drop repeated points
-        pts = pts[keep]
-        if len(pts) < 2:
-            raise ValueError("path_xy needs at least 2 distinct points")
-        self.xy = pts
-        self.seg = pts[1:] - pts[:-1]
-        self.seg_len = np.hypot(self.seg[:, 0], self.seg[:, 1])
-        self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)])
-        seg_psi = np.unwrap(np.arctan2(self.seg[:, 1], self.seg[:, 0]))
-        vertex_psi = np.empty(len(pts))
-        vertex_psi[0], vertex_psi[-1] = seg_psi[0], seg_psi[-1]
-        vertex_psi[1:-1] = 0.5 * (seg_psi[:-1] + seg_psi[1:])
-        self.vertex_psi = vertex_psi
-
-    @property
-    def length(self) -> float:
-        """Total arc length [m]."""
-        return float(self.s[-1])
-
-    def sample(self, s: ArrayLike) -> FloatArray:
-        """Poses ``(..., 3)`` ``[x, y, psi]`` at arc lengths ``s`` [m] (extrapolated straight off the ends)."""
-        s_arr = np.asarray(s, dtype=float)
-        idx = np.clip(np.searchsorted(self.s, s_arr, side="right") - 1, 0, len(self.seg_len) - 1)
-        w = (s_arr - self.s[idx]) / self.seg_len[idx]  # unclipped on the end segments: straight extrapolation
-        out = np.empty(s_arr.shape + (3,))
-        out[..., 0] = self.xy[idx, 0] + w * self.seg[idx, 0]
-        out[..., 1] = self.xy[idx, 1] + w * self.seg[idx, 1]
-        wc = np.clip(w, 0.0, 1.0)
-        out[..., 2] = self.vertex_psi[idx] + wc * (self.vertex_psi[idx + 1] - self.vertex_psi[idx])
-        return out
-
-    def project(self, xy: ArrayLike, s_hint: float | None = None, window: float = 1.0
-                ) -> tuple[FloatArray | float, FloatArray | float]:
-        """Arc length ``s`` [m] of the closest path point and signed lateral offset ``d`` [m] (+ = left).
-
-        Points before the start or past the end project onto the straight extensions (``s < 0`` or
-        ``s > length``). Without ``s_hint`` all segments are searched (O(n)); with it only those within
-        ``window`` [m] of ``s_hint`` (e.g. last step's ``s``): cheaper on long, finely sampled paths, and
-        it cannot jump to another part of a path that comes back close to itself (loops, hairpins).
-        """
-        p = np.asarray(xy, dtype=float)
-        scalar = p.ndim == 1
-        p2 = p.reshape(-1, 2)
-        n_seg = len(self.seg_len)
-        lo, hi = 0, n_seg
-        if s_hint is not None:
-            lo = int(np.clip(np.searchsorted(self.s, s_hint - window, side="right") - 1, 0, n_seg - 1))
-            hi = int(np.clip(np.searchsorted(self.s, s_hint + window, side="left"), lo + 1, n_seg))
-        a, seg, seg_len = self.xy[lo:hi], self.seg[lo:hi], self.seg_len[lo:hi]
-        rel = p2[:, None, :] - a[None, :, :]  # (m, nseg, 2)
-        t = np.einsum("mkj,kj->mk", rel, seg) / (seg_len**2)
-        if lo > 0:
-            t[:, 0] = np.maximum(t[:, 0], 0.0)
-        t[:, 1:] = np.maximum(t[:, 1:], 0.0)  # only the path's first and last segments extend
-        t[:, :-1] = np.minimum(t[:, :-1], 1.0)
-        if hi < n_seg:
-            t[:, -1] = np.minimum(t[:, -1], 1.0)
-        foot = a[None, :, :] + t[..., None] * seg[None]
-        diff = p2[:, None, :] - foot
-        dist2 = np.einsum("mkj,mkj->mk", diff, diff)
-        k = np.argmin(dist2, axis=1)
-        rows = np.arange(len(p2))
-        s_out = self.s[lo + k] + t[rows, k] * seg_len[k]
-        cross = seg[k, 0] * diff[rows, k, 1] - seg[k, 1] * diff[rows, k, 0]
-        d_out = np.sign(cross) * np.sqrt(dist2[rows, k])
-        if scalar:
-            return float(s_out[0]), float(d_out[0])
-        return s_out.reshape(p.shape[:-1]), d_out.reshape(p.shape[:-1])
-
-
 def reference_from_path(
-    path: PolylinePath | ArrayLike,
+    path: FrenetFrame | ArrayLike,
     s0: float,
     speed: float | ArrayLike,
     dt: float,
     horizon: int,
 ) -> FloatArray:
-    """Lane-keeping reference ``(H+1, 4)`` from a lane centre and a speed profile.
+    """Lane-keeping reference ``(H+1, 4)`` ``[x, y, psi, v]`` from a lane centre and a speed profile.
 
-    ``s0`` [m] is where the reference starts on the path (typically the ego's projection,
-    :meth:`PolylinePath.project`); ``speed`` [m/s] is a constant or ``H+1`` values at the knots (e.g. a
-    car-following profile); positions advance by the trapezoidal integral of the speeds. Pass a
-    :class:`PolylinePath` built once per lane: building one from raw points costs O(n) per call.
+    ``path`` is the lane centre as a :class:`~tprl_sumo.sim.frenet.FrenetFrame` (or raw ``(n, 2)`` points
+    [m], turned into an open one); ``s0`` [m] is where the reference starts on it (typically the ego's
+    projection, :meth:`FrenetFrame.project`); ``speed`` [m/s] is a constant or ``H+1`` values at the knots
+    (e.g. a car-following profile); positions advance by the trapezoidal integral of the speeds. Poses come
+    from :meth:`FrenetFrame.poses` (headings interpolated between segments, so the heading term does not
+    chatter at vertices); an open path continues straight beyond its ends so the horizon keeps advancing,
+    a loop wraps. Headings are unwrapped along the horizon. Pass a frame built once per lane: building one
+    from raw points costs O(n) per call.
     """
-    pp = path if isinstance(path, PolylinePath) else PolylinePath(path)
+    frame = path if isinstance(path, FrenetFrame) else FrenetFrame(np.asarray(path, dtype=float))
     v = np.broadcast_to(np.asarray(speed, dtype=float), (horizon + 1,)).copy()
     v = np.maximum(v, 0.0)
     s = np.empty(horizon + 1)
     s[0] = s0
     s[1:] = s0 + np.cumsum(0.5 * dt * (v[:-1] + v[1:]))
     out = np.empty((horizon + 1, 4))
-    out[:, :3] = pp.sample(s)
+    out[:, :3] = frame.poses(s, extend=True)
+    dpsi = np.diff(out[:, 2])  # unwrap (np.unwrap costs more than the sampling)
+    out[1:, 2] = out[0, 2] + np.cumsum(dpsi - _TWO_PI * np.round(dpsi / _TWO_PI))
     out[:, 3] = v
     return out
 
@@ -792,12 +713,12 @@ def _lane_change_trajectory(lateral: float, length: float, speed: float) -> tupl
     xs = np.arange(-1.0, length + 4.0 + 1e-9, 0.005)
     xi = np.clip(xs / length, 0.0, 1.0)
     ys = lateral * (10 * xi**3 - 15 * xi**4 + 6 * xi**5)
-    path = PolylinePath(np.column_stack([xs, ys]))
-    traj = np.column_stack([path.xy, path.vertex_psi, np.full(len(path.xy), speed)])
-    return path.s / speed, traj
+    path = FrenetFrame(np.column_stack([xs, ys]))
+    traj = np.column_stack([path.poses(path.s_nodes), np.full(len(path.s_nodes), speed)])
+    return path.s_nodes / speed, traj
 
 
-def _closed_loop(tracker: MPCTracker, params: VehicleParams, path: PolylinePath, x_init: FloatArray,
+def _closed_loop(tracker: MPCTracker, params: VehicleParams, path: FrenetFrame, x_init: FloatArray,
                  duration: float, sim_dt: float, reference: object) -> dict[str, object]:
     """Simulate ``duration`` [s] with exact steps of ``sim_dt``, solving every ``config.period``.
 
@@ -833,7 +754,7 @@ def _closed_loop(tracker: MPCTracker, params: VehicleParams, path: PolylinePath,
             max_abs_steer = max(max_abs_steer, abs(steer))
         x = step(x, accel, steer, sim_dt, params)
         min_v, max_v = min(min_v, x[3]), max(max_v, x[3])
-        lat.append(path.project(x[:2])[1])  # type: ignore[arg-type]
+        lat.append(float(path.project(x[0], x[1], extend=True)[1]))
     lat_arr = np.abs(np.asarray(lat))
     settle = min(len(lat_arr) - 1, int(round(2.0 / sim_dt)))  # after the initial offset has been corrected
     return {
@@ -879,27 +800,27 @@ def bench_mpc(seed: int = 0, config: MPCConfig | None = None, params: VehiclePar
 
     # (a) lane change from a time-stamped trajectory
     t_lc, traj_lc = _lane_change_trajectory(0.5, 3.0, v_fast)
-    path_lc = PolylinePath(traj_lc[:, :2])
+    path_lc = FrenetFrame(traj_lc[:, :2])
     tracker = MPCTracker(prm, cfg)
     scenarios["lane_change"] = _closed_loop(
         tracker, prm, path_lc, perturbed(traj_lc[0], v_fast), duration=(path_lc.length - 2.0) / v_fast,
         sim_dt=sim_dt, reference=lambda t, x: reference_from_trajectory(t_lc, traj_lc, t, dt, h))
 
     # (b) curve, lane keeping: reference starts at the ego's projection on the lane centre
-    path_c = PolylinePath(_arc_path((0.0, 0.0), math.pi / 2, [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
+    path_c = FrenetFrame(_arc_path((0.0, 0.0), math.pi / 2, [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
     tracker = MPCTracker(prm, cfg)
-    start_c = np.array([*path_c.sample(0.0), v_fast])
+    start_c = np.array([*path_c.pose_at(0.0), v_fast])
     scenarios["curve"] = _closed_loop(
         tracker, prm, path_c, perturbed(start_c, v_fast), duration=(path_c.length - 1.0) / v_fast, sim_dt=sim_dt,
-        reference=lambda t, x: reference_from_path(path_c, path_c.project(x[:2])[0], v_fast, dt, h))
+        reference=lambda t, x: reference_from_path(path_c, path_c.project(x[0], x[1], extend=True)[0], v_fast, dt, h))
 
     # (c) 90 deg junction turn (right), slow
-    path_j = PolylinePath(_arc_path((0.0, 0.0), 0.0, [(1.0, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.5, 0.0)]))
+    path_j = FrenetFrame(_arc_path((0.0, 0.0), 0.0, [(1.0, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.5, 0.0)]))
     tracker = MPCTracker(prm, cfg)
-    start_j = np.array([*path_j.sample(0.0), v_slow])
+    start_j = np.array([*path_j.pose_at(0.0), v_slow])
     scenarios["junction"] = _closed_loop(
         tracker, prm, path_j, perturbed(start_j, v_slow), duration=(path_j.length - 0.5) / v_slow, sim_dt=sim_dt,
-        reference=lambda t, x: reference_from_path(path_j, path_j.project(x[:2])[0], v_slow, dt, h))
+        reference=lambda t, x: reference_from_path(path_j, path_j.project(x[0], x[1], extend=True)[0], v_slow, dt, h))
 
     all_ms = np.concatenate([np.asarray(sc["solve_ms"]) for sc in scenarios.values()])
     all_ref = np.concatenate([np.asarray(sc["ref_ms"]) for sc in scenarios.values()])

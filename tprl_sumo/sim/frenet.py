@@ -11,6 +11,7 @@ import bisect
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["FrenetFrame"]
 
@@ -19,14 +20,17 @@ class FrenetFrame:
     """Arc-length parametrisation of a polyline, with projection and its inverse.
 
     Args:
-        xy: (n, 2) polyline vertices [m]. Consecutive duplicates are dropped.
+        xy: (n, 2) polyline vertices [m], finite. Consecutive duplicates are dropped; at least 2 distinct
+            points must remain (ValueError otherwise).
         closed: the line is a loop; the last vertex connects back to the first and `s` wraps.
     """
 
-    def __init__(self, xy: np.ndarray, closed: bool = False) -> None:
+    def __init__(self, xy: ArrayLike, closed: bool = False) -> None:
         pts = np.asarray(xy, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ValueError(f"FrenetFrame needs an (n>=2, 2) polyline, got shape {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("FrenetFrame polyline contains non-finite coordinates")
         keep = np.ones(len(pts), dtype=bool)
         keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
         pts = pts[keep]
@@ -143,7 +147,8 @@ class FrenetFrame:
         return self._kappa_py[0 if j < 0 else (len(self._kappa_py) - 1 if j >= len(self._kappa_py) else j)]
 
     def _segment(self, s: np.ndarray) -> np.ndarray:
-        return np.clip(np.searchsorted(self.s_nodes, s, side="right") - 1, 0, len(self._a) - 1)
+        # minimum/maximum rather than np.clip: same result, a third of the call overhead on short arrays
+        return np.minimum(np.maximum(np.searchsorted(self.s_nodes, s, side="right") - 1, 0), len(self._a) - 1)
 
     def xy(self, s: np.ndarray | float, d: np.ndarray | float = 0.0) -> np.ndarray:
         """Cartesian points at (s, d) [m]; shape (..., 2)."""
@@ -160,6 +165,45 @@ class FrenetFrame:
         out = self._heading_seg[self._segment(self.wrap(np.asarray(s, dtype=float)))]
         return out if np.ndim(out) else float(out)
 
+    def poses(self, s: np.ndarray | float, d: np.ndarray | float = 0.0, extend: bool = False) -> np.ndarray:
+        """Poses [x, y, psi] at (s, d) [m, m, rad]; shape (..., 3). The vectorised `pose_at`.
+
+        Headings are interpolated as in `pose_at` (linearly between neighbouring segment tangents, midpoint
+        to midpoint), so a reference sampled along a finely discretised curve turns smoothly; `heading`'s
+        per-segment steps would make a tracking controller's heading term chatter. With `extend`, an open
+        line continues straight along its first/last segment beyond its ends (s < 0 or s > length) instead
+        of clipping, so a prediction horizon that runs off the end keeps advancing. Loops always wrap.
+        """
+        s_arr = np.asarray(s, dtype=float)
+        d_arr = np.asarray(d, dtype=float)
+        if self.closed:
+            s_arr = np.mod(s_arr, self.length)
+        elif not extend:
+            s_arr = np.minimum(np.maximum(s_arr, 0.0), self.length)
+        n = len(self._a)
+        j = self._segment(s_arr)
+        t = s_arr - self.s_nodes[j]  # unclipped on the end segments of an extended open line
+        ln = self._seg_len
+        half = 0.5 * ln[j]
+        before = t < half
+        k = j + 1 - 2 * before  # the neighbour whose midpoint the heading blends towards
+        w = np.abs(t - half)
+        if self.closed:
+            k %= n
+        else:  # no neighbour beyond the ends: the outer halves of the end segments keep their tangent
+            inside = (k >= 0) & (k < n)
+            k = np.minimum(np.maximum(k, 0), n - 1)
+            w *= inside
+        h = self._heading_seg[j]
+        dh = np.mod(self._heading_seg[k] - h + math.pi, 2.0 * math.pi) - math.pi
+        a = self._a[j]
+        u = self._dir[j]
+        out = np.empty(np.broadcast_shapes(s_arr.shape, d_arr.shape) + (3,))
+        out[..., 0] = a[..., 0] + u[..., 0] * t - u[..., 1] * d_arr
+        out[..., 1] = a[..., 1] + u[..., 1] * t + u[..., 0] * d_arr
+        out[..., 2] = h + dh * (w / (half + 0.5 * ln[k]))
+        return out
+
     def curvature(self, s: np.ndarray | float, window: float = 0.2) -> np.ndarray | float:
         """Signed curvature [1/m] from the heading change over +-window/2 around s (left turn > 0)."""
         s = np.asarray(s, dtype=float)
@@ -174,18 +218,28 @@ class FrenetFrame:
         y: np.ndarray | float,
         s_hint: float | None = None,
         window: float = 5.0,
+        extend: bool = False,
     ) -> tuple[np.ndarray | float, np.ndarray | float]:
         """Closest-point projection of points onto the line: returns (s, d) [m].
 
         With `s_hint`, only segments within +-window [m] of the hint are searched (cheap for long routes);
-        without it, all segments are.
+        without it, all segments are. With `extend` (open lines only, the inverse of `poses(..., extend=True)`),
+        points before the start or past the end project onto the straight extensions of the end segments
+        (s < 0 or s > length) instead of onto the end points.
         """
         px = np.asarray(x, dtype=float)
         py = np.asarray(y, dtype=float)
         scalar = px.ndim == 0 and py.ndim == 0
-        p = np.stack(np.broadcast_arrays(px, py), axis=-1).reshape(-1, 2)
+        if scalar:
+            p = np.array([[float(px), float(py)]])
+        else:
+            p = np.stack(np.broadcast_arrays(px, py), axis=-1).reshape(-1, 2)
+        n_seg = len(self._a)
+        # searched segments: a contiguous range (first, first + count) where possible (slices, no copies)
+        idx: np.ndarray | None = None
+        first = 0
         if s_hint is None:
-            idx = np.arange(len(self._a))
+            sel: slice | np.ndarray = slice(0, n_seg)
         else:
             lo, hi = s_hint - window, s_hint + window
             if self.closed:
@@ -193,26 +247,36 @@ class FrenetFrame:
                 s0 = self.s_nodes[:-1]
                 s1 = self.s_nodes[1:]
                 if hi - lo >= self.length:
-                    mask = np.ones(len(self._a), dtype=bool)
+                    mask = np.ones(n_seg, dtype=bool)
                 elif lo_w <= hi_w:
                     mask = (s1 >= lo_w) & (s0 <= hi_w)
                 else:
                     mask = (s1 >= lo_w) | (s0 <= hi_w)
                 idx = np.nonzero(mask)[0]
+                sel = idx
             else:
-                i0 = self._segment(np.array(max(lo, 0.0)))
-                i1 = self._segment(np.array(min(hi, self.length)))
-                idx = np.arange(int(i0), int(i1) + 1)
-        a = self._a[idx]
-        u = self._dir[idx]
-        ln = self._seg_len[idx]
+                first = int(self._segment(np.array(max(lo, 0.0))))
+                sel = slice(first, int(self._segment(np.array(min(hi, self.length)))) + 1)
+        a = self._a[sel]
+        u = self._dir[sel]
+        ln = self._seg_len[sel]
         rel = p[:, None, :] - a[None, :, :]
-        t = np.clip(np.einsum("mnk,nk->mn", rel, u), 0.0, ln[None, :])
+        if extend and not self.closed:  # open line: `sel` is the slice (first, first + len(ln))
+            t_lo = np.zeros(len(ln))
+            t_hi = ln.copy()
+            if first == 0:
+                t_lo[0] = -np.inf
+            if first + len(ln) == n_seg:
+                t_hi[-1] = np.inf
+            t = np.clip(np.einsum("mnk,nk->mn", rel, u), t_lo[None, :], t_hi[None, :])
+        else:
+            t = np.clip(np.einsum("mnk,nk->mn", rel, u), 0.0, ln[None, :])
         foot = a[None, :, :] + u[None, :, :] * t[..., None]
-        dist2 = np.sum((p[:, None, :] - foot) ** 2, axis=-1)
+        diff = p[:, None, :] - foot
+        dist2 = np.einsum("mnk,mnk->mn", diff, diff)
         j = np.argmin(dist2, axis=1)
         rows = np.arange(len(p))
-        seg = idx[j]
+        seg = idx[j] if idx is not None else first + j
         s = self.s_nodes[seg] + t[rows, j]
         r = rel[rows, j]
         d = u[j, 0] * r[:, 1] - u[j, 1] * r[:, 0]

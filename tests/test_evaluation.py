@@ -132,3 +132,38 @@ def test_scenario_without_the_policys_rules(tiny_run: Path, tmp_path: Path, caps
     assert main(["evaluate", str(tiny_run), "--scenario", str(sc), "--laps", "1", "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert "missing: ['R1']" in err
+
+
+@pytest.mark.slow
+def test_reproduce_runs_resumes_and_guards_its_directory(tmp_path: Path, capsys) -> None:
+    """`tprl reproduce` on a part of the comparison (tiny budget, PPO tprl): every job, the report, then a second
+    call that runs nothing; other settings on the same directory, or a foreign directory, exit 2."""
+    out = tmp_path / "rep"
+    args = ["reproduce", "--budget", "tiny", "--out", str(out), "--algos", "ppo", "--variants", "tprl",
+            "--workers", "2"]
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["finished"] == summary["jobs"] == 4 and not summary["failed"]  # rule, keep, train, eval
+    assert set(summary["job_s"]) == {"eval_rule", "eval_keep", "train_ppo_tprl_s0", "eval_ppo_tprl_s0"}
+    m = json.loads((out / "evals" / "ppo_tprl_s0" / "metrics.json").read_text())
+    assert set(m) == set(METRIC_KEYS) and m["laps_completed"] >= 1
+    assert (out / "report" / "results.md").is_file() and (out / "report" / "test_metrics.png").is_file()
+    assert "| ppo | tprl |" in (out / "report" / "results.md").read_text()
+
+    assert main(args) == 0  # resumed: everything is done, nothing runs again
+    assert json.loads((out / "summary.json").read_text())["job_s"] == {}
+
+    capsys.readouterr()
+    assert main(args[:-4] + ["--variants", "no-skip"]) == 2
+    assert "other settings (variants;" in capsys.readouterr().err
+    assert main(["reproduce", "--budget", "tiny", "--out", str(out), "--epochs", "3", "--algos", "ppo",
+                 "--variants", "tprl"]) == 2
+    assert "epochs" in capsys.readouterr().err
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "x.txt").write_text("keep me")
+    assert main(["reproduce", "--budget", "tiny", "--out", str(tmp_path / "foreign")]) == 2
+    assert "is not a reproduction" in capsys.readouterr().err
+    assert (tmp_path / "foreign" / "x.txt").read_text() == "keep me"
+    assert main(["reproduce", "--budget", "tiny", "--out", str(tmp_path / "n"),
+                 "--train-scenario", str(tmp_path / "missing.toml")]) == 2
+    assert "missing.toml" in capsys.readouterr().err

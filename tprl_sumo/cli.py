@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
-from tprl_sumo.argtypes import positive_float, seed
+from tprl_sumo.argtypes import int_at_least, positive_float, seed
 from tprl_sumo.errors import UserError, exit_status
 
 __all__ = ["main", "build_parser"]
@@ -220,7 +220,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from tprl_sumo.evaluation.reproduce import reproduce
 
-    res = reproduce(args.budget, args.out, workers=args.workers)
+    res = reproduce(args.budget, args.out, workers=args.workers, algos=args.algos, variants=args.variants,
+                    train_scenario=args.train_scenario, epochs=args.epochs)
     print(f"reproduction ({args.budget}): {res['finished']}/{res['jobs']} jobs done in {res['wall_s']:.0f} s; "
           f"report in {Path(args.out) / 'report'}")
     return 0
@@ -269,7 +270,16 @@ def build_parser() -> argparse.ArgumentParser:
     rr.add_argument("--budget", choices=["tiny", "small", "paper"], default="small",
                     help="small: <= 2 h on 2 cores; paper: the paper's training length; tiny: a smoke run")
     rr.add_argument("--out", type=Path, required=True)
-    rr.add_argument("--workers", type=int, default=None, help="parallel jobs (default: the number of cores)")
+    rr.add_argument("--workers", type=int_at_least(1), default=None,
+                    help="parallel jobs (default: the number of cores)")
+    rr.add_argument("--algos", nargs="+", choices=["ppo", "ddqn"], default=["ppo", "ddqn"],
+                    help="a part of the comparison: these algorithms only")
+    rr.add_argument("--variants", nargs="+", choices=["no-skip", "period-skip", "tprl", "tprl-mean"],
+                    default=["no-skip", "period-skip", "tprl", "tprl-mean"], help="these variants only")
+    rr.add_argument("--train-scenario", default=None,
+                    help="train on this scenario instead of scenarios/oval_train.toml "
+                         "(e.g. scenarios/oval_train_progress.toml)")
+    rr.add_argument("--epochs", type=int_at_least(1), default=None, help="override the budget's epochs")
     rr.set_defaults(func=cmd_reproduce)
 
     nets_p = sub.add_parser("nets", help="SUMO maps")

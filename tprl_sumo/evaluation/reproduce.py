@@ -20,7 +20,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -115,23 +115,47 @@ def _run_job(job: Job, budget: Budget, logs: Path) -> tuple[str, int, float]:
 
 
 def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None, progress: bool = True,
-              algos=ALGOS, variants=VARIANTS) -> dict[str, Any]:
-    """Run (or continue) a reproduction; returns the job summary and the report's files."""
+              algos=ALGOS, variants=VARIANTS, train_scenario: str | Path | None = None,
+              epochs: int | None = None) -> dict[str, Any]:
+    """Run (or continue) a reproduction; returns the job summary and the report's files.
+
+    `algos` / `variants` select a part of the comparison; `train_scenario` (e.g. the progress-reward oval) and
+    `epochs` override the budget's. A resumed directory must be asked for with the same selection.
+    """
     if budget_name not in BUDGETS:
         raise UserError(f"--budget: must be one of {', '.join(BUDGETS)} (got {budget_name!r})")
+    bad = [a for a in algos if a not in ALGOS] + [v for v in variants if v not in VARIANTS]
+    if bad or not algos or not variants:
+        raise UserError(f"--algos / --variants: expected a non-empty choice of {', '.join(ALGOS)} and "
+                        f"{', '.join(VARIANTS)} (got {', '.join(bad) or 'nothing'})")
     budget = BUDGETS[budget_name]
+    if epochs is not None:
+        if epochs < 1:
+            raise UserError(f"--epochs: must be >= 1 (got {epochs})")
+        budget = replace(budget, epochs=int(epochs))
+    if train_scenario is not None:
+        from tprl_sumo import scenario as scenario_mod
+
+        scenario_mod.load(train_scenario)  # a broken file fails here (exit 2), not in every training job
+        budget = replace(budget, train_scenario=str(train_scenario))
     out = Path(out_dir)
     marker = out / "reproduce.json"
+    spec = {"budget": budget_name, "spec": budget.__dict__ | {"seeds": list(budget.seeds)},
+            "algos": list(algos), "variants": list(variants)}
     if out.exists() and any(out.iterdir()) and not marker.is_file():
         raise UserError(f"--out {out}: directory exists, is not empty and is not a reproduction; choose another")
     if marker.is_file():
         prev = json.loads(marker.read_text())
-        if prev.get("budget") != budget_name:
-            raise UserError(f"--out {out}: holds a '{prev.get('budget')}' reproduction; resume it with "
-                            f"--budget {prev.get('budget')} or choose another directory")
+        prev.setdefault("algos", list(ALGOS))
+        prev.setdefault("variants", list(VARIANTS))
+        if prev != spec:
+            diff = [k for k in ("budget", "algos", "variants") if prev.get(k) != spec[k]] + [
+                k for k in spec["spec"] if prev.get("spec", {}).get(k) != spec["spec"][k]]
+            was = ", ".join(f"{k}={prev.get(k, prev.get('spec', {}).get(k))!r}" for k in diff)
+            raise UserError(f"--out {out}: holds a reproduction with other settings ({', '.join(diff)}; it has "
+                            f"{was}); resume it with the same options or choose another directory")
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    marker.write_text(json.dumps({"budget": budget_name, "spec": budget.__dict__ | {"seeds": list(budget.seeds)}},
-                                 indent=1))
+    marker.write_text(json.dumps(spec, indent=1))
     workers = workers or max(1, min(os.cpu_count() or 1, 8))
     jobs = plan_jobs(budget, out, algos, variants)
     todo = [j for j in jobs if not j.done(budget)]

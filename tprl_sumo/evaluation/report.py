@@ -247,7 +247,8 @@ def _table(groups, egroups, learned, baselines, eval_rules, rules) -> str:
     if groups:
         lines += ["## Training (last epoch, mean ± std over seeds)", ""]
         head = ["algorithm", "variant", "seeds", "epochs", "per-step reward / 1000 sim steps",
-                "learner reward / 1000 sim steps"] + [f"{r} / 1000 sim steps" for r in rules]
+                "learner reward / 1000 sim steps"] + [f"{r} / 1000 sim steps" for r in rules] + [
+                "exploration: PPO entropy (max ln 3 = 1.10) / DDQN epsilon"]
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for key in _order(list(groups)):
             rs = groups[key]
@@ -256,6 +257,7 @@ def _table(groups, egroups, learned, baselines, eval_rules, rules) -> str:
                      _ms([_num(x.get("step_reward_per_ksim")) for x in last], "{:.2f}"),
                      _ms([_num(x.get("reward_per_ksim")) for x in last], "{:.2f}")]
             cells += [_ms([_num(x.get(f"ksim_{r}")) for x in last], "{:.2f}") for r in rules]
+            cells.append(_ms([_num(x.get("entropy" if key[0] == "ppo" else "epsilon")) for x in last], "{:.2f}"))
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     if egroups:

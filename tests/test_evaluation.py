@@ -143,12 +143,17 @@ def test_reproduce_runs_resumes_and_guards_its_directory(tmp_path: Path, capsys)
             "--workers", "2"]
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["finished"] == summary["jobs"] == 4 and not summary["failed"]  # rule, keep, train, eval
-    assert set(summary["job_s"]) == {"eval_rule", "eval_keep", "train_ppo_tprl_s0", "eval_ppo_tprl_s0"}
+    assert summary["finished"] == summary["jobs"] == 5 and not summary["failed"]  # rule, keep, train, 2 evals
+    assert set(summary["job_s"]) == {"eval_rule", "eval_keep", "train_ppo_tprl_s0", "eval_ppo_tprl_s0",
+                                     "eval_ppo_tprl_s0_sampled"}
+    ev = json.loads((out / "evals" / "ppo_tprl_s0_sampled" / "eval.json").read_text())
+    assert ev["policy"]["actions"] == "sample"
     m = json.loads((out / "evals" / "ppo_tprl_s0" / "metrics.json").read_text())
     assert set(m) == set(METRIC_KEYS) and m["laps_completed"] >= 1
     assert (out / "report" / "results.md").is_file() and (out / "report" / "test_metrics.png").is_file()
     assert "| ppo | tprl |" in (out / "report" / "results.md").read_text()
+    assert "| ppo sampled | tprl |" in (out / "report" / "results.md").read_text()
+    assert (out / "report" / "test_metrics_sampled.png").is_file()
 
     assert main(args) == 0  # resumed: everything is done, nothing runs again
     assert json.loads((out / "summary.json").read_text())["job_s"] == {}
@@ -167,3 +172,21 @@ def test_reproduce_runs_resumes_and_guards_its_directory(tmp_path: Path, capsys)
     assert main(["reproduce", "--budget", "tiny", "--out", str(tmp_path / "n"),
                  "--train-scenario", str(tmp_path / "missing.toml")]) == 2
     assert "missing.toml" in capsys.readouterr().err
+
+
+def test_sampled_evaluation_is_seeded(tiny_run: Path, tmp_path: Path, capsys) -> None:
+    """--actions sample draws commands from the policy, reproducibly for one seed; baselines cannot sample."""
+    def trace(name: str, seed: str) -> list[str]:
+        ev = tmp_path / name
+        assert main(["evaluate", str(tiny_run), "--scenario", str(OVAL), "--laps", "1", "--seed", seed,
+                     "--actions", "sample", "--out", str(ev)]) == 0
+        assert json.loads((ev / "eval.json").read_text())["policy"]["actions"] == "sample"
+        return [line for line in (ev / "trace.csv").read_text().splitlines()]
+
+    a, b = trace("a", "5"), trace("b", "5")
+    assert a == b
+    capsys.readouterr()
+    assert main(["evaluate", "rule", "--scenario", str(OVAL), "--laps", "1", "--actions", "sample",
+                 "--out", str(tmp_path / "c")]) == 2
+    assert "only learned policies sample" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()

@@ -95,3 +95,29 @@ def test_incompatible_weights_and_obs_size(tmp_path):
         pol.act(np.zeros(11, dtype=np.float32))
     with pytest.raises(UserError, match="one observation"):
         pol.act(np.zeros((2, 5), dtype=np.float32))
+
+
+def test_sampled_actions_follow_the_policy_distribution(tmp_path):
+    """PPO samples from softmax(logits); DDQN is epsilon-greedy at the run's eps_end; one seed, one sequence."""
+    rec, net = _record()
+    torch.save(rec, tmp_path / "policy.pt")
+    pol = load_policy(tmp_path / "policy.pt")
+    obs = np.random.default_rng(3).normal(size=5).astype(np.float32)
+    probs = torch.softmax(net(torch.from_numpy(obs)), -1).detach().numpy()
+    draws = [pol.sample(obs, np.random.default_rng(0)) for _ in range(3)]
+    assert len(set(draws)) == 1  # same generator state, same action
+    rng = np.random.default_rng(11)
+    n = 20000
+    freq = np.bincount([pol.sample(obs, rng) for _ in range(n)], minlength=3) / n
+    assert np.allclose(freq, probs, atol=4 * np.sqrt(0.25 / n))  # within 4 sigma of every probability
+
+    rec["algo"] = "ddqn"
+    rec["config"] = {"run": {"algo": "ddqn"}, "ddqn": {"eps_end": 0.3}}
+    torch.save(rec, tmp_path / "q.pt")
+    q = load_policy(tmp_path / "q.pt")
+    greedy = q.act(obs)
+    rng = np.random.default_rng(12)
+    freq = np.bincount([q.sample(obs, rng) for _ in range(n)], minlength=3) / n
+    expected = np.full(3, 0.1)
+    expected[greedy] += 0.7
+    assert np.allclose(freq, expected, atol=4 * np.sqrt(0.25 / n))

@@ -194,7 +194,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from tprl_sumo.evaluation.evaluate import evaluate
 
     metrics = evaluate(args.policy, args.scenario, args.out, laps=args.laps, seed=args.seed,
-                       progress=not args.json)
+                       progress=not args.json, actions=args.actions)
     if args.json:
         _print_json(metrics)
     else:
@@ -252,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", type=Path, required=True, help="new directory for metrics, trace and recording")
     ev.add_argument("--laps", type=int, default=10, help="ego laps to drive")
     ev.add_argument("--seed", type=seed, default=None)
+    ev.add_argument("--actions", choices=["greedy", "sample"], default="greedy",
+                    help="learned policies: greedy = argmax (default); sample = draw commands as in training "
+                         "(PPO from its distribution, DDQN epsilon-greedy at eps_end), seeded by --seed")
     ev.add_argument("--json", action="store_true", help="print metrics.json")
     ev.set_defaults(func=cmd_evaluate)
 

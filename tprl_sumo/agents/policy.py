@@ -59,7 +59,8 @@ def policy_record(net: nn.Module, *, algo: str, variant: str, scenario: str, obs
 
 @dataclass
 class LoadedPolicy:
-    """A trained high-level policy for evaluation: `act(obs) -> 0 stay | 1 left | 2 right` (argmax, no sampling).
+    """A trained high-level policy for evaluation: `act(obs) -> 0 stay | 1 left | 2 right` (argmax), or
+    `sample(obs, rng)` the way it acted in training (PPO: from its softmax; DDQN: epsilon-greedy at eps_end).
 
     `obs` is the env's scaled observation (`TPRLParallelEnv` observations, float32 of `obs_size`).
     """
@@ -91,6 +92,16 @@ class LoadedPolicy:
             raise UserError(f"{self.path}: act() takes one observation of shape ({self.obs_size},) "
                             f"(got {tuple(x.shape)}); use act_batch for several")
         return int(np.argmax(self.logits(x)))
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> int:
+        """A stochastic action of one observation: PPO draws from softmax(logits) (what Spinning Up's test tool,
+        which the paper used, does); DDQN is epsilon-greedy with the run's final `ddqn.eps_end`."""
+        scores = self.logits(np.asarray(obs, dtype=np.float32).reshape(-1))
+        if self.algo == "ddqn":
+            eps = float(self.config.get("ddqn", {}).get("eps_end", 0.05))
+            return int(rng.integers(len(scores))) if rng.random() < eps else int(np.argmax(scores))
+        z = np.exp(scores - scores.max())
+        return int(rng.choice(len(z), p=z / z.sum()))
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
         """Greedy actions of a batch [B, n] -> int64 [B]."""

@@ -22,6 +22,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv, observation_size
 from tprl_sumo.envs.episode import run_episode
@@ -31,9 +33,11 @@ from tprl_sumo.planning.driver import PlannerDriver
 from tprl_sumo.planning.policies import KeepPolicy, RulePolicy
 from tprl_sumo.scenario import Scenario
 
-__all__ = ["evaluate", "BASELINES"]
+__all__ = ["evaluate", "BASELINES", "ACTIONS"]
 
 BASELINES = ("rule", "keep", "sumo")
+#: how a learned policy picks commands in a test: argmax, or drawn as in training
+ACTIONS = ("greedy", "sample")
 
 
 class _Controller:
@@ -68,7 +72,7 @@ class _Baseline(_Controller):
 
 
 class _Learned(_Controller):
-    def __init__(self, path: Path, scenario: Scenario) -> None:
+    def __init__(self, path: Path, scenario: Scenario, actions: str = "greedy", seed: int = 0) -> None:
         from tprl_sumo.agents.policy import load_policy
 
         self.policy = load_policy(path)
@@ -88,24 +92,33 @@ class _Learned(_Controller):
                 f"{path}: the policy was trained with rules {list(p.rule_names)}, but scenario "
                 f"{scenario.name!r} has {rules}; missing: {missing}"
             )
+        self.actions = actions
+        self.rng = np.random.default_rng([int(seed), 7])  # its own stream: the env's RNG stays as with greedy
         self.info = {"kind": "learned", "path": str(path), "algo": p.algo, "variant": p.variant,
-                     "train_scenario": p.scenario, "seed": p.config.get("run", {}).get("seed"), "epoch": p.epoch}
+                     "train_scenario": p.scenario, "seed": p.config.get("run", {}).get("seed"), "epoch": p.epoch,
+                     "actions": actions}
 
     def act(self, env: TPRLParallelEnv, agent: str, obs) -> int:
         if obs.shape[-1] != self.policy.obs_size:
             raise UserError(f"{self.name}: policy expects {self.policy.obs_size} observations, the env gives "
                             f"{obs.shape[-1]}")
+        if self.actions == "sample":
+            return self.policy.sample(obs, self.rng)
         return int(self.policy.act(obs))
 
 
-def _controller(policy: str, scenario: Scenario) -> _Controller:
+def _controller(policy: str, scenario: Scenario, actions: str = "greedy", seed: int = 0) -> _Controller:
+    if actions not in ACTIONS:
+        raise UserError(f"--actions: must be one of {', '.join(ACTIONS)} (got {actions!r})")
     if policy in BASELINES:
+        if actions != "greedy":
+            raise UserError(f"--actions {actions}: only learned policies sample; {policy!r} is a fixed baseline")
         return _Baseline(policy)
     path = Path(policy)
     if not path.exists():
         raise UserError(f"POLICY {policy!r}: no such run directory or checkpoint file, and not one of "
                         f"{', '.join(BASELINES)}")
-    return _Learned(path, scenario)
+    return _Learned(path, scenario, actions, seed)
 
 
 def evaluate(
@@ -115,8 +128,13 @@ def evaluate(
     laps: int | None = 10,
     seed: int | None = None,
     progress: bool = True,
+    actions: str = "greedy",
 ) -> dict[str, Any]:
-    """Run the evaluation and write DIR (atomically: into a temporary sibling, then renamed). Returns metrics."""
+    """Run the evaluation and write DIR (atomically: into a temporary sibling, then renamed). Returns metrics.
+
+    `actions`: how a learned policy picks its commands: `greedy` (argmax, the deployed controller) or `sample`
+    (as in training: PPO from its distribution, DDQN epsilon-greedy at eps_end), seeded from `seed`.
+    """
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError(f"--out {out}: directory exists and is not empty; choose a new directory")
@@ -125,9 +143,9 @@ def evaluate(
         if laps < 1:
             raise UserError(f"--laps: must be >= 1 (got {laps})")
         sc = replace(sc, episode=replace(sc.episode, ego_laps=laps))
-    ctl = _controller(policy, sc)
     if seed is not None:
         sc = replace(sc, seed=seed)
+    ctl = _controller(policy, sc, actions, sc.seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:

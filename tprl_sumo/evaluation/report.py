@@ -78,8 +78,9 @@ def _read_eval(d: Path) -> dict[str, Any]:
     except (OSError, ValueError) as exc:
         raise UserError(f"{d}: cannot read the evaluation ({exc})") from None
     pol = info.get("policy", {})
-    if pol.get("kind") == "learned":
-        key = (pol.get("algo", "?"), pol.get("variant", "?"))
+    if pol.get("kind") == "learned":  # sampled commands are another policy than the greedy one: own group
+        algo = pol.get("algo", "?") + (" sampled" if pol.get("actions") == "sample" else "")
+        key = (algo, pol.get("variant", "?"))
     else:
         key = ("baseline", pol.get("policy", "?"))
     return {"dir": d, "key": key, "seed": pol.get("seed"), "metrics": metrics}
@@ -195,11 +196,16 @@ def report(paths: list[str | Path], out_dir: str | Path) -> dict[str, Any]:
     panels = [(f"{r} compliance", lambda m, r=r: m["rule_compliance"].get(r, math.nan)) for r in eval_rules]
     panels += [("emergency brakes per lap", lambda m: m["emergency_brake_rate"]),
                ("time cost [s]", lambda m: m["time_cost_s"])]
-    if learned or baselines:
+    greedy = [k for k in learned if not k[0].endswith(" sampled")]
+    sampled = [k for k in learned if k[0].endswith(" sampled")]
+    figures = [("test_metrics.png", greedy, "greedy commands")]
+    if sampled:
+        figures.append(("test_metrics_sampled.png", sampled, "commands sampled from the policy"))
+    for fname, shown, what in figures if (learned or baselines) else []:
         fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4), squeeze=False)
-        labels = [f"{a}\n{v}" for a, v in learned]
+        labels = [f"{a.replace(' sampled', '')}\n{v}" for a, v in shown]
         for ax, (title, fn) in zip(axes[0], panels):
-            data = [[fn(e["metrics"]) for e in egroups[k]] for k in learned]
+            data = [[fn(e["metrics"]) for e in egroups[k]] for k in shown]
             if data:
                 ax.boxplot(data, tick_labels=labels) if _has_tick_labels() else ax.boxplot(data, labels=labels)
                 for x, vals in enumerate(data, start=1):
@@ -214,11 +220,11 @@ def report(paths: list[str | Path], out_dir: str | Path) -> dict[str, Any]:
             ax.tick_params(axis="x", labelsize=7)
             if baselines:
                 ax.legend(fontsize=7)
-        fig.suptitle("test results on the crossroad")
+        fig.suptitle(f"test results on the crossroad ({what})")
         fig.tight_layout()
-        fig.savefig(out / "test_metrics.png", dpi=120)
+        fig.savefig(out / fname, dpi=120)
         plt.close(fig)
-        written.append("test_metrics.png")
+        written.append(fname)
 
     table = _table(groups, egroups, learned, baselines, eval_rules, rules)
     (out / "results.md").write_text(table)

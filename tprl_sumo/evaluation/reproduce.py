@@ -6,7 +6,9 @@ process (`python -m tprl_sumo.cli ...`: one SUMO per process) with its log in OU
 command continues: finished jobs are skipped, interrupted trainings resume from their last checkpoint.
 
 OUT/runs/<algo>_<variant>_s<seed>/   training run directories
-OUT/evals/<algo>_<variant>_s<seed>/  evaluations;  OUT/evals/rule, OUT/evals/keep  references
+OUT/evals/<algo>_<variant>_s<seed>/  evaluations with greedy commands (argmax)
+OUT/evals/<algo>_<variant>_s<seed>_sampled/  the same with commands sampled from the policy
+OUT/evals/rule, OUT/evals/keep       references
 OUT/report/                          figures + results.md
 """
 
@@ -92,10 +94,13 @@ def plan_jobs(budget: Budget, out: Path, algos=ALGOS, variants=VARIANTS, extra_t
                                  "--seed", str(seed), "--epochs", str(budget.epochs), "--steps-per-epoch",
                                  str(budget.steps_per_epoch), "--out", str(run), "--no-progress",
                                  *(extra_train or [])], run))
-                jobs.append(Job(f"eval_{name}", "evaluate",
-                                ["evaluate", str(run), "--scenario", budget.test_scenario, "--laps",
-                                 str(budget.eval_laps), "--seed", str(seed), "--out",
-                                 str(out / "evals" / name)], out / "evals" / name, needs=f"train_{name}"))
+                # greedy (the deployed controller) and sampled (as in training; what Spinning Up's test tool does)
+                for actions, suffix in (("greedy", ""), ("sample", "_sampled")):
+                    ev = out / "evals" / f"{name}{suffix}"
+                    jobs.append(Job(f"eval_{name}{suffix}", "evaluate",
+                                    ["evaluate", str(run), "--scenario", budget.test_scenario, "--laps",
+                                     str(budget.eval_laps), "--seed", str(seed), "--actions", actions,
+                                     "--out", str(ev)], ev, needs=f"train_{name}"))
     return jobs
 
 

@@ -179,3 +179,34 @@ def test_cli_bench_sim_json(capsys) -> None:
     assert main(["bench", "sim", "--steps", "500", "--repeats", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["bare_sumo_steps_per_s"] > 0 and out["world_steps_per_s"] > 0
+
+
+def test_overridden_ego_rear_ending_the_target_is_a_collision() -> None:
+    """A lane-keeping override at 0.556 m/s that ignores the slow target ahead hits it: counted once."""
+    sc = scenario.load(OVAL)
+    with World(sc, {"ego": LaneKeepOverride(speed=0.556)}) as world:
+        world.reset()
+        for _ in range(int(30 / sc.step_length)):
+            world.step()
+        assert [(c.a, c.b) for c in world.collisions] == [("ego", "target")]
+        assert world.unconfirmed == []
+
+
+def test_sumo_report_that_footprints_contradict_is_kept_apart() -> None:
+    """The ego overrides lane 1 through junction N while the SUMO target goes straight on in lane 0 (0.26 m
+    apart). moveToXY (keepRoute=3) cannot map the ego onto lane 1's junction lane, so SUMO checks it at the
+    end of ring_WN_1 in its move phase and reports a junction collision; the footprints do not touch, so it is
+    recorded as unconfirmed, not as a collision."""
+    base = scenario.load(CROSS)
+    tgt = replace(base.vehicle("target"), route=("ring_WN", "ring_NE", "ring_ES"), loop=False, depart_time=0.0,
+                  depart_pos=0.0, lane=0)
+    ego = replace(base.vehicle("ego"), route=("ring_WN", "N_in", "W_out"), loop=False, depart_time=10.0,
+                  depart_pos=0.0, lane=1, depart_speed=0.556, desired_speed=0.556)
+    sc = replace(base, vehicles=(tgt, ego), episode=replace(base.episode, ego_laps=None, max_time=40.0))
+    with World(sc, {"ego": LaneKeepOverride(speed=0.556)}) as world:
+        world.reset()
+        while world.time < 22.0:
+            world.step()
+        assert world.collisions == []
+        assert [(c.a, c.b, c.source) for c in world.unconfirmed] == [("ego", "target", "sumo-unconfirmed")]
+        assert "junction" in world.unconfirmed[0].detail

@@ -71,6 +71,7 @@ class Recorder:
             "sim_time": world.time,
             "vehicles": {v.id: {"role": v.role, "length": v.length, "width": v.width} for v in sc.vehicles},
             "collisions": [vars(c) for c in world.collisions],
+            "sumo_unconfirmed_collisions": [vars(c) for c in world.unconfirmed],
             **(extra_meta or {}),
         }
         tmpm = self.out_dir / "meta.json.tmp"

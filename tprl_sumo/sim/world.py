@@ -96,12 +96,19 @@ class VehicleState:
 
 @dataclass(frozen=True)
 class CollisionEvent:
-    """A collision that started this step, seen by SUMO (`source='sumo'`) or our footprint test (`'footprint'`)."""
+    """A collision that started this step, seen by SUMO (`source='sumo'`) or our footprint test (`'footprint'`).
+
+    `source='sumo-unconfirmed'`: SUMO reported a pair with an overridden vehicle whose footprints do not touch
+    (kept in `World.unconfirmed`, not in `World.collisions`). SUMO checks such a vehicle where its own lane
+    mapping of moveToXY put it during the move phase, which can be ~0.5 m from the pose we set (e.g. stuck at
+    the end of a lane whose junction lane is not on the route); `detail` has SUMO's type, lane and position.
+    """
 
     time: float
     a: str
     b: str
     source: str
+    detail: str = ""
 
 
 def _corners(x: float, y: float, psi: float, length: float, width: float) -> np.ndarray:
@@ -152,8 +159,11 @@ class World:
             raise ValueError(f"drivers given for vehicles that are not egos: {sorted(unknown)}")
         self.states: dict[str, VehicleState] = {}
         self.collisions: list[CollisionEvent] = []
+        self.unconfirmed: list[CollisionEvent] = []  # SUMO reports the footprints contradict (see CollisionEvent)
         self.teleports = 0
         self._touching: set[tuple[str, str]] = set()
+        self._unconfirmed_pairs: set[tuple[str, str]] = set()  # unconfirmed last step (rising edges only)
+        self._unconfirmed_now: set[tuple[str, str]] = set()
         self._pending: dict[str, Pose] = {}
         self.listeners: list = []  # callables(world) after every step (recorders, monitors)
 
@@ -170,8 +180,10 @@ class World:
             for v in sc.vehicles
         }
         self.collisions = []
+        self.unconfirmed = []
         self.teleports = 0
         self._touching = set()
+        self._unconfirmed_pairs, self._unconfirmed_now = set(), set()
         self._pending = {}
 
     def reset_until_departed(self, seed: int | None = None) -> None:
@@ -304,12 +316,22 @@ class World:
     def _collisions(self, now: float) -> list[CollisionEvent]:
         new: list[CollisionEvent] = []
         touching: set[tuple[str, str]] = set()
+        present = [s for s in self.states.values() if s.present]
         for c in self.traci.simulation.getCollisions():
             pair = tuple(sorted((c.collider, c.victim)))
+            a, b = self.states.get(pair[0]), self.states.get(pair[1])
+            if a is not None and b is not None and a.present and b.present and (a.overridden or b.overridden) \
+                    and not boxes_overlap(_corners(a.x, a.y, a.psi, a.spec.length, a.spec.width),
+                                          _corners(b.x, b.y, b.psi, b.spec.length, b.spec.width)):
+                if pair not in self._touching and pair not in self._unconfirmed_pairs:
+                    self.unconfirmed.append(CollisionEvent(
+                        now, pair[0], pair[1], "sumo-unconfirmed",
+                        f"SUMO {c.type} collision on {c.lane} at {c.pos:.3f} m; our footprints do not touch"))
+                self._unconfirmed_now.add(pair)
+                continue
             touching.add(pair)
             if pair not in self._touching:
                 new.append(CollisionEvent(now, pair[0], pair[1], "sumo"))
-        present = [s for s in self.states.values() if s.present]
         for i, a in enumerate(present):
             ca = None
             ra = 0.5 * math.hypot(a.spec.length, a.spec.width)
@@ -325,6 +347,7 @@ class World:
                         new.append(CollisionEvent(now, pair[0], pair[1], "footprint"))
                     touching.add(pair)
         self._touching = touching
+        self._unconfirmed_pairs, self._unconfirmed_now = self._unconfirmed_now, set()
         self.collisions.extend(new)
         return new
 

@@ -59,7 +59,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
                                        steps_per_epoch=cfg.steps_per_epoch),
                      env=replace(base.env, scenario=cfg.train_scenario, variant="tprl"))
     resume = (run_dir / "checkpoints" / "latest.pt").is_file()
-    if not (run_dir / "policy.pt").is_file() or resume:
+    done = (run_dir / "policy.pt").is_file() and (run_dir / "metrics.csv").is_file() and \
+        len((run_dir / "metrics.csv").read_text().splitlines()) - 1 >= cfg.epochs
+    if not done:
         summary = train(config, run_dir, resume=resume)
         print(f"   trained {summary.get('epochs', cfg.epochs)} epochs in {time.perf_counter() - t:.0f} s")
     else:

@@ -1,0 +1,34 @@
+"""`tprl demo` end to end on a tiny budget: every artefact it promises, a closing summary, and a resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tprl_sumo.cli import main
+from tprl_sumo.demo import DemoConfig, run_demo
+
+
+@pytest.mark.slow
+def test_demo_writes_every_artefact_and_resumes(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "demo"
+    res = run_demo(DemoConfig(out=out, epochs=1, steps_per_epoch=1200, eval_laps=1))
+    text = capsys.readouterr().out
+    for rel in ("run/policy.pt", "run/metrics.csv", "eval/metrics.json", "eval_rule/metrics.json",
+                "report/training_return.png", "report/test_metrics.png", "report/results.md", "replay"):
+        assert (out / rel).exists(), rel
+    assert any((out / "replay").iterdir())
+    m = json.loads((out / "eval" / "metrics.json").read_text())
+    assert m["laps_completed"] == 1 and res["out"] == str(out)
+    assert "report/" in text and "replay" in text  # the closing summary says what each file is
+
+    run_demo(DemoConfig(out=out, epochs=1, steps_per_epoch=1200, eval_laps=1))  # resume: nothing trains again
+    assert "(already trained)" in capsys.readouterr().out
+
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "x").write_text("keep")
+    assert main(["demo", "--out", str(foreign)]) == 2
+    assert (foreign / "x").read_text() == "keep"

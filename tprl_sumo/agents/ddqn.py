@@ -8,7 +8,8 @@ Sample accounting as PPO: an epoch is ceil(steps_per_epoch / sim steps per env s
 collected in chunks of `ddqn.collect_sim_steps` simulation steps (an epoch is a whole number of chunks, so it
 may be up to one chunk longer); after each chunk, `updates_per_sample` gradient steps per new sample, at most
 `max_updates_per_chunk` (once the buffer holds `learning_starts`), and epsilon steps down. The cap bounds the
-update cost per simulated second: tprl stores ~7 samples per 2000-step chunk, no-skip 2000. The TD target discounts by `ddqn.gamma` per sample
+update cost per simulated second: tprl stores ~7 samples per 2000-step chunk, no-skip 2000. The TD target
+discounts by `ddqn.gamma` per sample
 (for tprl one decision; the in-period discount happened in the env).
 
 Several egos: one shared Q net; each alive and active agent-step is a transition.
@@ -33,9 +34,8 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 from tprl_sumo.agents.config import TrainConfig
 from tprl_sumo.agents.policy import N_ACTIONS, build_mlp, policy_record
 from tprl_sumo.agents.run import (Counters, EnvHandle, EpisodeRecorder, MetricsLog, PolicyTimer, Progress, RunDir,
-                                  atomic_torch_save, build_env, checkpoint, episode_metrics, epoch_seed,
-                                  finish_epoch, flat_samples, is_improvement, restore_rng, seed_everything,
-                                  summary_line)
+                                  atomic_torch_save, build_env, checkpoint, close_epoch, episode_metrics,
+                                  epoch_seed, finish_training, flat_samples, restore_rng, seed_everything)
 
 __all__ = ["train_ddqn"]
 
@@ -55,7 +55,6 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     envh: EnvHandle = build_env(cfg)
     cleanup.callback(envh.close)
     torch.set_num_threads(r.torch_threads)
-    g = envh.group
     frames = envh.frames_per_epoch(r.steps_per_epoch)
     n_chunks = math.ceil(frames / envh.frames_per_epoch(d.collect_sim_steps))
     chunk = envh.frames_per_epoch(math.ceil(frames / n_chunks) * envh.sim_per_env_step)  # env steps per chunk
@@ -132,7 +131,7 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     # ---- loop
     while counters.epoch < r.epochs:
         epoch = counters.epoch + 1
-        t_epoch = time.perf_counter()
+        t_start = time.perf_counter()
         progress.new_epoch(epoch)
         envh.meter.env_s, policy_time.s = 0.0, 0.0
         t_collect = t_update = 0.0
@@ -183,30 +182,10 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
         stats = episode_metrics(data, envh)
 
         # log and checkpoint
-        counters.epoch = epoch
-        counters.sim_steps += stats["epoch_sim_steps"]
-        counters.env_steps += data.numel()
-        counters.episodes += stats["episodes"]
-        t_epoch = time.perf_counter() - t_epoch
-        counters.wall_s += t_epoch
-        row = {
-            "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
-            "episodes_total": counters.episodes,
-            **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
-            "loss_td": td_sum / n_upd if n_upd else math.nan,
-            "q_mean": q_sum / n_upd if n_upd else math.nan,
-            "epsilon": float(egreedy.eps), "grad_steps": counters.grad_steps,
-            "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
-            "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
-        }
-        improved = is_improvement(counters, stats["ep_return"])
-        finish_epoch(run, log, row, state(), improved)
-        recorder(epoch)
-        if progress.bar is not None:
-            progress.bar.write(summary_line(row, envh.rule_names))
+        close_epoch(run, log, counters, envh, policy_time, epoch, stats, data.numel(), t_start, t_collect, t_update,
+                    {"loss_td": td_sum / n_upd if n_upd else math.nan,
+                     "q_mean": q_sum / n_upd if n_upd else math.nan, "epsilon": float(egreedy.eps)},
+                    state, recorder, progress)
 
     # ---- final policy
-    atomic_torch_save(record(), run.policy)
-    return {"run_dir": str(run.root), "epochs": counters.epoch, "sim_steps": counters.sim_steps,
-            "best_return": counters.best_return, "policy": str(run.policy),
-            "last": log.read()[-1] if counters.epoch else {}}
+    return finish_training(run, log, counters, record())

@@ -38,9 +38,8 @@ from torchrl.objectives.value import GAE
 from tprl_sumo.agents.config import TrainConfig
 from tprl_sumo.agents.policy import N_ACTIONS, build_mlp, policy_record
 from tprl_sumo.agents.run import (Counters, EnvHandle, EpisodeRecorder, MetricsLog, PolicyTimer, Progress, RunDir,
-                                  atomic_torch_save, build_env, checkpoint, episode_metrics, epoch_seed,
-                                  finish_epoch, flat_samples, is_improvement, restore_rng, seed_everything,
-                                  summary_line)
+                                  atomic_torch_save, build_env, checkpoint, close_epoch, episode_metrics,
+                                  epoch_seed, finish_training, flat_samples, restore_rng, seed_everything)
 
 __all__ = ["train_ppo", "make_actor", "SampleCategorical"]
 
@@ -172,7 +171,7 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     # ---- loop
     while counters.epoch < r.epochs:
         epoch = counters.epoch + 1
-        t_epoch = time.perf_counter()
+        t_start = time.perf_counter()
         progress.new_epoch(epoch)
 
         # collect one epoch from a fresh, seeded reset
@@ -180,7 +179,7 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
         collector.set_seed(epoch_seed(r.seed, epoch))
         collector.reset()
         data = next(batches).clone()
-        t_collect = time.perf_counter() - t_epoch
+        t_collect = time.perf_counter() - t_start
         stats = episode_metrics(data, envh)
 
         # advantages (GAE per agent, on the learner's reward scale)
@@ -228,33 +227,14 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
         t_update = time.perf_counter() - t_update
 
         # log and checkpoint
-        counters.epoch = epoch
-        counters.sim_steps += stats["epoch_sim_steps"]
-        counters.env_steps += data.numel()
-        counters.episodes += stats["episodes"]
-        t_epoch = time.perf_counter() - t_epoch
-        counters.wall_s += t_epoch
         ps = max(policy_steps, 1)
-        row = {
-            "epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
-            "episodes_total": counters.episodes,
-            **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
-            "loss_policy": sums["loss_policy"] / ps if policy_steps else math.nan,
-            "loss_value": sums["loss_value"] / c.train_iters if n else math.nan,
-            "entropy": sums["entropy"] / ps if policy_steps else math.nan,
-            "clip_fraction": sums["clip_fraction"] / ps if policy_steps else math.nan,
-            "kl": kl, "policy_steps": policy_steps, "grad_steps": counters.grad_steps,
-            "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
-            "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s,
-        }
-        improved = is_improvement(counters, stats["ep_return"])
-        finish_epoch(run, log, row, state(), improved)
-        recorder(epoch)
-        if progress.bar is not None:
-            progress.bar.write(summary_line(row, envh.rule_names))
+        close_epoch(run, log, counters, envh, policy_time, epoch, stats, data.numel(), t_start, t_collect, t_update,
+                    {"loss_policy": sums["loss_policy"] / ps if policy_steps else math.nan,
+                     "loss_value": sums["loss_value"] / c.train_iters if n else math.nan,
+                     "entropy": sums["entropy"] / ps if policy_steps else math.nan,
+                     "clip_fraction": sums["clip_fraction"] / ps if policy_steps else math.nan,
+                     "kl": kl, "policy_steps": policy_steps},
+                    state, recorder, progress)
 
     # ---- final policy
-    atomic_torch_save(record(), run.policy)
-    return {"run_dir": str(run.root), "epochs": counters.epoch, "sim_steps": counters.sim_steps,
-            "best_return": counters.best_return, "policy": str(run.policy),
-            "last": log.read()[-1] if counters.epoch else {}}
+    return finish_training(run, log, counters, record())

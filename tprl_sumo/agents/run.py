@@ -760,6 +760,39 @@ def finish_epoch(run: RunDir, log: MetricsLog, row: dict[str, Any], ckpt: dict[s
             atomic_torch_save(ckpt, run.best)
 
 
+def close_epoch(run: RunDir, log: MetricsLog, counters: Counters, envh: EnvHandle, policy_time: "PolicyTimer",
+                epoch: int, stats: dict[str, Any], env_steps: int, t_start: float, t_collect: float,
+                t_update: float, algo_columns: dict[str, Any], state: Callable[[], dict[str, Any]],
+                recorder: "EpisodeRecorder", progress: "Progress") -> dict[str, Any]:
+    """End an epoch the same way for every trainer: advance the counters, write the metrics row (common columns,
+    `algo_columns`, timings [s] since `t_start`) and the checkpoints (`state()` is called after the counters
+    moved; best.pt when the mean episode return improved), record an episode when due, print the summary line."""
+    counters.epoch = epoch
+    counters.sim_steps += stats["epoch_sim_steps"]
+    counters.env_steps += env_steps
+    counters.episodes += stats["episodes"]
+    t_epoch = time.perf_counter() - t_start
+    counters.wall_s += t_epoch
+    row = {"epoch": epoch, "sim_steps": counters.sim_steps, "env_steps": counters.env_steps,
+           "episodes_total": counters.episodes, **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
+           **algo_columns, "grad_steps": counters.grad_steps,
+           "time_env_s": envh.meter.env_s, "time_policy_s": policy_time.s, "time_collect_s": t_collect,
+           "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": counters.wall_s}
+    finish_epoch(run, log, row, state(), is_improvement(counters, stats["ep_return"]))
+    recorder(epoch)
+    if progress.bar is not None:
+        progress.bar.write(summary_line(row, envh.rule_names))
+    return row
+
+
+def finish_training(run: RunDir, log: MetricsLog, counters: Counters, record: dict[str, Any]) -> dict[str, Any]:
+    """Write the final policy (`record`, for `load_policy`) and return the trainer's summary."""
+    atomic_torch_save(record, run.policy)
+    return {"run_dir": str(run.root), "epochs": counters.epoch, "sim_steps": counters.sim_steps,
+            "best_return": counters.best_return, "policy": str(run.policy),
+            "last": log.read()[-1] if counters.epoch else {}}
+
+
 class EpisodeRecorder:
     """Records a greedy episode of the latest policy every `run.record_every` epochs, in a child process.
 

@@ -187,7 +187,7 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
                 break
             done, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for fut in done:
-                job = running.pop(fut)
+                running.pop(fut)
                 name, rc, dt = fut.result()
                 times[name] = round(dt, 1)
                 if rc == 0:

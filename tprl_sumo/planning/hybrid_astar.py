@@ -401,9 +401,7 @@ class HybridAStar:
         routes that drive the same road twice (the crossroad lap), where a global projection is ambiguous.
         Never raises for an infeasible request: returns ok=False with the reason.
         """
-        self._search_state: _Search | None = None
         res = self._plan(start_state, t0, target_lane, obstacles, leader_speed, desired_speed, s_hint)
-        res.work = self._search_state.work if self._search_state is not None else 0
         res.start_state = np.asarray(start_state, dtype=float)[:4].copy()
         res.t0 = float(t0)
         return res
@@ -441,7 +439,6 @@ class HybridAStar:
                     v_des=v_des, v_hi=v_hi, v_follow=v_follow, t_max=t0 + cfg.horizon,
                     deadline=clock0 + cfg.time_budget_ms * 1e-3 if cfg.time_budget_ms is not None else math.inf,
                     work_budget=cfg.work_budget)
-        self._search_state = S
         # ---- start state checks
         circ0 = self._circles_world(x0, y0, psi0)  # (C, 2)
         cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, 0.4, 0.4)
@@ -455,7 +452,9 @@ class HybridAStar:
             return PlanResult(False, "unsafe", plan_ms=self._ms(clock0),
                               detail="start state collides with or is too close to another vehicle")
         # ---- search
-        return self._search(S, x0, y0, psi0, v0, s0, d0, clock0)
+        res = self._search(S, x0, y0, psi0, v0, s0, d0, clock0)
+        res.work = S.work  # the start checks above are not counted: only the search spends the budget
+        return res
 
     # ------------------------------------------------------------------------------------------ helpers
     @property

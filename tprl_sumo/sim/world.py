@@ -9,7 +9,7 @@ counted from route progress, and collisions are checked by SUMO and by our own f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Parser, printer and AST of the rule language (tprl_sumo.rules.ltl)."""
+"""Parser, printer and AST of the rule language (tprl_sumo.ltl)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """LTLf semantics of holds() / truth_values() against a brute-force evaluator written from the definitions.
 
 The reference evaluator below works on nested tuples, not on tprl_sumo's AST, and shares no code with
-tprl_sumo.rules.ltl: each random formula is rendered to text (with randomly chosen operator spellings), parsed by
+tprl_sumo.ltl: each random formula is rendered to text (with randomly chosen operator spellings), parsed by
 the library and evaluated by both sides.
 """
 

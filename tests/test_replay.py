@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from tprl_sumo.replay import bundle_play as bp
-from tprl_sumo.replay.cli import main as replay_main
+from tprl_sumo.cli import main as replay_main
 from tprl_sumo.replay.export import export_bundle
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -358,7 +358,7 @@ def test_video_bad_options_exit_2(bundle: Path, tmp_path: Path, capsys: pytest.C
 def test_no_display_is_a_clear_error_not_a_silent_exit(bundle: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
     for cmd, hint in (
-        ([sys.executable, "-m", "tprl_sumo.replay.cli", "replay", "play", str(bundle)], "xvfb-run -a tprl replay play"),
+        ([sys.executable, "-m", "tprl_sumo.cli", "replay", "play", str(bundle)], "xvfb-run -a tprl replay play"),
         ([sys.executable, str(bundle / "play.py"), "--screenshot", "x.png", "--at", "9"], "xvfb-run -a python"),
     ):
         res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
@@ -426,11 +426,10 @@ def test_bundle_play_py_runs_without_tprl_sumo(bundle: Path, tmp_path: Path) -> 
 
 
 def test_cli_wiring(recording: Path, tmp_path: Path) -> None:
-    """`tprl replay ...` once tprl_sumo/cli.py registers the replay commands."""
+    """`tprl replay ...` through the `tprl` entry point."""
     from tprl_sumo.cli import build_parser, main
 
     sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
-    if "replay" not in sub.choices:
-        pytest.skip("tprl_sumo/cli.py does not register `replay` yet (tprl_sumo.replay.cli.register)")
+    assert "replay" in sub.choices
     assert main(["replay", "export", str(recording), "--out", str(tmp_path / "b")]) == 0
     assert main(["replay", "export", str(tmp_path / "missing"), "--out", str(tmp_path / "c")]) == 2

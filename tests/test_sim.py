@@ -16,7 +16,7 @@ from tprl_sumo.sim.drivers import LaneKeepOverride
 from tprl_sumo.sim.observation import paper_observation
 from tprl_sumo.sim.recording import read_steps
 from tprl_sumo.sim.route import read_net
-from tprl_sumo.sim.run import run_scenario
+from tprl_sumo.sim.scenario_run import run_scenario
 from tprl_sumo.sim.session import SumoSession
 from tprl_sumo.sim.world import World
 

@@ -19,14 +19,15 @@ import torch
 from tensordict import TensorDict
 
 from tprl_sumo.agents import load_policy, train
-from tprl_sumo.agents.cli import config_from_args, main, register
+from tprl_sumo.cli import main
+from tprl_sumo.cli.train import config_from_args, register
 from tprl_sumo.agents.config import TrainConfig, config_reference, field_docs, load_config, SECTIONS
 from tprl_sumo.agents.run import TIME_COLUMNS, EnvHandle, episode_metrics, flat_samples
 from tprl_sumo.errors import UserError
-from tprl_sumo.scenario import SCENARIOS_DIR
+from tprl_sumo.data import SCENARIOS_DIR
 from tprl_sumo import scenario as scenario_mod
 
-REPO = SCENARIOS_DIR.parent
+REPO = Path(__file__).resolve().parent.parent
 OVAL = str(SCENARIOS_DIR / "oval_train.toml")
 TWO_EGOS = SCENARIOS_DIR / "oval_two_egos.toml"
 TINY = ["--steps-per-epoch", "600", "--max-episode-time", "20", "--no-progress"]  # tprl: 2 env steps per epoch
@@ -411,7 +412,7 @@ def test_bench_train_reports_the_breakdown():
 
 # ------------------------------------------------------------------------------------------------- slow
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "tprl_sumo.agents.cli", "train", *args]
+    return [sys.executable, "-m", "tprl_sumo.cli", "train", *args]
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from tprl_sumo.errors import UserError
-from tprl_sumo.scenario import SCENARIOS_DIR
+from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -25,8 +25,8 @@ __all__ = ["DemoConfig", "run_demo"]
 @dataclass(frozen=True)
 class DemoConfig:
     out: Path = Path("tprl-demo")
-    train_scenario: str = str(SCENARIOS_DIR / "oval_train.toml")
-    test_scenario: str = str(SCENARIOS_DIR / "crossroad_test.toml")
+    train_scenario: str = TRAIN_SCENARIO
+    test_scenario: str = TEST_SCENARIO
     epochs: int = 4
     steps_per_epoch: int = 20000  # simulation steps (the paper's epoch)
     eval_laps: int = 2

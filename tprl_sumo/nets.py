@@ -1,4 +1,4 @@
-"""Built-in SUMO networks (``sumo_nets/``) and their deterministic builder.
+"""Built-in SUMO networks (package data ``tprl_sumo/data/sumo_nets/``) and their deterministic builder.
 
 The plain-XML sources (``<name>.nod.xml``, ``<name>.edg.xml``, ``<name>.con.xml``) are the truth; the committed
 ``<name>.net.xml`` is what :func:`build` makes of them with the netconvert of the installed eclipse-sumo wheel.
@@ -30,6 +30,8 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Iterable
 
+from tprl_sumo.data import NETS_DIR
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - python 3.10
@@ -50,7 +52,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-NETS_DIR: Path = Path(__file__).resolve().parent.parent / "sumo_nets"
 
 #: netconvert options shared by all built-in nets (model scale, scale=1). Lengths in metres, speeds in m/s.
 #: Values marked as lengths are multiplied by ``scale`` (see :func:`netconvert_options`).

@@ -21,7 +21,9 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 from tprl_sumo import nets
+from tprl_sumo.data import SCENARIOS_DIR
 from tprl_sumo.errors import ScenarioError
+from tprl_sumo.ltl import KNOWN_ATOMS, FormulaError, parse
 
 __all__ = [
     "Scenario",
@@ -32,11 +34,17 @@ __all__ = [
     "RewardSpec",
     "load",
     "loads",
+    "resolve_path",
+    "builtin_names",
     "SCENARIOS_DIR",
+    "TRAIN_SCENARIO",
+    "TEST_SCENARIO",
     "REWARD_PRESETS",
 ]
 
-SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+#: the paper's maps: train on the oval, test on the crossroad (built-in scenario names)
+TRAIN_SCENARIO = "oval_train"
+TEST_SCENARIO = "crossroad_test"
 ROLES = ("target", "ego")
 REWARD_PRESETS = ("paper", "progress")
 
@@ -495,11 +503,7 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
 
 
 def _formula_problem(text: str) -> str | None:
-    """Parse an LTL rule with the rules package (a leaf module); the error text names the column."""
-    try:
-        from tprl_sumo.rules import KNOWN_ATOMS, FormulaError, parse
-    except ImportError:  # the rules package is optional for structural validation
-        return None
+    """Parse an LTL rule with the formula language (`tprl_sumo.ltl`); the error text names the column."""
     try:
         parse(text, known_atoms=KNOWN_ATOMS)
     except FormulaError as exc:
@@ -528,19 +532,35 @@ def _check_departures(ck: _Checker, vehicles: list[VehicleSpec]) -> None:
                 )
 
 
-def load(path: str | Path) -> Scenario:
-    """Load and validate a scenario file; a bare name (`oval_train`) is looked up in `scenarios/`, and a relative
-    path that does not exist here is tried relative to the project (so `scenarios/oval_train.toml` works from
-    any directory)."""
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped with the package (`oval_train`, `crossroad_test`, ...)."""
+    return sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml"))
+
+
+def resolve_path(path: str | Path) -> Path:
+    """The file a scenario argument names: an existing path as given; else a built-in scenario by name
+    (`oval_train`) or by its checkout path (`scenarios/oval_train.toml`, from any directory). A path that is
+    neither is returned unchanged (the loader reports it as not found)."""
     p = Path(path)
-    if not p.exists() and p.suffix == "" and (SCENARIOS_DIR / f"{p.name}.toml").is_file():
-        p = SCENARIOS_DIR / f"{p.name}.toml"
-    elif not p.exists() and not p.is_absolute() and (SCENARIOS_DIR.parent / p).is_file():
-        p = SCENARIOS_DIR.parent / p  # `scenarios/x.toml` from any working directory
+    if p.exists():
+        return p
+    name = p.name[:-5] if p.name.endswith(".toml") else p.name
+    builtin = SCENARIOS_DIR / f"{name}.toml"
+    by_name = p.suffix == "" and len(p.parts) == 1
+    by_checkout_path = not p.is_absolute() and p.parent == Path("scenarios")
+    if (by_name or by_checkout_path) and builtin.is_file():
+        return builtin
+    return p
+
+
+def load(path: str | Path) -> Scenario:
+    """Load and validate a scenario file, or a built-in scenario by name (see `resolve_path`)."""
+    p = resolve_path(path)
     if not p.is_file():
-        raise ScenarioError(str(path), [("", "file not found")])
+        hint = f" (built-in scenarios: {', '.join(builtin_names())})" if Path(path).suffix == "" else ""
+        raise ScenarioError(str(path), [("", f"file not found{hint}")])
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(str(path), [("", f"cannot read: {exc}")]) from None
-    return loads(text, path=str(path), base_dir=p.resolve().parent)
+    return loads(text, path=str(p), base_dir=p.resolve().parent)

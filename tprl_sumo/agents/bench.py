@@ -16,21 +16,23 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tprl_sumo import scenario as scenario_mod
+from tprl_sumo.scenario import TRAIN_SCENARIO
+
 __all__ = ["bench_train", "format_bench", "TARGET_EPOCH_S"]
 
 TARGET_EPOCH_S = 20.0
 
 
-def bench_train(scenario: str = "scenarios/oval_train.toml", variant: str = "tprl", steps_per_epoch: int = 20000,
+def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per_epoch: int = 20000,
                 epochs: int = 2, workers: int = 1, seed: int = 0, env_split_steps: int = 20) -> dict[str, Any]:
     """Time `epochs` PPO epochs (numbers are means per epoch) plus an env-internal split over
     `env_split_steps` env steps. Returns `collect_sim_steps_per_s`, `update_s_per_epoch`, `epoch_s` and a
     `breakdown` (seconds per epoch) — see the module docstring."""
-    from tprl_sumo.agents.cli import resolve_scenario_path
     from tprl_sumo.agents.config import TrainConfig
     from tprl_sumo.agents.run import MetricsLog, RunDir, train
 
-    path = resolve_scenario_path(scenario)
+    path = scenario_mod.resolve_path(scenario).resolve()
     cfg = TrainConfig().with_overrides({
         "env.scenario": str(path), "env.variant": variant, "env.workers": workers, "run.seed": seed,
         "run.epochs": epochs, "run.steps_per_epoch": steps_per_epoch, "run.progress": False,

@@ -26,7 +26,9 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 import tomli_w
 
+from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
+from tprl_sumo.scenario import TRAIN_SCENARIO
 
 __all__ = [
     "ALGOS",
@@ -43,7 +45,6 @@ __all__ = [
 ]
 
 ALGOS = ("ppo", "ddqn")
-VARIANTS = ("no-skip", "period-skip", "tprl", "tprl-mean")
 OBSERVATIONS = ("paper", "extended")
 ACTIVATIONS = ("tanh", "relu", "elu")
 TARGET_UPDATES = ("soft", "hard")
@@ -95,8 +96,8 @@ class RunSection:
 class EnvSection:
     """The environment: scenario, time-period variant and how many SUMO processes."""
 
-    scenario: str = "scenarios/oval_train.toml"
-    """scenario TOML; one ego = single-agent PPO/DDQN, several egos = independent learners with shared weights"""
+    scenario: str = TRAIN_SCENARIO
+    """scenario TOML or built-in name; one ego = single-agent PPO/DDQN, several egos = independent learners with shared weights"""
     variant: str = "tprl"
     """time-period variant: no-skip | period-skip | tprl | tprl-mean (see docs/training.md, sample accounting)"""
     period_gamma: float = 0.99

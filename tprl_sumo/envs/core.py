@@ -30,6 +30,8 @@ from pettingzoo import ParallelEnv
 
 from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.errors import UserError
+from tprl_sumo.envs.variants import VARIANTS, sim_steps_per_env_step
+from tprl_sumo.planning.commands import N_COMMANDS, REFUSAL_CODES
 from tprl_sumo.planning.driver import DriverConfig, PlannerDriver
 from tprl_sumo.rules.reward import RuleBook
 from tprl_sumo.scenario import Scenario
@@ -38,10 +40,6 @@ from tprl_sumo.sim.world import SumoDriver, World
 
 __all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size"]
 
-VARIANTS = ("no-skip", "period-skip", "tprl", "tprl-mean")
-#: refusal codes in infos["refusal"] (0 = not refused); other planner reasons get len(REFUSALS) + 1
-REFUSALS = {"trajectory executing": 1, "no lane on that side": 2, "unsafe": 3, "no path": 4, "timeout": 5,
-            "off road": 6}
 OBSERVATIONS = ("paper", "extended")
 
 
@@ -111,7 +109,7 @@ class TPRLParallelEnv(ParallelEnv):
         self._sim_steps = 0
         n = observation_size(self.config)
         self._obs_space = spaces.Box(low=-np.inf, high=np.inf, shape=(n,), dtype=np.float32)
-        self._act_space = spaces.Discrete(3)
+        self._act_space = spaces.Discrete(N_COMMANDS)
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Space:
@@ -226,7 +224,7 @@ class TPRLParallelEnv(ParallelEnv):
             else:
                 results[a] = (act, None, "not sent" if not send else "stay")
         self._env_steps += 1
-        n_steps = self.period if variant in ("tprl", "tprl-mean") else 1
+        n_steps = sim_steps_per_env_step(variant, self.period)
         totals = {a: 0.0 for a in self.agents}
         counts = {a: 0 for a in self.agents}
         for _ in range(n_steps):
@@ -308,7 +306,7 @@ class TPRLParallelEnv(ParallelEnv):
     def _info(self, a: str, result) -> dict[str, Any]:
         """Numeric infos only (TorchRL's PettingZooWrapper turns them into tensors); the same keys every step.
 
-        rule_reward: this step's reward per rule, in `self.rule_names` order; refusal: REFUSALS code (0 = none);
+        rule_reward: this step's reward per rule, in `self.rule_names` order; refusal: REFUSAL_CODES code (0 = none);
         the human-readable reason of the last command is in `self.last_reason[agent]`.
         """
         world = self._world
@@ -318,7 +316,7 @@ class TPRLParallelEnv(ParallelEnv):
         drv = self._drivers[a]
         command, accepted, reason = result if result is not None else (0, None, "")
         self.last_reason[a] = reason
-        code = 0 if accepted is not False else REFUSALS.get(reason, len(REFUSALS) + 1)
+        code = 0 if accepted is not False else REFUSAL_CODES.get(reason, len(REFUSAL_CODES) + 1)
         return {
             "active": bool(st.present and not self._done_laps(a)),
             "laps": int(st.laps),

@@ -22,6 +22,7 @@ from torchrl.envs import EnvBase
 from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv, make_parallel_env, observation_size
 from tprl_sumo.errors import UserError
+from tprl_sumo.planning.commands import N_COMMANDS
 from tprl_sumo.scenario import Scenario
 
 __all__ = ["TPRLSingleAgentEnv", "make_torchrl_env", "make_multiagent_env"]
@@ -51,7 +52,7 @@ class TPRLSingleAgentEnv(EnvBase):
             sim_steps=Unbounded(shape=(1,), dtype=torch.float32, device=device),
             shape=(),
         )
-        self.action_spec = Categorical(n=3, shape=(), dtype=torch.int64, device=device)
+        self.action_spec = Categorical(n=N_COMMANDS, shape=(), dtype=torch.int64, device=device)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=device)
         self.done_spec = Composite(
             done=Binary(n=1, shape=(1,), dtype=torch.bool, device=device),
@@ -133,5 +134,3 @@ def make_multiagent_env(scenario: str | Path | Scenario, **overrides: Any):
     pz = make_parallel_env(scenario, **overrides)
     return PettingZooWrapper(env=pz, use_mask=True, categorical_actions=True, return_state=False)
 
-
-__all__ += ["EnvConfig"]

@@ -28,12 +28,13 @@ from typing import Any
 
 from tqdm import tqdm
 
+from tprl_sumo.agents.config import ALGOS
+from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
+from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
 
 __all__ = ["BUDGETS", "Budget", "reproduce", "plan_jobs"]
 
-ALGOS = ("ppo", "ddqn")
-VARIANTS = ("no-skip", "period-skip", "tprl", "tprl-mean")
 
 
 @dataclass(frozen=True)
@@ -44,8 +45,8 @@ class Budget:
     steps_per_epoch: int  # simulation steps
     seeds: tuple[int, ...]
     eval_laps: int
-    train_scenario: str = "scenarios/oval_train.toml"
-    test_scenario: str = "scenarios/crossroad_test.toml"
+    train_scenario: str = TRAIN_SCENARIO  # a built-in scenario name or a path
+    test_scenario: str = TEST_SCENARIO
 
 
 BUDGETS = {

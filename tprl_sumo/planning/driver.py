@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import IntEnum
 from typing import Protocol
 
 import numpy as np
 
+from tprl_sumo.planning.commands import Command, Outcome, Refusal
 from tprl_sumo.planning.hybrid_astar import HybridAStar, PlannerConfig, PlanResult, Trajectory
 from tprl_sumo.planning.mpc import MPCConfig, MPCSolution, MPCTracker
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
@@ -30,21 +30,13 @@ from tprl_sumo.sim.observation import relative_to
 from tprl_sumo.sim.route import RouteGeometry
 from tprl_sumo.sim.world import Pose, World
 
-__all__ = ["Command", "CommandResult", "DriverConfig", "PlannerDriver", "Policy", "DriverEvent", "params_from_spec"]
-
-
-class Command(IntEnum):
-    """High-level actions (the RL action space)."""
-
-    STAY = 0
-    LEFT = 1
-    RIGHT = 2
+__all__ = ["CommandResult", "DriverConfig", "PlannerDriver", "Policy", "DriverEvent", "params_from_spec"]
 
 
 @dataclass(frozen=True)
 class CommandResult:
     accepted: bool
-    reason: str  # 'accepted' | 'stay' | 'trajectory executing' | 'no lane on that side' | 'unsafe' | planner reason
+    reason: str  # an Outcome (accepted, stay) or a Refusal
 
 
 @dataclass(frozen=True)
@@ -169,18 +161,18 @@ class PlannerDriver:
         if self.world is None:
             raise RuntimeError("PlannerDriver.command before the ego departed (attach not called)")
         if action == Command.STAY:
-            return CommandResult(True, "stay")
+            return CommandResult(True, Outcome.STAY)
         if action not in (Command.LEFT, Command.RIGHT):
             raise ValueError(f"command must be 0 (stay), 1 (left) or 2 (right), got {action!r}")
         if self.executing:
-            return self._refuse("trajectory executing")
+            return self._refuse(Refusal.EXECUTING)
         target = self.lane + (1 if action == Command.LEFT else -1)
         if not 0 <= target < self.geometry.n_lanes:
-            return self._refuse("no lane on that side")
+            return self._refuse(Refusal.NO_LANE)
         now = self.world.time
         others = self._others()
         if self._alongside(others, target):
-            return self._refuse("unsafe")
+            return self._refuse(Refusal.UNSAFE)
         obstacles = self._predictions(others, now)
         lead_speed = self._leader_speed(others, self.lane)
         res = self.planner.plan(self.state.copy(), now, target, obstacles, lead_speed, self.spec.desired_speed,
@@ -195,7 +187,7 @@ class PlannerDriver:
         self._solution = None  # re-solve against the new reference at the next step
         self.commands_accepted += 1
         self.events.append(DriverEvent(now, "command_accepted", Command(action).name.lower()))
-        return CommandResult(True, "accepted")
+        return CommandResult(True, Outcome.ACCEPTED)
 
     def _refuse(self, reason: str) -> CommandResult:
         self.commands_refused += 1

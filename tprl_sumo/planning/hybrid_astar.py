@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from tprl_sumo.planning.commands import Refusal
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
 from tprl_sumo.planning.vehicle import VehicleParams
 from tprl_sumo.sim.frenet import FrenetFrame
@@ -419,7 +420,7 @@ class HybridAStar:
         clock0 = time.perf_counter()
         cfg, cor = self.config, self.corridor
         if not (0 <= int(target_lane) < cor.n_lanes):
-            return PlanResult(False, "no lane on that side", plan_ms=self._ms(clock0),
+            return PlanResult(False, Refusal.NO_LANE, plan_ms=self._ms(clock0),
                               detail=f"target_lane={target_lane!r}, road has lanes 0..{cor.n_lanes - 1}")
         x0, y0, psi0, v0 = (float(a) for a in np.asarray(start_state, dtype=float)[:4])
         v0 = max(v0, 0.0)
@@ -443,13 +444,13 @@ class HybridAStar:
         circ0 = self._circles_world(x0, y0, psi0)  # (C, 2)
         cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, 0.4, 0.4)
         if not np.all(cor.inside(cs, cd, self._radius, 0.0)):
-            return PlanResult(False, "off road", plan_ms=self._ms(clock0),
+            return PlanResult(False, Refusal.OFF_ROAD, plan_ms=self._ms(clock0),
                               detail=f"start footprint outside d in [{cor.d_min}, {cor.d_max}] (d={d0:.3f})")
         ok0 = self._dynamic_ok(S, circ0[None, None], cs[None, None, self._mid], 
                                (cd.min() - self._radius) * np.ones((1, 1)), (cd.max() + self._radius) * np.ones((1, 1)),
                                np.full((1, 1), t0), np.full((1, 1), v0))
         if not bool(ok0[0]):
-            return PlanResult(False, "unsafe", plan_ms=self._ms(clock0),
+            return PlanResult(False, Refusal.UNSAFE, plan_ms=self._ms(clock0),
                               detail="start state collides with or is too close to another vehicle")
         # ---- search
         res = self._search(S, x0, y0, psi0, v0, s0, d0, clock0)
@@ -760,7 +761,7 @@ class HybridAStar:
         rounds = 0
         while open_heap:
             if self._out_of_budget(S, self._expand_work(cfg.batch)):
-                return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
+                return PlanResult(False, Refusal.TIMEOUT, expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
                                   detail=f"{self._budget_text(S)} after {expansions} expansions")
             batch: list[int] = []
             while open_heap and len(batch) < cfg.batch:
@@ -789,7 +790,7 @@ class HybridAStar:
                 if batch[0] != 0:
                     self._note_step(S, time.perf_counter() - tic)
                 if self._out_of_budget(S, self._expand_work(len(batch))):
-                    return PlanResult(False, "timeout", expansions=expansions, plan_ms=self._ms(clock0),
+                    return PlanResult(False, Refusal.TIMEOUT, expansions=expansions, plan_ms=self._ms(clock0),
                                       shots=shots, detail=self._budget_text(S))
             rounds += 1
             expansions += len(batch)
@@ -807,7 +808,7 @@ class HybridAStar:
                 heapq.heappush(open_heap, (cg + self._heuristic(S, cs, cd, cpsi), j))
             if len(S.nx) > cfg.max_nodes:
                 break
-        return PlanResult(False, "no path", expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
+        return PlanResult(False, Refusal.NO_PATH, expansions=expansions, plan_ms=self._ms(clock0), shots=shots,
                           detail="no collision-free lane change within the goal region and horizon")
 
     @staticmethod

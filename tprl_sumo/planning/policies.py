@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from tprl_sumo.planning.driver import Command, PlannerDriver
+from tprl_sumo.planning.commands import Command
+from tprl_sumo.planning.driver import PlannerDriver
 from tprl_sumo.sim.observation import relative_to
 from tprl_sumo.sim.world import World
 

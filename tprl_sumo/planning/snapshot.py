@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 from tprl_sumo.errors import UserError
-from tprl_sumo.planning.driver import Command, PlannerDriver
+from tprl_sumo.planning.commands import Command
+from tprl_sumo.planning.driver import PlannerDriver
 from tprl_sumo.planning.plot import plot_plan
 from tprl_sumo.scenario import Scenario
 from tprl_sumo.sim.world import World

@@ -10,7 +10,7 @@ True
 Grammar, semantics and the monitor's verdict rules: docs/rules.md.
 """
 
-from .ltl import (
+from tprl_sumo.ltl import (
     FALSE,
     KNOWN_ATOMS,
     MAX_NESTING,

@@ -39,7 +39,7 @@ from typing import Any
 from tprl_sumo.scenario import LabelParams
 from tprl_sumo.sim.route import RouteGeometry, read_net
 
-from .ltl import KNOWN_ATOMS
+from tprl_sumo.ltl import KNOWN_ATOMS
 
 __all__ = ["Labeler", "LabelDetail", "compute_labels", "safe_distance", "route_tables", "RouteTables"]
 

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from .ltl import (
+from tprl_sumo.ltl import (
     FALSE,
     KNOWN_ATOMS,
     TRUE,

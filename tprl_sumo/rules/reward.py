@@ -26,7 +26,7 @@ from typing import Any
 from tprl_sumo.scenario import REWARD_PRESETS, LabelParams, RewardSpec, RuleSpec, Scenario
 
 from .labels import Labeler
-from .ltl import KNOWN_ATOMS
+from tprl_sumo.ltl import KNOWN_ATOMS
 from .monitor import RuleMonitor, Verdict
 
 __all__ = ["RuleBook", "StepRewards", "ViolationEvent", "bench_rules"]

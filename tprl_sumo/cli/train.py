@@ -1,22 +1,18 @@
-"""`tprl train` (and `tprl bench train`): argument parsing on top of `TrainConfig`; the work is in the library.
-
-`register(subparsers)` adds `train` to the top-level `tprl` parser; `register_bench(bench_subparsers)` adds
-`train` under `tprl bench`. Both set `func(args) -> int`; `UserError` is the caller's exit 2.
-"""
+"""`tprl train`: argument parsing on top of `TrainConfig`; the work is in the library (`tprl_sumo.agents`)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
-from tprl_sumo.agents.config import ALGOS, VARIANTS, TrainConfig, load_config, parse_value
-from tprl_sumo.errors import UserError, exit_status
+from tprl_sumo import scenario as scenario_mod
+from tprl_sumo.agents.config import ALGOS, TrainConfig, load_config, parse_value
+from tprl_sumo.envs.variants import VARIANTS
+from tprl_sumo.errors import UserError
 
-__all__ = ["register", "register_bench", "config_from_args", "resolve_scenario_path", "cmd_train", "cmd_bench_train",
-           "main"]
+__all__ = ["register", "config_from_args", "cmd_train"]
 
 #: flag -> dotted config key
 FLAG_KEYS = {
@@ -37,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "train", help="train a PPO / Double DQN lane-change policy",
         description="Train a high-level lane-change policy with TorchRL. Config precedence: defaults < --config "
                     "FILE < flags and --set. Every key: docs/training.md.")
-    p.add_argument("--scenario", help="scenario TOML (env.scenario; default scenarios/oval_train.toml)")
+    p.add_argument("--scenario", help="scenario TOML or built-in name (env.scenario; default oval_train)")
     p.add_argument("--algo", choices=ALGOS, help="learning algorithm (run.algo; default ppo)")
     p.add_argument("--variant", choices=VARIANTS, help="time-period variant (env.variant; default tprl)")
     p.add_argument("--seed", type=int, help="seed of Python, NumPy, torch and the env (run.seed; default 0)")
@@ -56,21 +52,6 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar (run.progress = false)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.set_defaults(func=cmd_train)
-    return p
-
-
-def register_bench(bench_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add `train` to the subparsers of `tprl bench`."""
-    p = bench_subparsers.add_parser(
-        "train", help="time one PPO epoch of the oval TPRL setup (collection vs update)")
-    p.add_argument("--scenario", default="scenarios/oval_train.toml")
-    p.add_argument("--variant", default="tprl", choices=VARIANTS)
-    p.add_argument("--steps-per-epoch", type=int, default=20000, dest="steps_per_epoch")
-    p.add_argument("--epochs", type=int, default=2, help="epochs timed (numbers are per epoch, mean)")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_bench_train)
     return p
 
 
@@ -104,23 +85,12 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     pairs.update(_parse_set(args.set))
     cfg = base.with_overrides(pairs, source="command line") if pairs else base.validate()
     if not args.resume or "env.scenario" in pairs:
-        cfg = cfg.with_overrides({"env.scenario": str(resolve_scenario_path(cfg.env.scenario))})
+        cfg = cfg.with_overrides({"env.scenario": str(scenario_mod.resolve_path(cfg.env.scenario).resolve())})
     return cfg
 
 
-def resolve_scenario_path(text: str) -> Path:
-    """Absolute scenario path: as given from the working directory, else relative to the repository (so the
-    default `scenarios/oval_train.toml` works from anywhere)."""
-    from tprl_sumo.scenario import SCENARIOS_DIR
-
-    p = Path(text)
-    if not p.is_absolute() and not p.exists() and (SCENARIOS_DIR.parent / p).exists():
-        p = SCENARIOS_DIR.parent / p
-    return p.resolve()
-
-
 def cmd_train(args: argparse.Namespace) -> int:
-    from tprl_sumo.agents.run import train
+    from tprl_sumo.agents import train
 
     cfg = config_from_args(args)
     if args.print_config:
@@ -136,31 +106,3 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"trained {summary['epochs']} epochs ({summary['sim_steps']} sim steps) into {summary['run_dir']}; "
           f"last mean episode return {last.get('ep_return') or '-'}; policy: {summary['policy']}")
     return 0
-
-
-def cmd_bench_train(args: argparse.Namespace) -> int:
-    from tprl_sumo.agents.bench import bench_train, format_bench
-
-    res = bench_train(scenario=args.scenario, variant=args.variant, steps_per_epoch=args.steps_per_epoch,
-                      epochs=args.epochs, workers=args.workers, seed=args.seed)
-    print(json.dumps(res) if args.json else format_bench(res))
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m tprl_sumo.agents.cli train ...` (the same as `tprl train` once wired): exit 2 on UserError,
-    130 on Ctrl-C."""
-    parser = argparse.ArgumentParser(prog="tprl", description="tprl training commands")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    register(sub)
-    bench = sub.add_parser("bench", help="benchmarks")
-    bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
-    bench_sub.required = True
-    register_bench(bench_sub)
-    args = parser.parse_args(argv)
-    return exit_status(args.func, args)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

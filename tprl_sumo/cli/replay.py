@@ -1,22 +1,18 @@
 """`tprl replay export|play|video`: `register(subparsers)` adds the commands to the `tprl` parser.
 
-Handlers raise `UserError` for bad input (the CLI prints it and exits with status 2). `main(argv)` runs the
-replay commands alone (`python -m tprl_sumo.replay.cli ...`) with the same error mapping.
+Handlers raise `UserError` for bad input (the CLI prints it and exits with status 2).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
-from typing import Sequence
 
-from tprl_sumo.argtypes import int_at_least, positive_float
-from tprl_sumo.errors import UserError, exit_status
+from tprl_sumo.cli.argtypes import int_at_least, positive_float
 from tprl_sumo.replay import bundle_play as bp
 
-__all__ = ["register", "main"]
+__all__ = ["register"]
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -98,17 +94,3 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print one JSON object")
     v.set_defaults(func=cmd_video)
     return rp
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run `replay ...` alone, with the `tprl` error mapping (UserError -> message, exit status 2)."""
-    parser = argparse.ArgumentParser(prog="tprl")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    register(sub)
-    args = parser.parse_args(argv)
-    return exit_status(args.func, args)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

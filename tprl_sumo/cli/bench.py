@@ -1,0 +1,117 @@
+"""`tprl bench sim|env|mpc|planner|rules|train`: the benchmarks behind every speed figure in docs/performance.md."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from tprl_sumo.cli.argtypes import seed
+from tprl_sumo.cli.output import emit
+from tprl_sumo.envs.variants import VARIANTS
+from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
+
+__all__ = ["register"]
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.sim.scenario_run import bench_sim
+
+    emit(bench_sim(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
+    return 0
+
+
+def cmd_bench_env(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.planning.bench import bench_env
+
+    emit(bench_env(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
+    return 0
+
+
+def cmd_bench_mpc(args: argparse.Namespace) -> int:
+    from tprl_sumo.planning.mpc import bench_mpc
+
+    res = bench_mpc(seed=args.seed)
+    if not args.verbose:
+        res.pop("scenarios", None)
+    emit(res, args.json)
+    return 0
+
+
+def cmd_bench_planner(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.planning.driver import corridor_for
+    from tprl_sumo.planning.hybrid_astar import bench_planner
+    from tprl_sumo.sim.route import route_geometry
+
+    corridors = {}
+    for path in args.scenarios:
+        sc = scenario.load(path)
+        ego = sc.egos[0]
+        corridors[sc.net] = corridor_for(route_geometry(str(sc.net_file), ego.route, ego.loop))
+    emit(bench_planner(n=args.n, seed=args.seed, corridors=corridors), args.json)
+    return 0
+
+
+def cmd_bench_rules(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.rules.reward import bench_rules
+
+    emit(bench_rules(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
+    return 0
+
+
+def cmd_bench_train(args: argparse.Namespace) -> int:
+    from tprl_sumo.agents.bench import bench_train, format_bench
+
+    res = bench_train(scenario=args.scenario, variant=args.variant, steps_per_epoch=args.steps_per_epoch,
+                      epochs=args.epochs, workers=args.workers, seed=args.seed)
+    print(json.dumps(res) if args.json else format_bench(res))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `bench` with its benchmarks to the `tprl` subparsers."""
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
+    bench_sub.required = True
+    bs = bench_sub.add_parser("sim", help="bare SUMO steps/s on the oval scenario (the ceiling)")
+    bs.add_argument("--scenario", default=TRAIN_SCENARIO)
+    bs.add_argument("--steps", type=int, default=20000)
+    bs.add_argument("--repeats", type=int, default=5)
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_bench_sim)
+    be = bench_sub.add_parser("env", help="full stack (rule policy + planner + MPC + brake + SUMO) vs bare SUMO")
+    be.add_argument("--scenario", default=TRAIN_SCENARIO)
+    be.add_argument("--steps", type=int, default=20000)
+    be.add_argument("--repeats", type=int, default=3)
+    be.add_argument("--json", action="store_true")
+    be.set_defaults(func=cmd_bench_env)
+    bm = bench_sub.add_parser("mpc", help="MPC solve time and tracking error (lane change, curve, junction turn)")
+    bm.add_argument("--seed", type=seed, default=0)
+    bm.add_argument("--verbose", action="store_true", help="include the per-scenario breakdown")
+    bm.add_argument("--json", action="store_true")
+    bm.set_defaults(func=cmd_bench_mpc)
+    bp = bench_sub.add_parser("planner", help="hybrid A* on seeded random lane-change situations on both maps")
+    bp.add_argument("--scenarios", nargs="+", default=[TRAIN_SCENARIO, TEST_SCENARIO],
+                    help="the ego routes of these scenarios give the maps")
+    bp.add_argument("-n", type=int, default=240, help="situations (cycled over the maps)")
+    bp.add_argument("--seed", type=seed, default=0)
+    bp.add_argument("--json", action="store_true")
+    bp.set_defaults(func=cmd_bench_planner)
+    bt = bench_sub.add_parser("train", help="time one PPO epoch of the oval TPRL setup (collection vs update)")
+    bt.add_argument("--scenario", default=TRAIN_SCENARIO)
+    bt.add_argument("--variant", default="tprl", choices=VARIANTS)
+    bt.add_argument("--steps-per-epoch", type=int, default=20000, dest="steps_per_epoch")
+    bt.add_argument("--epochs", type=int, default=2, help="epochs timed (numbers are per epoch, mean)")
+    bt.add_argument("--workers", type=int, default=1)
+    bt.add_argument("--seed", type=int, default=0)
+    bt.add_argument("--json", action="store_true", help="print one JSON object")
+    bt.set_defaults(func=cmd_bench_train)
+    br = bench_sub.add_parser("rules", help="labels + LTL monitors per simulation step")
+    br.add_argument("--scenario", default=TRAIN_SCENARIO)
+    br.add_argument("--steps", type=int, default=5000)
+    br.add_argument("--repeats", type=int, default=5)
+    br.add_argument("--json", action="store_true")
+    br.set_defaults(func=cmd_bench_rules)

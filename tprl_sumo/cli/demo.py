@@ -1,0 +1,26 @@
+"""`tprl demo`: the main job on defaults (train -> evaluate -> report -> replay bundle)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tprl_sumo.cli.argtypes import seed
+
+__all__ = ["register"]
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from tprl_sumo.demo import DemoConfig, run_demo
+
+    run_demo(DemoConfig(out=args.out, epochs=args.epochs, seed=args.seed))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `demo` to the `tprl` subparsers."""
+    d = sub.add_parser("demo", help="the main job: train TPRL PPO briefly, evaluate, report, replay bundle")
+    d.add_argument("--out", type=Path, default=Path("tprl-demo"))
+    d.add_argument("--epochs", type=int, default=4, help="training epochs of 20000 simulation steps")
+    d.add_argument("--seed", type=seed, default=0)
+    d.set_defaults(func=cmd_demo)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+import weakref
 from dataclasses import replace
 from pathlib import Path
 
@@ -9,9 +11,11 @@ import numpy as np
 import pytest
 
 from tprl_sumo import scenario
-from tprl_sumo.planning.driver import PlannerDriver
+from tprl_sumo.planning import driver as driver_mod
+from tprl_sumo.planning.driver import PlannerDriver, corridor_for
 from tprl_sumo.planning.policies import RulePolicy
 from tprl_sumo.planning.safety import EmergencyBrake, Neighbour
+from tprl_sumo.sim.route import RouteGeometry
 from tprl_sumo.sim.world import World
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,6 +31,24 @@ def _run_until(world: World, t: float) -> None:
 def _alone(sc: scenario.Scenario) -> scenario.Scenario:
     """The scenario without its target (an empty road for the ego)."""
     return replace(sc, vehicles=tuple(v for v in sc.vehicles if v.is_ego))
+
+
+def test_corridor_cache_is_keyed_by_the_geometry_object() -> None:
+    """Each geometry gets its own corridor, and a collected geometry leaves no entry behind (an id-keyed cache
+    kept it, and could hand that stale corridor to a later geometry that happened to reuse the id)."""
+    sc = scenario.load(OVAL)
+    v = sc.vehicles[0]
+    g1 = RouteGeometry(str(sc.net_file), v.route, v.loop)
+    g2 = RouteGeometry(str(sc.net_file), v.route, v.loop)
+    assert weakref.ref(g1)() is g1  # RouteGeometry is weak-referenceable
+    c1, c2 = corridor_for(g1), corridor_for(g2)
+    assert corridor_for(g1) is c1 and c2 is not c1
+    assert c1.frame is g1.frame and c2.frame is g2.frame
+    n = len(driver_mod._CORRIDORS)
+    del g1, c1
+    gc.collect()
+    assert len(driver_mod._CORRIDORS) == n - 1
+    assert corridor_for(g2) is c2
 
 
 def test_commands_and_refusals_on_empty_oval() -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from tprl_sumo.cli import main
-from tprl_sumo.evaluation.metrics import METRIC_KEYS, compute_metrics
+from tprl_sumo.envs.metrics import METRIC_KEYS, compute_metrics
 
 ROOT = Path(__file__).resolve().parent.parent
 CROSS = ROOT / "scenarios" / "crossroad_test.toml"

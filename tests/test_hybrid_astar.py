@@ -8,7 +8,7 @@ get a generous budget; the property test only checks what a successful plan retu
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -16,6 +16,8 @@ import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tprl_sumo.bench.planner import bench_planner
+from tprl_sumo.planning import oracle
 from tprl_sumo.planning.hybrid_astar import (
     Corridor,
     HybridAStar,
@@ -23,10 +25,9 @@ from tprl_sumo.planning.hybrid_astar import (
     PlannerConfig,
     PlanResult,
     Trajectory,
-    bench_planner,
     predict_along_frame,
-    validate_trajectory,
 )
+from tprl_sumo.planning.oracle import validate_trajectory
 from tprl_sumo.planning.vehicle import VehicleParams, footprint_corners
 from tprl_sumo.sim.frenet import FrenetFrame
 
@@ -37,7 +38,7 @@ GENEROUS = PlannerConfig(work_budget=1_000_000)
 
 
 # ------------------------------------------------------------------------------------------------ geometry
-@lru_cache(maxsize=None)
+@cache
 def frame_of(kind: str) -> FrenetFrame:
     """Reference lines (lane 0 centre): straight 40 m; oval (10 m straights, road-centre radius 2.5 m, CCW,
     lane 0 outside); 90 deg left / right turn of road-centre radius 1.2 m between straights."""
@@ -68,7 +69,7 @@ def frame_of(kind: str) -> FrenetFrame:
     raise ValueError(kind)
 
 
-@lru_cache(maxsize=None)
+@cache
 def planner_of(kind: str, work_budget: int = 1_000_000) -> HybridAStar:
     return HybridAStar(Corridor(frame_of(kind), W, 2), PARAMS, PlannerConfig(work_budget=work_budget))
 
@@ -289,6 +290,25 @@ def test_bench_planner_smoke() -> None:
     for key in ("median_ms", "p95_ms", "max_ms", "success_rate", "n", "n_feasible", "refused_infeasible"):
         assert key in out
     assert out["n"] == 6 and out["invalid_ok"] == 0
+
+
+def test_oracle_witness_and_blocked_case() -> None:
+    """The oracle's brute-force witness finds a change on an empty road and none beside a blocking platoon; the
+    planner agrees (plans the first, validated independently, and refuses the second)."""
+    cfg = PlannerConfig()
+    rng = np.random.default_rng(0)
+    cases = [oracle.make_case(rng, "straight", PARAMS, cfg) for _ in range(12)]
+    empty = next(c for c in cases if not c["obstacles"])
+    blocked = next(c for c in cases if c["blocked"])
+    cor = Corridor(empty["frame"], W, 2)
+    pl = HybridAStar(cor, PARAMS, cfg)
+    assert oracle.witness(empty, cor, PARAMS, cfg)
+    res = pl.plan(empty["start"], 0.0, empty["target"], [], empty["leader_speed"], empty["v_des"], empty["s_hint"])
+    assert res.ok and oracle.validate_trajectory(res.trajectory, cor, [], PARAMS) == []
+    assert not oracle.witness(blocked, cor, PARAMS, cfg)
+    res = pl.plan(blocked["start"], 0.0, blocked["target"], blocked["obstacles"], blocked["leader_speed"],
+                  blocked["v_des"], blocked["s_hint"])
+    assert not res.ok
 
 
 def test_plot_plan(tmp_path) -> None:

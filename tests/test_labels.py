@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from tprl_sumo import scenario
+from tprl_sumo.geometry import quintic_step, quintic_step_slope
 from tprl_sumo.nets import netconvert_binary
 from tprl_sumo.rules import KNOWN_ATOMS
 from tprl_sumo.rules.labels import Labeler, compute_labels, route_tables, safe_distance
@@ -25,7 +26,7 @@ from tprl_sumo.rules.reward import RuleBook
 from tprl_sumo.scenario import LabelParams, VehicleSpec
 from tprl_sumo.sim.drivers import LaneKeepOverride
 from tprl_sumo.sim.route import route_geometry
-from tprl_sumo.sim.world import Pose, VehicleState, World
+from tprl_sumo.sim.world import BumperPose, VehicleState, World
 
 ROOT = Path(__file__).resolve().parent.parent
 OVAL = scenario.load(ROOT / "scenarios" / "oval_train.toml")
@@ -303,7 +304,7 @@ def test_invalid_parameters_are_rejected() -> None:
 
 def _quintic(tau: float) -> tuple[float, float]:
     """Smooth step 0 -> 1 with zero slope and curvature at both ends, and its derivative."""
-    return tau**3 * (10 - 15 * tau + 6 * tau * tau), 30 * tau * tau * (1 - tau) ** 2
+    return quintic_step(tau), quintic_step_slope(tau)
 
 
 class ScriptedLaneChanges(LaneKeepOverride):
@@ -318,7 +319,7 @@ class ScriptedLaneChanges(LaneKeepOverride):
         self.active: list[float] | None = None  # [route distance done, d0, d1]
         self.started: list[float] = []  # r_s at each start
 
-    def control(self, world: World, vid: str) -> Pose:
+    def control(self, world: World, vid: str) -> BumperPose:
         st = world.states[vid]
         g = st.geometry
         frame = g.frame
@@ -346,7 +347,7 @@ class ScriptedLaneChanges(LaneKeepOverride):
         x, y, psi = frame.pose_at(s, d)
         psi += math.atan(slope)
         half = 0.5 * st.spec.length
-        return Pose(x + half * math.cos(psi), y + half * math.sin(psi), psi, self.speed)
+        return BumperPose(x + half * math.cos(psi), y + half * math.sin(psi), psi, self.speed)
 
 
 def _run(sc, driver, until, max_steps: int = 6000):

@@ -22,6 +22,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tprl_sumo.bench.rules import bench_monitors
 from tprl_sumo.rules import (
     KNOWN_ATOMS,
     PAPER_RULES,
@@ -29,7 +30,6 @@ from tprl_sumo.rules import (
     MissingAtomError,
     RuleMonitor,
     Verdict,
-    bench_monitors,
     holds,
     parse,
 )

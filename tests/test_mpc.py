@@ -2,9 +2,9 @@
 
 Tracking bounds: lanes are 0.5 m wide and the car 0.25 m, so a centred car has 0.125 m to each lane edge.
 We require the rear axle to stay within 1 cm of the reference path (8 % of that margin) when starting on
-it; the controller achieves ~1-3 mm (see ``bench_mpc``), the bound leaves room for solver tolerance and
+it; the controller achieves ~1-3 mm (see ``tprl_sumo.bench.mpc``), the bound leaves room for solver tolerance and
 platform differences without letting a real regression (wrong sign, stale linearisation, broken index map:
-those give decimetres) through. No timing assertions here: timing lives in ``bench_mpc``.
+those give decimetres) through. No timing assertions here: timing lives in ``tprl_sumo.bench.mpc``.
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from tprl_sumo.planning import mpc as mpc_mod
+from tprl_sumo.bench import mpc as mpc_bench
+from tprl_sumo.bench.mpc import bench_mpc
 from tprl_sumo.planning.mpc import (
     MPCConfig,
     MPCSolution,
     MPCTracker,
-    bench_mpc,
     reference_from_path,
     reference_from_trajectory,
 )
@@ -132,16 +132,18 @@ def test_linearisation_matches_finite_differences_of_step() -> None:
 
 def test_prediction_matches_nonlinear_rollout() -> None:
     """The QP's predicted states (through the index-mapped A) agree with simulating its own inputs."""
-    t, traj = mpc_mod._lane_change_trajectory(0.5, 3.0, 0.556)
+    t, traj = mpc_bench.lane_change_trajectory(0.5, 3.0, 0.556)
     tracker = MPCTracker(P)
     x = traj[0].copy()
+    steer = 0.0
     for k in range(30):  # include warm-started calls linearised about the shifted previous solution
         ref = reference_from_trajectory(t, traj, k * DT, DT, H)
-        sol = tracker.solve(x, ref, 0.0 if k == 0 else sol.steer)
+        sol = tracker.solve(x, ref, steer)
         sim = rollout(x, sol.inputs, DT, P)
         assert np.max(np.abs(sim[:, :2] - sol.states[:, :2])) < 2e-3
         assert np.max(np.abs(sim[:, 2] - sol.states[:, 2])) < 5e-3
         x = sim[1]
+        steer = sol.steer
 
 
 # ---------------------------------------------------------------- references
@@ -224,7 +226,7 @@ def test_frame_rejects_bad_polylines(pts: list, match: str) -> None:
 # ---------------------------------------------------------------- closed-loop tracking
 
 def test_tracks_lane_change_from_planned_trajectory() -> None:
-    t, traj = mpc_mod._lane_change_trajectory(0.5, 3.0, 0.556)
+    t, traj = mpc_bench.lane_change_trajectory(0.5, 3.0, 0.556)
     path = FrenetFrame(traj[:, :2])
     run = closed_loop(MPCTracker(P), lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H),
                       traj[0], duration=(path.length - 2.0) / 0.556, path=path)
@@ -237,7 +239,7 @@ def test_tracks_lane_change_from_planned_trajectory() -> None:
 
 def test_tracks_curve_across_heading_wrap() -> None:
     """Radius 2.5 m, 180 deg left from heading pi/2: the heading crosses +-pi mid-curve."""
-    path = FrenetFrame(mpc_mod._arc_path((0.0, 0.0), math.pi / 2,
+    path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), math.pi / 2,
                                          [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
     x0 = np.array([*path.pose_at(0.0), 0.556])
     run = closed_loop(MPCTracker(P), lane_keeping(path, 0.556), x0, duration=(path.length - 1.0) / 0.556,
@@ -252,7 +254,7 @@ def test_tracks_curve_across_heading_wrap() -> None:
 
 def test_tracks_junction_turn_with_faster_control_rate() -> None:
     """90 deg right turn, radius 1.2 m at 0.278 m/s, solving every 0.04 s (control period != dt)."""
-    path = FrenetFrame(mpc_mod._arc_path((0.0, 0.0), 0.0, [(0.8, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.0, 0.0)]))
+    path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), 0.0, [(0.8, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.0, 0.0)]))
     tracker = MPCTracker(P, MPCConfig(control_period=0.04))
     run = closed_loop(tracker, lane_keeping(path, 0.278), np.array([*path.pose_at(0.0), 0.278]),
                       duration=(path.length - 0.4) / 0.278, path=path)
@@ -263,7 +265,7 @@ def test_tracks_junction_turn_with_faster_control_rate() -> None:
 
 def test_slow_control_rate_plays_out_the_sequence() -> None:
     """Solving every 0.3 s (> dt) and applying ``input_at`` between solves still tracks the lane change."""
-    t, traj = mpc_mod._lane_change_trajectory(0.5, 3.0, 0.556)
+    t, traj = mpc_bench.lane_change_trajectory(0.5, 3.0, 0.556)
     path = FrenetFrame(traj[:, :2])
     tracker = MPCTracker(P, MPCConfig(control_period=0.3))
     x, steer, sol, t_sol = traj[0].copy(), 0.0, None, 0.0

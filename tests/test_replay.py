@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from tprl_sumo.replay import bundle_play as bp
 from tprl_sumo.cli import main as replay_main
+from tprl_sumo.replay import bundle_play as bp
 from tprl_sumo.replay.export import export_bundle
 
 ROOT = Path(__file__).resolve().parent.parent

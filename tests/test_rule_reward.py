@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tprl_sumo import scenario
-from tprl_sumo.rules.reward import RuleBook, StepRewards, ViolationEvent, bench_rules
+from tprl_sumo.bench.rules import bench_rules
+from tprl_sumo.rules.reward import RuleBook, StepRewards, ViolationEvent
 from tprl_sumo.scenario import LabelParams, RewardSpec, RuleSpec
 from tprl_sumo.sim.drivers import LaneKeepOverride
 from tprl_sumo.sim.route import route_geometry

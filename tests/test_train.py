@@ -18,14 +18,16 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.agents import load_policy, train
+from tprl_sumo.agents.batch import episode_metrics, flat_samples
+from tprl_sumo.agents.config import SECTIONS, TrainConfig, config_reference, field_docs, load_config
+from tprl_sumo.agents.env_handle import EnvHandle
+from tprl_sumo.agents.metrics_log import TIME_COLUMNS
 from tprl_sumo.cli import main
 from tprl_sumo.cli.train import config_from_args, register
-from tprl_sumo.agents.config import TrainConfig, config_reference, field_docs, load_config, SECTIONS
-from tprl_sumo.agents.run import TIME_COLUMNS, EnvHandle, episode_metrics, flat_samples
-from tprl_sumo.errors import UserError
 from tprl_sumo.data import SCENARIOS_DIR
-from tprl_sumo import scenario as scenario_mod
+from tprl_sumo.errors import UserError
 
 REPO = Path(__file__).resolve().parent.parent
 OVAL = str(SCENARIOS_DIR / "oval_train.toml")
@@ -397,7 +399,7 @@ def test_multiagent_ppo_on_two_egos(tmp_path):
 
 
 def test_bench_train_reports_the_breakdown():
-    from tprl_sumo.agents.bench import bench_train, format_bench
+    from tprl_sumo.bench.train import bench_train, format_bench
 
     res = bench_train(scenario=OVAL, steps_per_epoch=900, epochs=1, env_split_steps=2)
     assert res["env_steps_per_epoch"] == 3 and 0 < res["sim_steps_per_epoch"] <= 900

@@ -19,13 +19,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import sumolib  # noqa: E402
-from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
-from shapely.geometry import LineString  # noqa: E402
+import matplotlib.pyplot as plt
+import sumolib
+from matplotlib.patches import Polygon as MplPolygon
+from shapely.geometry import LineString
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from tprl_sumo import nets  # noqa: E402
+from tprl_sumo import nets
 
 REPO = Path(__file__).resolve().parent.parent
 COL_LANE = {0: "#8c8c8c", 1: "#b4b4b4"}
@@ -57,7 +57,8 @@ def draw(name: str, out: Path, route_name: str | None = None) -> Path:
         internal = e.getFunction() == "internal"
         for ln in e.getLanes():
             sh = [p[:2] for p in ln.getShape()]
-            _poly(ax, sh, ln.getWidth(), COL_INTERNAL if internal else COL_LANE[ln.getIndex() % 2], 1 if internal else 2)
+            _poly(ax, sh, ln.getWidth(), COL_INTERNAL if internal else COL_LANE[ln.getIndex() % 2],
+                  1 if internal else 2)
             if not internal and ln.getIndex() == 1:  # dashed divider between lane 0 and lane 1
                 div = LineString(sh).offset_curve(-ln.getWidth() / 2)
                 for g in getattr(div, "geoms", [div]):

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from tprl_sumo.errors import UserError
+from tprl_sumo.layout import EpisodeDir, RunDir, read_json
 from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
 
 __all__ = ["DemoConfig", "run_demo"]
@@ -58,10 +59,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     config = replace(base, run=replace(base.run, algo="ppo", seed=cfg.seed, epochs=cfg.epochs,
                                        steps_per_epoch=cfg.steps_per_epoch),
                      env=replace(base.env, scenario=cfg.train_scenario, variant="tprl"))
-    resume = (run_dir / "checkpoints" / "latest.pt").is_file()
-    done = (run_dir / "policy.pt").is_file() and (run_dir / "metrics.csv").is_file() and \
-        len((run_dir / "metrics.csv").read_text().splitlines()) - 1 >= cfg.epochs
-    if not done:
+    run = RunDir(run_dir)
+    resume = run.latest.is_file()
+    if not run.is_finished(cfg.epochs):
         summary = train(config, run_dir, resume=resume)
         print(f"   trained {summary.get('epochs', cfg.epochs)} epochs in {time.perf_counter() - t:.0f} s")
     else:
@@ -70,9 +70,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     t = _step(f"2/4 evaluating it on the crossroad ({cfg.eval_laps} laps), and the rule-based reference")
     results = {}
     for policy, d in ((str(run_dir), ev_dir), ("rule", ref_dir)):
-        if not (d / "metrics.json").is_file():
+        if not EpisodeDir(d).metrics.is_file():
             evaluate(policy, cfg.test_scenario, d, laps=cfg.eval_laps, seed=cfg.seed)
-        results[d.name] = json.loads((d / "metrics.json").read_text())
+        results[d.name] = read_json(EpisodeDir(d).metrics)
     print(f"   done in {time.perf_counter() - t:.0f} s")
 
     _step("3/4 report")
@@ -97,12 +97,12 @@ def _summary(out: Path, results: dict[str, dict], rep: dict) -> str:
 
     return "\n".join([
         f"tprl demo finished. In {out}/:",
-        f"  run/                 the training run: config.toml, metrics.csv (one row per epoch), checkpoints/, "
-        f"policy.pt",
-        f"  eval/                the trained policy on the crossroad: metrics.json, trace.csv (every step: labels,",
-        f"                       rule verdicts, commands, emergency brakes), events.json, recording/",
-        f"  eval_rule/           the same for the rule-based reference policy",
-        f"  report/              training_return.png, training_rules.png, test_metrics.png, results.md",
+        "  run/                 the training run: config.toml, metrics.csv (one row per epoch), checkpoints/, "
+        "policy.pt",
+        "  eval/                the trained policy on the crossroad: metrics.json, trace.csv (every step: labels,",
+        "                       rule verdicts, commands, emergency brakes), events.json, recording/",
+        "  eval_rule/           the same for the rule-based reference policy",
+        "  report/              training_return.png, training_rules.png, test_metrics.png, results.md",
         f"  replay/              sumo-gui bundle: `tprl replay play {out}/replay` (under xvfb-run without a "
         f"display),",
         f"                       or `python {out}/replay/play.py`; a video: `tprl replay video {out}/replay "

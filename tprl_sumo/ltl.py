@@ -22,9 +22,9 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple, Union
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -81,9 +81,15 @@ class Formula:
     """
 
     __slots__ = ()
+    # declared for type checkers: every concrete node is a dataclass (see _node) with a cached `_hash` field
+    __dataclass_fields__: ClassVar[dict[str, Any]]
+    _hash: int
 
     def __str__(self) -> str:
         return _format(self)
+
+    def __hash__(self) -> int:
+        return self._hash  # stored once, at construction (_seal)
 
     def __reduce__(self) -> tuple:
         # Rebuild through the constructor: the cached hash is recomputed in the receiving process.
@@ -96,10 +102,20 @@ class Formula:
         return self
 
 
-def _node(cls: type) -> type:
+if TYPE_CHECKING:
+    from typing import dataclass_transform  # Python 3.11+
+else:
+    def dataclass_transform(**_kwargs):  # only informs type checkers
+        return lambda decorator: decorator
+
+_N = TypeVar("_N", bound=Formula)
+
+
+@dataclass_transform(frozen_default=True, field_specifiers=(field,))
+def _node(cls: type[_N]) -> type[_N]:
     """Make ``cls`` a frozen slotted dataclass whose hash is the cached ``_hash`` field."""
     cls = dataclass(frozen=True, slots=True)(cls)
-    cls.__hash__ = lambda self: self._hash  # replaces the generated (recursive) hash
+    del cls.__hash__  # the generated (recursive) hash: Formula.__hash__ returns the cached one
     return cls
 
 
@@ -145,6 +161,7 @@ class Const(Formula):
 
 class _Unary(Formula):
     __slots__ = ()
+    arg: Formula  # a field of each subclass
 
     def __post_init__(self) -> None:
         _check_child(type(self).__name__, self.arg)
@@ -153,6 +170,8 @@ class _Unary(Formula):
 
 class _Binary(Formula):
     __slots__ = ()
+    left: Formula  # fields of each subclass
+    right: Formula
 
     def __post_init__(self) -> None:
         _check_child(type(self).__name__, self.left)
@@ -325,6 +344,7 @@ def _format(f: Formula) -> str:
         # A letter operator needs a space or `X a` would read as the atom `Xa`.
         return f"{keyword}{inner}" if keyword == "!" else f"{keyword} {inner}"
     op, prec, right_assoc = _BINARY_SYNTAX[type(f)]
+    assert isinstance(f, _Binary)
     left, right = _format(f.left), _format(f.right)
     lp, rp = _prec(f.left), _prec(f.right)
     if lp < prec or (lp == prec and right_assoc):
@@ -451,9 +471,9 @@ _EXPECT_OPERAND = "an atom, '(' or a unary operator"
 _EXPECT_AFTER_TOP = "a binary operator or end of input"
 _EXPECT_AFTER_GROUP = "a binary operator or ')'"
 
-_UNARY_NODES = {"NOT": Not, "X": Next, "G": Globally, "F": Finally}
+_UNARY_NODES: dict[str, Callable[[Formula], Formula]] = {"NOT": Not, "X": Next, "G": Globally, "F": Finally}
 # token kind -> (precedence, right-associative, node type); precedences match _BINARY_SYNTAX.
-_BINARY_TOKENS = {
+_BINARY_TOKENS: dict[str, tuple[int, bool, Callable[[Formula, Formula], Formula]]] = {
     "IFF": (1, False, Iff),
     "IMPLIES": (2, True, Implies),
     "OR": (3, False, Or),
@@ -607,7 +627,7 @@ def parse(text: str, known_atoms: Iterable[str] | None = None) -> Formula:
 # ----------------------------------------------------------------------------------------------------------------
 
 Trace = Sequence[Mapping[str, object]]
-FormulaLike = Union[Formula, str]
+FormulaLike = Formula | str
 
 
 def _as_formula(formula: FormulaLike) -> Formula:
@@ -618,14 +638,19 @@ def _as_formula(formula: FormulaLike) -> Formula:
     raise TypeError(f"expected a Formula or a formula text, got {type(formula).__name__}: {formula!r}")
 
 
+# One instruction of an evaluation program: (op, a, b). `a` is the atom's name (op "atom"), the constant (op
+# "const") or the program index of the (left) operand; `b` is the program index of the right operand, else None.
+_Instr = tuple[str, Any, Any]
+
+
 @functools.lru_cache(maxsize=1024)
-def _plan(formula: Formula) -> tuple[tuple[str, object, object], ...]:
+def _plan(formula: Formula) -> tuple[_Instr, ...]:
     """Evaluation program of ``formula``: distinct subformulas children-first, operands as program indices.
 
     Built once per formula (iteratively, so depth is no concern); shared subtrees are evaluated once.
     """
     index: dict[Formula, int] = {}
-    program: list[tuple[str, object, object]] = []
+    program: list[_Instr] = []
     stack: list[tuple[Formula, bool]] = [(formula, False)]
     while stack:
         node, expanded = stack.pop()
@@ -636,12 +661,13 @@ def _plan(formula: Formula) -> tuple[tuple[str, object, object], ...]:
             stack.extend((child, False) for child in _children(node))
             continue
         if isinstance(node, Atom):
-            op: tuple[str, object, object] = ("atom", node.name, None)
+            op: _Instr = ("atom", node.name, None)
         elif isinstance(node, Const):
             op = ("const", node.value, None)
         elif isinstance(node, _UNARY_TYPES):
             op = (type(node).__name__, index[node.arg], None)
         else:
+            assert isinstance(node, _Binary)
             op = (type(node).__name__, index[node.left], index[node.right])
         index[node] = len(program)
         program.append(op)
@@ -663,6 +689,7 @@ def _evaluate(formula: Formula, trace: Trace, start: int) -> np.ndarray:
     """
     n = len(trace) - start
     v: list[np.ndarray] = []
+    out: np.ndarray
     for op, x, y in _plan(formula):
         if op == "atom":
             try:

@@ -9,6 +9,7 @@ the traffic rules (LTL text), the label parameters and the reward preset. The fo
 from __future__ import annotations
 
 import math
+import operator
 import sys
 from dataclasses import dataclass, field, fields, replace
 from functools import lru_cache
@@ -159,7 +160,7 @@ class Scenario:
                 return v
         raise KeyError(f"no vehicle {vid!r} in scenario {self.name!r}; vehicles: {[v.id for v in self.vehicles]}")
 
-    def with_overrides(self, **changes: Any) -> "Scenario":
+    def with_overrides(self, **changes: Any) -> Scenario:
         """A copy with top-level fields replaced (e.g. seed=3, episode=EpisodeEnd(...))."""
         return replace(self, **changes)
 
@@ -191,12 +192,7 @@ class _Checker:
             self.err(f"{where}{key}", f"must be {kind} (got {value!r})")
             return None if default is _MISSING else default
         for op, bound in rng.items():
-            good = {
-                "gt": lambda v: v > bound,
-                "ge": lambda v: v >= bound,
-                "lt": lambda v: v < bound,
-                "le": lambda v: v <= bound,
-            }[op](value)
+            good = {"gt": operator.gt, "ge": operator.ge, "lt": operator.lt, "le": operator.le}[op](value, bound)
             if not good:
                 sym = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}[op]
                 self.err(f"{where}{key}", f"must be {sym} {bound} (got {value!r})")
@@ -394,7 +390,8 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         if isinstance(route_raw, str):
             route_name = route_raw
             if route_raw not in routes:
-                ck.err(f"{where}route", f"unknown named route (known: {', '.join(sorted(routes)) or 'none'}) (got {route_raw!r})")
+                ck.err(f"{where}route",
+                       f"unknown named route (known: {', '.join(sorted(routes)) or 'none'}) (got {route_raw!r})")
             else:
                 edges = list(routes[route_raw])
         elif isinstance(route_raw, list):
@@ -411,12 +408,14 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
                 if nums["depart_pos"] is not None and nums["depart_pos"] > first.getLength():
                     ck.err(
                         f"{where}depart_pos",
-                        f"must be <= the length of edge {edges[0]!r} ({first.getLength():.3f} m) (got {nums['depart_pos']})",
+                        f"must be <= the length of edge {edges[0]!r} ({first.getLength():.3f} m) "
+                        f"(got {nums['depart_pos']})",
                     )
         if nums["depart_speed"] is not None and nums["desired_speed"] is not None and (
             nums["depart_speed"] > nums["desired_speed"] + 1e-9
         ):
-            ck.err(f"{where}depart_speed", f"must be <= desired_speed {nums['desired_speed']} (got {nums['depart_speed']})")
+            ck.err(f"{where}depart_speed",
+                   f"must be <= desired_speed {nums['desired_speed']} (got {nums['depart_speed']})")
         if nums["wheelbase"] is not None and nums["length"] is not None and nums["wheelbase"] >= nums["length"]:
             ck.err(f"{where}wheelbase", f"must be < length {nums['length']} (got {nums['wheelbase']})")
         if None in (vid, role, loop, lane, sumo_lc, color) or None in nums.values() or not edges:
@@ -465,7 +464,8 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         vals = {}
         for key, f in _LABEL_FIELDS.items():
             kind = "an integer" if f.type in ("int", int) else "a number"
-            rng = {"ge": 1} if kind == "an integer" else ({"ge": 0.0} if key in ("reaction_time", "min_safe_gap") else {"gt": 0.0})
+            rng = ({"ge": 1} if kind == "an integer"
+                   else {"ge": 0.0} if key in ("reaction_time", "min_safe_gap") else {"gt": 0.0})
             vals[key] = ck.take(lt, key, "labels.", kind, default=f.default, **rng)
         ck.unknown(lt, "labels.", list(_LABEL_FIELDS))
         if None not in vals.values():

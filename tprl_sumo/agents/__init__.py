@@ -1,24 +1,16 @@
-"""Training: PPO and Double DQN trainers on the TPRL envs, the run directory, and loading trained policies.
+"""Training: PPO and Double DQN trainers on the TPRL envs, and loading trained policies.
 
-`train(TrainConfig, out)` runs one training into a run directory; `load_policy(path)` gives a greedy policy for
-evaluation; `bench_train()` times one epoch. Command line: `tprl train`, `tprl bench train`.
+`train(TrainConfig, out)` runs one training into a run directory (`tprl train`); `load_policy(path)` gives a
+trained policy for evaluation, `PolicyController` drives an episode with it. Loaded on first use (torch and
+SUMO load only when needed; `agents.config` stays light for the CLI).
 """
 
-from tprl_sumo.agents.config import TrainConfig, load_config
-from tprl_sumo.agents.policy import LoadedPolicy, load_policy
+from tprl_sumo.lazy import lazy_exports
 
-__all__ = ["TrainConfig", "load_config", "train", "load_policy", "LoadedPolicy", "bench_train"]
+__all__ = ["TrainConfig", "load_config", "train", "load_policy", "LoadedPolicy", "PolicyController"]
 
-
-def train(*args, **kwargs):
-    """See `tprl_sumo.agents.run.train` (imported lazily: torchrl and SUMO load only when training)."""
-    from tprl_sumo.agents.run import train as _train
-
-    return _train(*args, **kwargs)
-
-
-def bench_train(**kwargs):
-    """See `tprl_sumo.agents.bench.bench_train`."""
-    from tprl_sumo.agents.bench import bench_train as _bench
-
-    return _bench(**kwargs)
+__getattr__ = lazy_exports(__name__, {
+    "TrainConfig": "config", "load_config": "config",
+    "train": "train",
+    "load_policy": "policy", "LoadedPolicy": "policy", "PolicyController": "policy",
+})

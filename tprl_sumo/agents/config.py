@@ -15,7 +15,7 @@ import math
 import sys
 import textwrap
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any, get_type_hints
 
@@ -97,7 +97,8 @@ class EnvSection:
     """The environment: scenario, time-period variant and how many SUMO processes."""
 
     scenario: str = TRAIN_SCENARIO
-    """scenario TOML or built-in name; one ego = single-agent PPO/DDQN, several egos = independent learners with shared weights"""
+    """scenario TOML or built-in name; one ego = single-agent PPO/DDQN, several egos = independent learners
+    with shared weights"""
     variant: str = "tprl"
     """time-period variant: no-skip | period-skip | tprl | tprl-mean (see docs/training.md, sample accounting)"""
     period_gamma: float = 0.99
@@ -249,7 +250,7 @@ class TrainConfig:
     ppo: PPOSection = field(default_factory=PPOSection)
     ddqn: DDQNSection = field(default_factory=DDQNSection)
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         for name in SECTIONS:
             getattr(self, name).validate()
         return self
@@ -263,11 +264,11 @@ class TrainConfig:
         return head + tomli_w.dumps(self.to_dict())
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "config") -> "TrainConfig":
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
         """A config from nested `{section: {key: value}}`; unknown sections/keys and wrong types are errors."""
         return cls().merged(data, source)
 
-    def merged(self, data: dict[str, Any], source: str = "config") -> "TrainConfig":
+    def merged(self, data: dict[str, Any], source: str = "config") -> TrainConfig:
         """This config with the values of `data` (nested dict) replaced, type-checked and validated."""
         if not isinstance(data, dict):
             raise UserError(f"{source}: expected a table of sections {sorted(SECTIONS)}")
@@ -297,7 +298,7 @@ class TrainConfig:
             raise UserError(f"{source}: {exc}") from None
         return out
 
-    def with_overrides(self, pairs: dict[str, Any], source: str = "command line") -> "TrainConfig":
+    def with_overrides(self, pairs: dict[str, Any], source: str = "command line") -> TrainConfig:
         """Overrides given as `{"ppo.clip": 0.1, ...}` (dotted keys)."""
         nested: dict[str, dict[str, Any]] = {}
         for dotted, value in pairs.items():
@@ -311,7 +312,7 @@ class TrainConfig:
         """`{"section.key": value}` of every field."""
         return {f"{s}.{k}": v for s, sec in self.to_dict().items() for k, v in sec.items()}
 
-    def diff(self, other: "TrainConfig") -> dict[str, tuple[Any, Any]]:
+    def diff(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
         """Keys whose values differ: `{key: (self's, other's)}`."""
         a, b = self.flat(), other.flat()
         return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
@@ -340,7 +341,7 @@ def parse_value(text: str) -> Any:
 
 
 # -------------------------------------------------------------------------------------------- checking
-@lru_cache(maxsize=None)
+@cache
 def _hints(cls: type) -> dict[str, Any]:
     hints = get_type_hints(cls)
     return {f.name: hints[f.name] for f in fields(cls)}

@@ -31,11 +31,14 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import EGreedyModule, QValueActor, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
+from tprl_sumo.agents.batch import episode_metrics, flat_samples
 from tprl_sumo.agents.config import TrainConfig
-from tprl_sumo.agents.policy import N_ACTIONS, build_mlp, policy_record
-from tprl_sumo.agents.run import (Counters, EnvHandle, EpisodeRecorder, MetricsLog, PolicyTimer, Progress, RunDir,
-                                  atomic_torch_save, build_env, checkpoint, close_epoch, episode_metrics,
-                                  epoch_seed, finish_training, flat_samples, restore_rng, seed_everything)
+from tprl_sumo.agents.env_handle import EnvHandle, build_env
+from tprl_sumo.agents.policy import build_mlp, policy_record
+from tprl_sumo.agents.seeding import epoch_seed, seed_everything
+from tprl_sumo.agents.training_run import TrainingRun
+from tprl_sumo.layout import RunDir
+from tprl_sumo.planning.commands import N_COMMANDS
 
 __all__ = ["train_ddqn"]
 
@@ -61,7 +64,7 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     anneal_frames = math.ceil(d.eps_anneal_sim_steps / envh.sim_per_env_step)
 
     # ---- models: one Q MLP; acting = greedy Q + epsilon-greedy; the loss sees the same net on flat samples
-    q_net = build_mlp(envh.obs_size, N_ACTIONS, d.hidden, d.activation)
+    q_net = build_mlp(envh.obs_size, N_COMMANDS, d.hidden, d.activation)
     spec = envh.collection_action_spec
     egreedy = EGreedyModule(spec, eps_init=d.eps_init, eps_end=d.eps_end, annealing_num_steps=anneal_frames,
                             action_key=envh.key("action"))
@@ -92,10 +95,11 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     # ---- optimiser
     optim = torch.optim.Adam(q_net.parameters(), lr=d.lr)
 
-    # ---- logger and run state (resume: weights, target, optimiser, epsilon, buffer, then RNG states last)
-    log = MetricsLog(run, envh.rule_names, r.tensorboard)
-    cleanup.callback(log.close)
-    counters = Counters()
+    # ---- logger and run state: counters, metrics, checkpoints, recordings, progress (resume: weights, target,
+    #      optimiser, epsilon, buffer here, the RNG states last in book.start)
+    book = TrainingRun(cfg, run, envh, ckpt, acting=policy,
+                       total_sim_steps=r.epochs * n_chunks * chunk * envh.sim_per_env_step, cleanup=cleanup)
+    counters = book.counters
     if ckpt is not None:
         m = ckpt["modules"]
         q_net.load_state_dict(m["q"])
@@ -104,9 +108,6 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
         egreedy.load_state_dict(m["egreedy"])
         if m["buffer"] is not None:
             buffer.load_state_dict(m["buffer"])
-        counters = Counters.from_state(ckpt["counters"])
-        restore_rng(ckpt["rng"])
-    log.truncate(counters.epoch)
 
     def record() -> dict[str, Any]:
         return policy_record(q_net, algo="ddqn", variant=cfg.env.variant, scenario=envh.scenario_name,
@@ -114,26 +115,15 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
                              activation=d.activation, epoch=counters.epoch, config=cfg.to_dict())
 
     def state() -> dict[str, Any]:
-        return checkpoint(counters=counters, config=cfg, policy=record(),
-                          modules={"q": q_net.state_dict(), "loss": loss_module.state_dict(),
-                                   "optim": optim.state_dict(), "egreedy": egreedy.state_dict(),
-                                   "buffer": buffer.state_dict() if len(buffer) else None})
+        return book.checkpoint({"q": q_net.state_dict(), "loss": loss_module.state_dict(),
+                                "optim": optim.state_dict(), "egreedy": egreedy.state_dict(),
+                                "buffer": buffer.state_dict() if len(buffer) else None}, record())
 
-    if ckpt is None:
-        atomic_torch_save(state(), run.latest)
-    progress = Progress(r.progress, total=r.epochs * n_chunks * chunk * envh.sim_per_env_step,
-                        initial=counters.sim_steps, envh=envh)
-    cleanup.callback(progress.close)
-    recorder = EpisodeRecorder(cfg, run)  # a greedy episode every run.record_every epochs, in a child process
-    cleanup.callback(recorder.close)
-    policy_time = PolicyTimer(policy)
+    book.start(state)
 
     # ---- loop
-    while counters.epoch < r.epochs:
-        epoch = counters.epoch + 1
-        t_start = time.perf_counter()
-        progress.new_epoch(epoch)
-        envh.meter.env_s, policy_time.s = 0.0, 0.0
+    while book.epochs_left():
+        epoch = book.begin_epoch()
         t_collect = t_update = 0.0
         td_sum, q_sum, n_upd = 0.0, 0.0, 0
 
@@ -182,10 +172,9 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
         stats = episode_metrics(data, envh)
 
         # log and checkpoint
-        close_epoch(run, log, counters, envh, policy_time, epoch, stats, data.numel(), t_start, t_collect, t_update,
-                    {"loss_td": td_sum / n_upd if n_upd else math.nan,
-                     "q_mean": q_sum / n_upd if n_upd else math.nan, "epsilon": float(egreedy.eps)},
-                    state, recorder, progress)
+        book.end_epoch(stats, data.numel(), t_collect, t_update,
+                       {"loss_td": td_sum / n_upd if n_upd else math.nan,
+                        "q_mean": q_sum / n_upd if n_upd else math.nan, "epsilon": float(egreedy.eps)})
 
     # ---- final policy
-    return finish_training(run, log, counters, record())
+    return book.finish(record())

@@ -18,13 +18,20 @@ import torch
 from torch import nn
 from torchrl.modules import MLP
 
+from tprl_sumo.envs.controllers import Controller
+from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv, observation_size
 from tprl_sumo.errors import UserError
+from tprl_sumo.layout import RunDir
+from tprl_sumo.planning.commands import N_COMMANDS
+from tprl_sumo.scenario import Scenario
 
-__all__ = ["build_mlp", "policy_record", "LoadedPolicy", "load_policy", "POLICY_FORMAT"]
+__all__ = ["build_mlp", "policy_record", "LoadedPolicy", "load_policy", "PolicyController", "POLICY_FORMAT",
+           "ACTIONS"]
 
 POLICY_FORMAT = "tprl-policy"
 POLICY_VERSION = 1
-N_ACTIONS = 3  # stay, change left, change right
+#: how a learned policy picks commands in a test: argmax, or drawn as in training
+ACTIONS = ("greedy", "sample")
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 _REQUIRED = ("algo", "variant", "scenario", "obs_size", "n_actions", "rule_names", "hidden", "activation",
              "state_dict")
@@ -47,7 +54,7 @@ def policy_record(net: nn.Module, *, algo: str, variant: str, scenario: str, obs
         "variant": variant,
         "scenario": scenario,
         "obs_size": int(obs_size),
-        "n_actions": N_ACTIONS,
+        "n_actions": N_COMMANDS,
         "rule_names": list(rule_names),
         "hidden": list(hidden),
         "activation": activation,
@@ -113,7 +120,8 @@ def _resolve(path: Path) -> Path:
         raise UserError(f"{path}: no such run directory or policy/checkpoint file")
     if path.is_file():
         return path
-    for cand in (path / "policy.pt", path / "checkpoints" / "latest.pt"):
+    run = RunDir(path)
+    for cand in (run.policy, run.latest):
         if cand.is_file():
             return cand
     raise UserError(f"{path}: holds neither policy.pt nor checkpoints/latest.pt "
@@ -153,3 +161,41 @@ def load_policy(path: str | Path, expected_obs_size: int | None = None) -> Loade
                         obs_size=obs_size, rule_names=list(rec["rule_names"]), epoch=int(rec.get("epoch", -1)),
                         config=dict(rec.get("config", {})), path=file,
                         meta={k: v for k, v in rec.items() if k not in ("state_dict", "config")})
+
+
+class PolicyController(Controller):
+    """A trained policy driving a recorded episode: it acts with the time-period variant it was trained with, on
+    the observation it was trained on; `actions` = greedy (argmax) or sample (as in training, seeded)."""
+
+    def __init__(self, path: str | Path, scenario: Scenario, actions: str = "greedy", seed: int = 0) -> None:
+        if actions not in ACTIONS:
+            raise UserError(f"--actions: must be one of {', '.join(ACTIONS)} (got {actions!r})")
+        self.policy = p = load_policy(path)
+        self.name = str(path)
+        env_cfg = p.config.get("env", {})
+        self.variant = p.variant
+        self.observation = env_cfg.get("observation", "paper")
+        expected = observation_size(EnvConfig(observation=self.observation, k_nearest=self.k_nearest))
+        if p.obs_size != expected:
+            raise UserError(f"{p.path}: the policy takes observations of size {p.obs_size}, but its "
+                            f"'{self.observation}' observation has {expected} values in this version")
+        rules = [r.name for r in scenario.rules]
+        missing = [r for r in p.rule_names if r not in rules]
+        if missing:
+            raise UserError(
+                f"{path}: the policy was trained with rules {list(p.rule_names)}, but scenario "
+                f"{scenario.name!r} has {rules}; missing: {missing}"
+            )
+        self.actions = actions
+        self.rng = np.random.default_rng([int(seed), 7])  # its own stream: the env's RNG stays as with greedy
+        self.info = {"kind": "learned", "path": str(path), "algo": p.algo, "variant": p.variant,
+                     "train_scenario": p.scenario, "seed": p.config.get("run", {}).get("seed"), "epoch": p.epoch,
+                     "actions": actions}
+
+    def act(self, env: TPRLParallelEnv, agent: str, obs: Any) -> int:
+        if obs.shape[-1] != self.policy.obs_size:
+            raise UserError(f"{self.name}: policy expects {self.policy.obs_size} observations, the env gives "
+                            f"{obs.shape[-1]}")
+        if self.actions == "sample":
+            return self.policy.sample(obs, self.rng)
+        return int(self.policy.act(obs))

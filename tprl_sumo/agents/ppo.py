@@ -35,11 +35,14 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from tprl_sumo.agents.batch import episode_metrics, flat_samples
 from tprl_sumo.agents.config import TrainConfig
-from tprl_sumo.agents.policy import N_ACTIONS, build_mlp, policy_record
-from tprl_sumo.agents.run import (Counters, EnvHandle, EpisodeRecorder, MetricsLog, PolicyTimer, Progress, RunDir,
-                                  atomic_torch_save, build_env, checkpoint, close_epoch, episode_metrics,
-                                  epoch_seed, finish_training, flat_samples, restore_rng, seed_everything)
+from tprl_sumo.agents.env_handle import EnvHandle, build_env
+from tprl_sumo.agents.policy import build_mlp, policy_record
+from tprl_sumo.agents.seeding import epoch_seed, seed_everything
+from tprl_sumo.agents.training_run import TrainingRun
+from tprl_sumo.layout import RunDir
+from tprl_sumo.planning.commands import N_COMMANDS
 
 __all__ = ["train_ppo", "make_actor", "SampleCategorical"]
 
@@ -111,7 +114,7 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     g = envh.group
 
     # ---- models: policy logits MLP and value MLP, both obs -> 64 -> 32 (tanh)
-    policy_net = build_mlp(envh.obs_size, N_ACTIONS, c.hidden, c.activation)
+    policy_net = build_mlp(envh.obs_size, N_COMMANDS, c.hidden, c.activation)
     value_net = build_mlp(envh.obs_size, 1, c.value_hidden, c.activation)
     actor = SampleCategorical(policy_net, g)  # acts in the env (group keys)
     critic = ValueOperator(value_net, in_keys=[envh.key("observation")], out_keys=[envh.key("state_value")])
@@ -136,17 +139,15 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     optim = torch.optim.Adam([{"params": policy_net.parameters(), "lr": c.policy_lr},
                               {"params": value_net.parameters(), "lr": c.value_lr}])
 
-    # ---- logger and run state (resume: weights, optimiser, counters, then the RNG states last)
-    log = MetricsLog(run, envh.rule_names, r.tensorboard)
-    cleanup.callback(log.close)
-    counters = Counters()
+    # ---- logger and run state: counters, metrics, checkpoints, recordings, progress (resume: weights and
+    #      optimiser here, the RNG states last in book.start)
+    book = TrainingRun(cfg, run, envh, ckpt, acting=actor, total_sim_steps=r.epochs * frames * envh.sim_per_env_step,
+                       cleanup=cleanup)
+    counters = book.counters
     if ckpt is not None:
         policy_net.load_state_dict(ckpt["modules"]["policy"])
         value_net.load_state_dict(ckpt["modules"]["value"])
         optim.load_state_dict(ckpt["modules"]["optim"])
-        counters = Counters.from_state(ckpt["counters"])
-        restore_rng(ckpt["rng"])
-    log.truncate(counters.epoch)
 
     def record() -> dict[str, Any]:
         return policy_record(policy_net, algo="ppo", variant=cfg.env.variant, scenario=envh.scenario_name,
@@ -154,28 +155,18 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
                              activation=c.activation, epoch=counters.epoch, config=cfg.to_dict())
 
     def state() -> dict[str, Any]:
-        return checkpoint(counters=counters, config=cfg, policy=record(),
-                          modules={"policy": policy_net.state_dict(), "value": value_net.state_dict(),
-                                   "optim": optim.state_dict()})
+        return book.checkpoint({"policy": policy_net.state_dict(), "value": value_net.state_dict(),
+                                "optim": optim.state_dict()}, record())
 
-    if ckpt is None:
-        atomic_torch_save(state(), run.latest)  # epoch 0: resumable from the very start
-    progress = Progress(r.progress, total=r.epochs * frames * envh.sim_per_env_step,
-                        initial=counters.sim_steps, envh=envh)
-    cleanup.callback(progress.close)
-    recorder = EpisodeRecorder(cfg, run)  # a greedy episode every run.record_every epochs, in a child process
-    cleanup.callback(recorder.close)
-    policy_time = PolicyTimer(actor)
+    book.start(state)
     reward_key = ("next",) + ((g, "reward") if g else ("reward",))
 
     # ---- loop
-    while counters.epoch < r.epochs:
-        epoch = counters.epoch + 1
+    while book.epochs_left():
+        epoch = book.begin_epoch()
         t_start = time.perf_counter()
-        progress.new_epoch(epoch)
 
         # collect one epoch from a fresh, seeded reset
-        envh.meter.env_s, policy_time.s = 0.0, 0.0
         collector.set_seed(epoch_seed(r.seed, epoch))
         collector.reset()
         data = next(batches).clone()
@@ -228,13 +219,12 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
 
         # log and checkpoint
         ps = max(policy_steps, 1)
-        close_epoch(run, log, counters, envh, policy_time, epoch, stats, data.numel(), t_start, t_collect, t_update,
-                    {"loss_policy": sums["loss_policy"] / ps if policy_steps else math.nan,
-                     "loss_value": sums["loss_value"] / c.train_iters if n else math.nan,
-                     "entropy": sums["entropy"] / ps if policy_steps else math.nan,
-                     "clip_fraction": sums["clip_fraction"] / ps if policy_steps else math.nan,
-                     "kl": kl, "policy_steps": policy_steps},
-                    state, recorder, progress)
+        book.end_epoch(stats, data.numel(), t_collect, t_update,
+                       {"loss_policy": sums["loss_policy"] / ps if policy_steps else math.nan,
+                        "loss_value": sums["loss_value"] / c.train_iters if n else math.nan,
+                        "entropy": sums["entropy"] / ps if policy_steps else math.nan,
+                        "clip_fraction": sums["clip_fraction"] / ps if policy_steps else math.nan,
+                        "kl": kl, "policy_steps": policy_steps})
 
     # ---- final policy
-    return finish_training(run, log, counters, record())
+    return book.finish(record())

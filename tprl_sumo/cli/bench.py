@@ -1,4 +1,5 @@
-"""`tprl bench sim|env|mpc|planner|rules|train`: the benchmarks behind every speed figure in docs/performance.md."""
+"""`tprl bench sim|env|mpc|planner|rules|train`: the benchmarks behind every speed figure in docs/performance.md
+(one module each in `tprl_sumo.bench`)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ __all__ = ["register"]
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
-    from tprl_sumo.sim.scenario_run import bench_sim
+    from tprl_sumo.bench.sim import bench_sim
 
     emit(bench_sim(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
     return 0
@@ -23,14 +24,14 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 def cmd_bench_env(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
-    from tprl_sumo.planning.bench import bench_env
+    from tprl_sumo.bench.env import bench_env
 
     emit(bench_env(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
     return 0
 
 
 def cmd_bench_mpc(args: argparse.Namespace) -> int:
-    from tprl_sumo.planning.mpc import bench_mpc
+    from tprl_sumo.bench.mpc import bench_mpc
 
     res = bench_mpc(seed=args.seed)
     if not args.verbose:
@@ -41,8 +42,8 @@ def cmd_bench_mpc(args: argparse.Namespace) -> int:
 
 def cmd_bench_planner(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
+    from tprl_sumo.bench.planner import bench_planner
     from tprl_sumo.planning.driver import corridor_for
-    from tprl_sumo.planning.hybrid_astar import bench_planner
     from tprl_sumo.sim.route import route_geometry
 
     corridors = {}
@@ -56,14 +57,14 @@ def cmd_bench_planner(args: argparse.Namespace) -> int:
 
 def cmd_bench_rules(args: argparse.Namespace) -> int:
     from tprl_sumo import scenario
-    from tprl_sumo.rules.reward import bench_rules
+    from tprl_sumo.bench.rules import bench_rules
 
     emit(bench_rules(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats), args.json)
     return 0
 
 
 def cmd_bench_train(args: argparse.Namespace) -> int:
-    from tprl_sumo.agents.bench import bench_train, format_bench
+    from tprl_sumo.bench.train import bench_train, format_bench
 
     res = bench_train(scenario=args.scenario, variant=args.variant, steps_per_epoch=args.steps_per_epoch,
                       epochs=args.epochs, workers=args.workers, seed=args.seed)
@@ -82,7 +83,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     bs.add_argument("--repeats", type=int, default=5)
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_sim)
-    be = bench_sub.add_parser("env", help="full stack (rule policy + planner + MPC + brake + SUMO) vs bare SUMO")
+    be = bench_sub.add_parser("env", help="full stack (rule policy + planner + MPC + brake + SUMO) vs bare SUMO, "
+                                          "as the World drives it and through the env")
     be.add_argument("--scenario", default=TRAIN_SCENARIO)
     be.add_argument("--steps", type=int, default=20000)
     be.add_argument("--repeats", type=int, default=3)

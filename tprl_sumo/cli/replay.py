@@ -32,7 +32,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_play(args: argparse.Namespace) -> int:
-    from tprl_sumo.replay.play import play
+    from tprl_sumo.replay.gui import play
 
     print(play(args.bundle, screenshot=args.screenshot, at=args.at, begin=args.begin, end=args.end,
                speed=args.speed, window_size=args.window_size, track=args.track, keep_open=args.keep_open,

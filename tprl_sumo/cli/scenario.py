@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from tprl_sumo.cli.argtypes import positive_float, seed
 from tprl_sumo.cli.output import print_json

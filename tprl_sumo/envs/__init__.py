@@ -1,30 +1,21 @@
 """Environments: the PettingZoo core (one agent per ego), its TorchRL front ends and one recorded episode.
 
 `make_parallel_env(scenario)` gives the PettingZoo ParallelEnv; `make_torchrl_env` / `make_multiagent_env` the
-TorchRL envs; `run_episode` drives one recorded episode (evaluations, training-time recordings). The time-period
-variants are named in `envs.variants`. Loaded on first use, so the light `envs.variants` does not pull SUMO in.
+TorchRL envs; `evaluate_episode` drives one recorded, evaluated episode with a `Controller` (baselines:
+`BaselineController`); the time-period variants are named in `envs.variants`. Loaded on first use, so the light
+`envs.variants` does not pull SUMO in.
 """
 
-from __future__ import annotations
-
-import importlib
-from typing import Any
+from tprl_sumo.lazy import lazy_exports
 
 __all__ = ["VARIANTS", "EnvConfig", "TPRLParallelEnv", "make_parallel_env", "observation_size",
-           "TPRLSingleAgentEnv", "make_torchrl_env", "make_multiagent_env", "run_episode", "EpisodeResult"]
+           "TPRLSingleAgentEnv", "make_torchrl_env", "make_multiagent_env", "run_episode", "evaluate_episode",
+           "EpisodeResult", "Controller", "BaselineController", "compute_metrics"]
 
-_LAZY = {
+__getattr__ = lazy_exports(__name__, {
     "VARIANTS": "variants",
     "EnvConfig": "core", "TPRLParallelEnv": "core", "make_parallel_env": "core", "observation_size": "core",
     "TPRLSingleAgentEnv": "torchrl_env", "make_torchrl_env": "torchrl_env", "make_multiagent_env": "torchrl_env",
-    "run_episode": "episode", "EpisodeResult": "episode",
-}
-
-
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
+    "run_episode": "episode", "evaluate_episode": "episode", "EpisodeResult": "episode",
+    "Controller": "controllers", "BaselineController": "controllers", "compute_metrics": "metrics",
+})

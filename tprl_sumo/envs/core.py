@@ -19,7 +19,6 @@ wrap with `use_mask=True`). At `max_time` every remaining agent is truncated.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -29,8 +28,8 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from tprl_sumo import scenario as scenario_mod
-from tprl_sumo.errors import UserError
 from tprl_sumo.envs.variants import VARIANTS, sim_steps_per_env_step
+from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import N_COMMANDS, REFUSAL_CODES
 from tprl_sumo.planning.driver import DriverConfig, PlannerDriver
 from tprl_sumo.rules.reward import RuleBook
@@ -111,11 +110,9 @@ class TPRLParallelEnv(ParallelEnv):
         self._obs_space = spaces.Box(low=-np.inf, high=np.inf, shape=(n,), dtype=np.float32)
         self._act_space = spaces.Discrete(N_COMMANDS)
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Space:
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Space:
         return self._act_space
 

@@ -1,32 +1,42 @@
-"""One recorded episode of the env with a given action function: the per-step trace and the recording.
+"""One recorded episode of the env with a given action function: the per-step trace, the recording and, with
+`evaluate_episode`, the paper's test metrics.
 
 Used by `tprl evaluate` (frozen policies and baselines) and by training runs that record an episode every K
-epochs. OUT gets:
+epochs. OUT (an episode directory, `layout.EpisodeDir`) gets:
 
 - recording/: steps.csv, fcd.xml, meta.json, scenario.toml (what `tprl replay export` reads);
 - trace.csv: per simulation step and ego: position, lane, speed, command / accepted / refusal reason (at the
   step a command was given), executing, emergency_brake (active), every label `label_<atom>` and rule verdict
   `violated_<rule>`;
 - events.json: {"violations": [...], "commands": [...], "emergency_brakes": [...]};
-- plans.json: every accepted lane-change trajectory (rear axle, t/x/y).
+- plans.json: every accepted lane-change trajectory (rear axle, t/x/y);
+- metrics.json, eval.json (`evaluate_episode`): the test metrics (`envs.metrics`) and what was evaluated.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from tqdm import tqdm
 
+from tprl_sumo.envs.controllers import Controller
 from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv
-from tprl_sumo.rules import KNOWN_ATOMS
+from tprl_sumo.envs.metrics import METRIC_KEYS, compute_metrics
+from tprl_sumo.errors import UserError
+from tprl_sumo.layout import EpisodeDir
+from tprl_sumo.ltl import KNOWN_ATOMS
 from tprl_sumo.scenario import Scenario
 from tprl_sumo.sim.recording import Recorder
 
-__all__ = ["StepTracer", "EpisodeResult", "run_episode"]
+__all__ = ["StepTracer", "EpisodeResult", "run_episode", "evaluate_episode"]
 
 ActFn = Callable[[TPRLParallelEnv, str, Any], int]
 
@@ -89,10 +99,10 @@ def run_episode(scenario: Scenario, config: EnvConfig, act: ActFn, out: Path, se
                 progress: bool = False, desc: str = "episode", meta: dict | None = None) -> EpisodeResult:
     """Run one episode with `act(env, agent, obs) -> action` for every agent, recording everything to `out`."""
     rules = [r.name for r in scenario.rules]
-    rec_dir = out / "recording"
-    rec_dir.mkdir(parents=True, exist_ok=True)
-    env = TPRLParallelEnv(scenario, config, fcd_file=str(rec_dir / "fcd.xml"))
-    recorder = Recorder(rec_dir)
+    rec = EpisodeDir(out).recording
+    rec.root.mkdir(parents=True, exist_ok=True)
+    env = TPRLParallelEnv(scenario, config, fcd_file=str(rec.fcd))
+    recorder = Recorder(rec.root)
     tracer = StepTracer(rules, scenario.episode.ego_laps)
     env.listeners.append(recorder)
     env.step_hooks.append(tracer)
@@ -130,8 +140,9 @@ def _write(out: Path, env: TPRLParallelEnv, tracer: StepTracer, book, recorder: 
            meta: dict) -> dict[str, Any]:
     world = env.world
     assert world is not None
+    files = EpisodeDir(out)
     if tracer.rows:
-        with (out / "trace.csv").open("w", newline="") as fh:
+        with files.trace.open("w", newline="") as fh:
             cols = list(tracer.rows[0])
             w = csv.writer(fh)
             w.writerow(cols)
@@ -156,7 +167,55 @@ def _write(out: Path, env: TPRLParallelEnv, tracer: StepTracer, book, recorder: 
         "commands": commands,
         "emergency_brakes": brakes,
     }
-    (out / "events.json").write_text(json.dumps(events, indent=1))
-    (out / "plans.json").write_text(json.dumps(plans))
+    files.events.write_text(json.dumps(events, indent=1))
+    files.plans.write_text(json.dumps(plans))
     recorder.write(world, meta)
     return per_ego
+
+
+def evaluate_episode(controller: Controller, scenario: Scenario, out_dir: str | Path,
+                     progress: bool = False) -> dict[str, Any]:
+    """One episode of `controller` on `scenario` (its seed and laps) into the new episode directory `out_dir`,
+    with metrics.json and eval.json. Written atomically: into a temporary sibling, renamed at the end, so an
+    interrupted evaluation leaves nothing. Returns the metrics."""
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"--out {out}: directory exists and is not empty; choose a new directory")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        metrics = _evaluate_into(controller, scenario, tmp, progress)
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return metrics
+
+
+def _evaluate_into(ctl: Controller, sc: Scenario, tmp: Path, progress: bool) -> dict[str, Any]:
+    rules = [r.name for r in sc.rules]
+    cfg = EnvConfig(variant=ctl.variant, observation=ctl.observation, k_nearest=ctl.k_nearest,
+                    ego_driver=ctl.ego_driver)
+    ep = run_episode(sc, cfg, ctl.act, tmp, seed=sc.seed, progress=progress,
+                     desc=f"evaluate {ctl.name or ctl.info.get('policy', '')}", meta={"evaluation": ctl.info})
+    metrics = compute_metrics(ep.trace, rules, laps_completed=ep.laps_completed, time_cost_s=ep.time_cost_s,
+                              collisions=ep.collisions, sim_steps=ep.sim_steps)
+    assert tuple(metrics) == METRIC_KEYS
+    files = EpisodeDir(tmp)
+    files.metrics.write_text(json.dumps(metrics, indent=2))
+    info = {
+        "policy": ctl.info,
+        "scenario": sc.name,
+        "scenario_path": str(sc.path) if sc.path else None,
+        "seed": sc.seed,
+        "laps": sc.episode.ego_laps,
+        "variant": ctl.variant,
+        "ego_driver": ctl.ego_driver,
+        "rule_compliance_by_ego": ep.compliance,
+        "egos": ep.per_ego,
+        "notes": "emergency_brakes counts our planner's brake; with the sumo baseline there is none (0).",
+    }
+    files.info.write_text(json.dumps(info, indent=2))
+    return metrics

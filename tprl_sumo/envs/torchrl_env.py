@@ -20,7 +20,7 @@ from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tprl_sumo import scenario as scenario_mod
-from tprl_sumo.envs.core import EnvConfig, TPRLParallelEnv, make_parallel_env, observation_size
+from tprl_sumo.envs.core import TPRLParallelEnv, make_parallel_env, observation_size
 from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import N_COMMANDS
 from tprl_sumo.scenario import Scenario

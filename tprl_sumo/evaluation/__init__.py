@@ -1,1 +1,14 @@
-"""Evaluation: test metrics of frozen policies on the crossroad, reports and figures."""
+"""Evaluation: test metrics of frozen policies on the crossroad, reports and figures, the paper's comparison.
+
+`evaluate(policy, scenario, out)` (`tprl evaluate`), `report(dirs, out)` (`tprl report`),
+`reproduce(budget, out)` (`tprl reproduce`). Loaded on first use.
+"""
+
+from tprl_sumo.lazy import lazy_exports
+
+__all__ = ["evaluate", "make_controller", "report", "reproduce", "BUDGETS"]
+
+__getattr__ = lazy_exports(__name__, {
+    "evaluate": "evaluate", "make_controller": "evaluate", "report": "report", "reproduce": "reproduce",
+    "BUDGETS": "reproduce",
+})

@@ -14,26 +14,20 @@ folders that contain them (searched recursively). Outputs in DIR:
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import sys
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
+from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
+from tprl_sumo.layout import EpisodeDir, RunDir, read_csv_rows, read_json, read_toml
 
 __all__ = ["report", "find_inputs", "VARIANT_ORDER"]
 
-VARIANT_ORDER = ("no-skip", "period-skip", "tprl", "tprl-mean")
+VARIANT_ORDER = VARIANTS  # the order of figures and tables
 
 
 def find_inputs(paths: list[str | Path]) -> tuple[list[Path], list[Path]]:
@@ -46,9 +40,9 @@ def find_inputs(paths: list[str | Path]) -> tuple[list[Path], list[Path]]:
         if not p.is_dir():
             raise UserError(f"{p}: not a directory (give training run or evaluation directories)")
         for d in cands:
-            if (d / "metrics.csv").is_file() and (d / "config.toml").is_file():
+            if RunDir(d).is_run():
                 runs.append(d)
-            elif (d / "metrics.json").is_file() and (d / "eval.json").is_file():
+            elif EpisodeDir(d).is_evaluation():
                 evals.append(d)
     if not runs and not evals:
         raise UserError(f"no training runs (metrics.csv + config.toml) or evaluations (metrics.json + eval.json) "
@@ -58,9 +52,9 @@ def find_inputs(paths: list[str | Path]) -> tuple[list[Path], list[Path]]:
 
 def _read_run(d: Path) -> dict[str, Any]:
     try:
-        cfg = tomllib.loads((d / "config.toml").read_text())
-        with (d / "metrics.csv").open(newline="") as fh:
-            rows = list(csv.DictReader(fh))
+        run = RunDir(d)
+        cfg = read_toml(run.config)
+        rows = read_csv_rows(run.metrics)
     except (OSError, ValueError) as exc:
         raise UserError(f"{d}: cannot read the run ({exc})") from None
     algo = cfg.get("run", {}).get("algo", "?")
@@ -73,8 +67,9 @@ def _read_run(d: Path) -> dict[str, Any]:
 
 def _read_eval(d: Path) -> dict[str, Any]:
     try:
-        metrics = json.loads((d / "metrics.json").read_text())
-        info = json.loads((d / "eval.json").read_text())
+        files = EpisodeDir(d)
+        metrics = read_json(files.metrics)
+        info = read_json(files.info)
     except (OSError, ValueError) as exc:
         raise UserError(f"{d}: cannot read the evaluation ({exc})") from None
     pol = info.get("policy", {})

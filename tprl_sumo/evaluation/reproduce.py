@@ -1,9 +1,10 @@
 """`tprl reproduce`: the paper's comparison end to end, resumable and parallel over the cores.
 
 PPO and Double DQN x {no-skip, period-skip, tprl, tprl-mean} x seeds, trained on the oval, each evaluated on
-the crossroad, plus the rule-based and keep-lane references, then `tprl report`. Every job runs as its own
-process (`python -m tprl_sumo.cli ...`: one SUMO per process) with its log in OUT/logs/. Re-running the same
-command continues: finished jobs are skipped, interrupted trainings resume from their last checkpoint.
+the crossroad, plus the rule-based and keep-lane references, then `tprl report`. Every job is a library call
+(`agents.train`, `evaluation.evaluate`) in its own child process (one SUMO per process) with its log in
+OUT/logs/. Re-running the same command continues: finished jobs are skipped, interrupted trainings resume
+from their last checkpoint.
 
 OUT/runs/<algo>_<variant>_s<seed>/   training run directories
 OUT/evals/<algo>_<variant>_s<seed>/  evaluations with greedy commands (argmax)
@@ -14,12 +15,9 @@ OUT/report/                          figures + results.md
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
-import subprocess
-import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
@@ -29,8 +27,10 @@ from typing import Any
 from tqdm import tqdm
 
 from tprl_sumo.agents.config import ALGOS
+from tprl_sumo.child_process import start_child
 from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
+from tprl_sumo.layout import EpisodeDir, RunDir
 from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
 
 __all__ = ["BUDGETS", "Budget", "reproduce", "plan_jobs"]
@@ -61,63 +61,84 @@ BUDGETS = {
 
 @dataclass
 class Job:
+    """One training or evaluation of the grid: `kwargs` of `run_train_job` / `evaluation.evaluate`."""
+
     name: str
     kind: str  # train | evaluate
-    args: list[str]
+    kwargs: dict[str, Any]
     out: Path
     needs: str | None = None  # name of the job that must finish first
 
     def done(self, budget: Budget) -> bool:
         if self.kind == "evaluate":
-            return (self.out / "metrics.json").is_file()
-        m = self.out / "metrics.csv"
-        if not (self.out / "policy.pt").is_file() or not m.is_file():
-            return False
-        with m.open(newline="") as fh:
-            return sum(1 for _ in csv.DictReader(fh)) >= budget.epochs
+            return EpisodeDir(self.out).metrics.is_file()
+        return RunDir(self.out).is_finished(budget.epochs)
+
+    def describe(self) -> str:
+        """The job as one log line (what ran, with which arguments)."""
+        return f"{self.kind} " + " ".join(f"{k}={v}" for k, v in self.kwargs.items())
 
 
-def plan_jobs(budget: Budget, out: Path, algos=ALGOS, variants=VARIANTS, extra_train: list[str] | None = None
-              ) -> list[Job]:
+def plan_jobs(budget: Budget, out: Path, algos=ALGOS, variants=VARIANTS) -> list[Job]:
     """Every training, evaluation and reference job of a reproduction, in dependency order."""
     jobs: list[Job] = []
     for ref in ("rule", "keep"):
-        jobs.append(Job(f"eval_{ref}", "evaluate",
-                        ["evaluate", ref, "--scenario", budget.test_scenario, "--laps", str(budget.eval_laps),
-                         "--out", str(out / "evals" / ref)], out / "evals" / ref))
+        ev = out / "evals" / ref
+        jobs.append(Job(f"eval_{ref}", "evaluate", dict(policy=ref, scenario_path=budget.test_scenario,
+                                                        laps=budget.eval_laps, out_dir=str(ev)), ev))
     for algo in algos:
         for variant in variants:
             for seed in budget.seeds:
                 name = f"{algo}_{variant}_s{seed}"
                 run = out / "runs" / name
                 jobs.append(Job(f"train_{name}", "train",
-                                ["train", "--scenario", budget.train_scenario, "--algo", algo, "--variant", variant,
-                                 "--seed", str(seed), "--epochs", str(budget.epochs), "--steps-per-epoch",
-                                 str(budget.steps_per_epoch), "--out", str(run), "--no-progress",
-                                 *(extra_train or [])], run))
+                                dict(scenario=budget.train_scenario, algo=algo, variant=variant, seed=seed,
+                                     epochs=budget.epochs, steps_per_epoch=budget.steps_per_epoch, out=str(run)),
+                                run))
                 # greedy (the deployed controller) and sampled (as in training; what Spinning Up's test tool does)
                 for actions, suffix in (("greedy", ""), ("sample", "_sampled")):
                     ev = out / "evals" / f"{name}{suffix}"
                     jobs.append(Job(f"eval_{name}{suffix}", "evaluate",
-                                    ["evaluate", str(run), "--scenario", budget.test_scenario, "--laps",
-                                     str(budget.eval_laps), "--seed", str(seed), "--actions", actions,
-                                     "--out", str(ev)], ev, needs=f"train_{name}"))
+                                    dict(policy=str(run), scenario_path=budget.test_scenario, laps=budget.eval_laps,
+                                         seed=seed, actions=actions, out_dir=str(ev)),
+                                    ev, needs=f"train_{name}"))
     return jobs
 
 
-def _run_job(job: Job, budget: Budget, logs: Path) -> tuple[str, int, float]:
-    args = list(job.args)
-    if job.kind == "train" and job.out.exists() and any(job.out.iterdir()):
-        args.append("--resume")
+def run_train_job(*, scenario: str, algo: str, variant: str, seed: int, epochs: int, steps_per_epoch: int,
+                  out: str) -> None:
+    """One training of the grid (in its child process): a new run, or the resumed one."""
+    from tprl_sumo import scenario as scenario_mod
+    from tprl_sumo.agents.config import TrainConfig
+    from tprl_sumo.agents.train import train
+
+    cfg = TrainConfig().with_overrides({
+        "env.scenario": str(scenario_mod.resolve_path(scenario).resolve()), "run.algo": algo,
+        "env.variant": variant, "run.seed": seed, "run.epochs": epochs, "run.steps_per_epoch": steps_per_epoch,
+        "run.progress": False})
+    run = Path(out)
+    train(cfg, run, resume=run.exists() and any(run.iterdir()))
+
+
+def run_evaluate_job(**kwargs: Any) -> None:
+    """One evaluation of the grid (in its child process), without a progress bar."""
+    from tprl_sumo.evaluation.evaluate import evaluate
+
+    evaluate(**kwargs, progress=False)
+
+
+_RUNNERS = {"train": run_train_job, "evaluate": run_evaluate_job}
+
+
+def _run_job(job: Job, logs: Path) -> tuple[str, int, float]:
     if job.kind == "evaluate" and job.out.exists():
         shutil.rmtree(job.out)  # an evaluation cut short leaves nothing worth keeping (it writes atomically)
     t0 = time.perf_counter()
-    with (logs / f"{job.name}.log").open("a") as log:
-        log.write(f"$ tprl {' '.join(args)}\n")
-        log.flush()
-        proc = subprocess.run([sys.executable, "-m", "tprl_sumo.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    return job.name, proc.returncode, time.perf_counter() - t0
+    log = logs / f"{job.name}.log"
+    with log.open("a") as fh:
+        fh.write(f"$ {job.describe()}\n")
+    rc = start_child(_RUNNERS[job.kind], log=log, **job.kwargs).wait()
+    return job.name, rc, time.perf_counter() - t0
 
 
 def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None, progress: bool = True,
@@ -183,7 +204,7 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
             while ready and len(running) < workers:
                 j = ready.pop(0)
                 pending.remove(j)
-                running[pool.submit(_run_job, j, budget, out / "logs")] = j
+                running[pool.submit(_run_job, j, out / "logs")] = j
             if not running:
                 break
             done, _ = wait(list(running), return_when=FIRST_COMPLETED)

@@ -13,6 +13,7 @@ accepted or refused with a reason; completion of a lane change is reported in `e
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -28,7 +29,7 @@ from tprl_sumo.scenario import VehicleSpec
 from tprl_sumo.sim.drivers import idm_accel, take_control
 from tprl_sumo.sim.observation import relative_to
 from tprl_sumo.sim.route import RouteGeometry
-from tprl_sumo.sim.world import Pose, World
+from tprl_sumo.sim.world import BumperPose, World
 
 __all__ = ["CommandResult", "DriverConfig", "PlannerDriver", "Policy", "DriverEvent", "params_from_spec"]
 
@@ -51,7 +52,7 @@ class DriverEvent:
 class Policy(Protocol):
     """Chooses a high-level command from the world (the rule-based reference, `keep`, or a learned policy)."""
 
-    def act(self, world: World, vid: str, driver: "PlannerDriver") -> int: ...
+    def act(self, world: World, vid: str, driver: PlannerDriver) -> int: ...
 
 
 @dataclass
@@ -81,15 +82,18 @@ def params_from_spec(spec: VehicleSpec) -> VehicleParams:
     )
 
 
-_CORRIDORS: dict[int, Corridor] = {}
+# keyed by the geometry object itself, weakly: an entry goes when its geometry does (route_geometry's LRU cache
+# evicts them), so a later geometry that reuses the id cannot get a stale corridor (as an id-keyed dict could)
+_CORRIDORS: weakref.WeakKeyDictionary[RouteGeometry, Corridor] = weakref.WeakKeyDictionary()
 
 
 def corridor_for(geometry: RouteGeometry) -> Corridor:
     """One planning corridor per route geometry (its lookups are precomputed once)."""
-    key = id(geometry)
-    if key not in _CORRIDORS:
-        _CORRIDORS[key] = Corridor(frame=geometry.frame, lane_width=geometry.lane_width, n_lanes=geometry.n_lanes)
-    return _CORRIDORS[key]
+    cor = _CORRIDORS.get(geometry)
+    if cor is None:
+        cor = _CORRIDORS[geometry] = Corridor(frame=geometry.frame, lane_width=geometry.lane_width,
+                                              n_lanes=geometry.n_lanes)
+    return cor
 
 
 class PlannerDriver:
@@ -135,12 +139,14 @@ class PlannerDriver:
         self.planner = HybridAStar(self.corridor, self.params, self.config.planner)
         self.mpc = MPCTracker(self.params, self.config.mpc)
         self.dt = world.step_length
-        rear_back = 0.5 * self.params.length - self.params.rear_overhang  # centre -> rear axle distance
+        rear_back = self.params.rear_axle_to_centre_dist  # centre -> rear axle distance
         self._rear_back = rear_back
+        self._front = self.params.rear_axle_to_front_dist  # rear axle -> front bumper
         self.state = np.array(
             [st.x - rear_back * math.cos(st.psi), st.y - rear_back * math.sin(st.psi), st.psi, st.speed], dtype=float
         )
-        self._xyzv = tuple(float(v) for v in self.state)
+        x0, y0, psi0, v0 = (float(v) for v in self.state)
+        self._xyzv = (x0, y0, psi0, v0)
         self.steer = 0.0
         self.accel = 0.0
         self.lane = self.target_lane = st.lane
@@ -210,7 +216,7 @@ class PlannerDriver:
         }
 
     # --------------------------------------------------------------------------------------------- control
-    def control(self, world: World, vid: str) -> Pose:
+    def control(self, world: World, vid: str) -> BumperPose:
         if self.policy is not None:
             action = self.policy.act(world, vid, self)
             if action:
@@ -264,8 +270,8 @@ class PlannerDriver:
         self._xyzv = (x, y, psi, v)
         self.state = np.array(self._xyzv)
         self._steps += 1
-        front = self.params.length - self.params.rear_overhang  # rear axle -> front bumper
-        return Pose(x + front * math.cos(psi), y + front * math.sin(psi), psi, v)
+        front = self._front
+        return BumperPose(x + front * math.cos(psi), y + front * math.sin(psi), psi, v)
 
     # ------------------------------------------------------------------------------------------ internals
     def _crossing_threat(self, now: float, s_rear: float) -> str:
@@ -325,6 +331,7 @@ class PlannerDriver:
 
     def _predictions(self, others: list[tuple], now: float) -> list[ObstaclePrediction]:
         cfg = self.config
+        assert self.world is not None
         me_s = self.world.states[self.vid].s
         return [
             predict_along_frame(self.frame, me_s + r_s, o.d, o.speed, now, cfg.prediction_horizon, cfg.prediction_dt,

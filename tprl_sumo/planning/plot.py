@@ -9,18 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
+from tprl_sumo.geometry import box_corners_array
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction
 from tprl_sumo.planning.vehicle import VehicleParams, footprint_corners
 
 __all__ = ["plot_plan"]
-
-
-def _box(centre: np.ndarray, psi: float, length: float, width: float) -> np.ndarray:
-    """Corners (4, 2) [m] of an oriented box around its centre."""
-    c, s = np.cos(psi), np.sin(psi)
-    lon = np.array([-0.5, 0.5, 0.5, -0.5]) * length
-    lat = np.array([-0.5, -0.5, 0.5, 0.5]) * width
-    return np.stack([centre[0] + c * lon - s * lat, centre[1] + s * lon + c * lat], axis=1)
 
 
 def plot_plan(
@@ -68,10 +61,9 @@ def plot_plan(
     for j, ob in enumerate(obstacles):
         col = cmap_obs(j % 10)
         cen, psi = ob.pose_at(times)
-        for q, (c, h) in enumerate(zip(cen, psi)):
+        for q, corners in enumerate(box_corners_array(cen[:, 0], cen[:, 1], psi, ob.length, ob.width)):
             alpha = 0.75 * (1.0 - q / max(len(times), 1)) + 0.1
-            ax.add_patch(Polygon(_box(c, float(h), ob.length, ob.width), closed=True, fc=col, ec="k", lw=0.4,
-                                 alpha=alpha, zorder=3))
+            ax.add_patch(Polygon(corners, closed=True, fc=col, ec="k", lw=0.4, alpha=alpha, zorder=3))
         ax.annotate(ob.vid, cen[0], fontsize=7, ha="center", va="center", zorder=6)
     # ---- plan
     region = []

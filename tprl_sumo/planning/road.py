@@ -119,7 +119,7 @@ class Corridor:
 
     # ------------------------------------------------------------------------------------------ factories
     @classmethod
-    def from_route(cls, geometry, **kwargs) -> "Corridor":
+    def from_route(cls, geometry, **kwargs) -> Corridor:
         """Corridor of a `tprl_sumo.sim.route.RouteGeometry` (its frame, lane width and lane count)."""
         return cls(frame=geometry.frame, lane_width=float(geometry.lane_width), n_lanes=int(geometry.n_lanes),
                    **kwargs)

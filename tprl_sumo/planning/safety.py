@@ -5,7 +5,8 @@ occupy over the next `corridor_horizon` seconds of its plan, and fires when eith
 - the bumper gap is below `min_gap` [m], or
 - the time to collision (gap / closing speed) is below `ttc` [s], or
 - braking with `emergency_decel` (after one step of reaction) no longer stops the ego within the gap plus the
-  leader's own braking distance at `other_decel`.
+  leader's own braking distance at `other_decel` (the bumper gap is below `tprl_sumo.geometry.safe_distance`
+  with reaction time = one step and `min_gap`, the rule the `sd_front` label uses).
 A second, geometric check covers traffic that is not ahead on the ego's own route -- crossing or merging at a
 junction, possibly on another pass of the same lap: the ego's footprint predicted along its reference path and
 every nearby vehicle's footprint predicted along its own lane (covering circles, every `predict_dt` over
@@ -17,6 +18,8 @@ Every activation (rising edge) is counted and its time recorded: a test metric o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+from tprl_sumo.geometry import safe_distance
 
 __all__ = ["EmergencyBrakeConfig", "EmergencyBrake", "Neighbour"]
 
@@ -84,9 +87,8 @@ class EmergencyBrake:
             closing = speed - o.speed
             if closing > 1e-6 and gap / closing < c.ttc:
                 return f"ttc {gap / closing:.2f} s to {o.vid}"
-            stop_ego = speed * dt + speed * speed / (2.0 * decel)
-            stop_other = o.speed * o.speed / (2.0 * c.other_decel)
-            if stop_ego > gap - c.min_gap + stop_other:
+            # the ego reacts after one step, then brakes at `decel`; the leader brakes at once at other_decel
+            if gap < safe_distance(speed, o.speed, dt, decel, c.other_decel, c.min_gap):
                 return f"cannot stop behind {o.vid} (gap {gap:.3f} m)"
         return ""
 

@@ -11,7 +11,8 @@ The rear axle is the reference point because there the kinematic bicycle has no 
 traces is exactly the arc of curvature ``tan(delta) / wheelbase``, which makes the model integrable in
 closed form and keeps the planner's primitives and the MPC's prediction identical to the simulation.
 
-Every function is vectorised over leading batch dimensions ``(..., 4)``.
+Every function is vectorised over leading batch dimensions ``(..., 4)``. `wrap_angle`, `sumo_angle_deg` and
+`psi_from_sumo_angle` are `tprl_sumo.geometry`'s (re-exported here); `footprint_corners` is its oriented box.
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from tprl_sumo.geometry import box_corners_array, psi_from_sumo_angle, wrap_angle
+from tprl_sumo.geometry import sumo_angle_array as sumo_angle_deg
 
 __all__ = [
     "VehicleParams",
@@ -121,13 +125,6 @@ class VehicleParams:
     def min_turn_radius(self) -> float:
         """Smallest turning radius of the rear axle [m]."""
         return self.wheelbase / math.tan(self.max_steer)
-
-
-def wrap_angle(angle: ArrayLike) -> FloatArray | float:
-    """Wrap angles [rad] into [-pi, pi)."""
-    a = np.asarray(angle, dtype=float)
-    out = (a + np.pi) % (2.0 * np.pi) - np.pi
-    return float(out) if out.ndim == 0 else out
 
 
 def step(
@@ -252,18 +249,6 @@ def front_bumper_to_rear_axle(pose: ArrayLike, params: VehicleParams) -> FloatAr
     return _shift_along_heading(pose, -params.rear_axle_to_front_dist)
 
 
-def sumo_angle_deg(psi: ArrayLike) -> FloatArray | float:
-    """SUMO vehicle angle [deg, clockwise from north, in [0, 360)] from a math heading ``psi`` [rad]."""
-    deg = (90.0 - np.degrees(np.asarray(psi, dtype=float))) % 360.0
-    deg = np.where(deg >= 360.0, 0.0, deg)  # -1e-17 % 360 rounds to 360.0
-    return float(deg) if deg.ndim == 0 else deg
-
-
-def psi_from_sumo_angle(angle_deg: ArrayLike) -> FloatArray | float:
-    """Math heading [rad, counter-clockwise from +x, in [-pi, pi)] from a SUMO angle [deg]."""
-    return wrap_angle(np.radians(90.0 - np.asarray(angle_deg, dtype=float)))
-
-
 def footprint_corners(state: ArrayLike, params: VehicleParams) -> FloatArray:
     """Corners of the oriented body box ``(..., 4, 2)`` [m] from rear-axle poses ``(..., >=3)``.
 
@@ -271,16 +256,8 @@ def footprint_corners(state: ArrayLike, params: VehicleParams) -> FloatArray:
     positively oriented polygon).
     """
     p = np.asarray(state, dtype=float)
-    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    rear = -float(params.rear_overhang)  # type: ignore[arg-type]
-    front = params.rear_axle_to_front_dist
-    half_w = params.width / 2.0
-    lon = np.array([rear, front, front, rear])
-    lat = np.array([-half_w, -half_w, half_w, half_w])
-    out = np.empty(p.shape[:-1] + (4, 2), dtype=float)
-    out[..., 0] = p[..., 0, None] + c[..., None] * lon - s[..., None] * lat
-    out[..., 1] = p[..., 1, None] + s[..., None] * lon + c[..., None] * lat
-    return out
+    return box_corners_array(p[..., 0], p[..., 1], p[..., 2], params.length, params.width,
+                             back=float(params.rear_overhang))  # type: ignore[arg-type]
 
 
 def footprint_circles(state: ArrayLike, params: VehicleParams, n: int = 3) -> tuple[FloatArray, float]:

@@ -34,9 +34,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 __all__ = [
     "BUNDLE_FORMAT", "BUNDLE_VERSION", "COLORS", "Bundle", "BundleError", "NoDisplayError", "Replayer",
@@ -70,6 +71,8 @@ class NoDisplayError(BundleError):
 
 
 # ------------------------------------------------------------------------------------------------ geometry
+# Copies of tprl_sumo.geometry's front_bumper / sumo_angle: this file is shipped in bundles and must not import
+# tprl_sumo (only traci and the standard library).
 def front_bumper(x: float, y: float, psi: float, length: float) -> tuple[float, float]:
     """Front-bumper centre [m] (SUMO's vehicle position) of a vehicle centred at (x, y) heading psi [rad]."""
     h = 0.5 * length
@@ -112,7 +115,7 @@ class StatusTrack:
         return self.values[i] if i >= 0 else Status()
 
     @classmethod
-    def from_json(cls, items: Sequence[dict[str, Any]]) -> "StatusTrack":
+    def from_json(cls, items: Sequence[dict[str, Any]]) -> StatusTrack:
         return cls([(int(d["step"]), Status(str(d.get("command", "stay")), tuple(d.get("violated", ())),
                                             bool(d.get("emergency_brake", False)))) for d in items])
 
@@ -143,8 +146,9 @@ def _read_json(path: Path) -> Any:
 
 
 @dataclass
-class Pose:
-    """One recorded vehicle pose: centre (x, y) [m], heading psi [rad, CCW from +x], speed [m/s]."""
+class CentrePose:
+    """One recorded vehicle pose: body CENTRE (x, y) [m] (steps.csv; SUMO wants the front bumper, see
+    `front_bumper`), heading psi [rad, CCW from +x], speed [m/s]."""
 
     x: float
     y: float
@@ -156,7 +160,7 @@ class Bundle:
     """A replay bundle read into memory: manifest, per-step poses, ego status tracks, events and plans."""
 
     def __init__(self, path: Path, manifest: dict[str, Any], steps: list[int], times: list[float],
-                 frames: list[dict[str, Pose]], status: dict[str, StatusTrack], events: list[dict[str, Any]],
+                 frames: list[dict[str, CentrePose]], status: dict[str, StatusTrack], events: list[dict[str, Any]],
                  plans: list[Plan]) -> None:
         self.path = path
         self.manifest = manifest
@@ -176,7 +180,7 @@ class Bundle:
             self._plans_by_ego.setdefault(p.ego, []).append(p)
 
     @classmethod
-    def load(cls, path: str | Path) -> "Bundle":
+    def load(cls, path: str | Path) -> Bundle:
         """Read and check a bundle directory; raises `BundleError` naming the bad file."""
         p = Path(path)
         if not p.is_dir():
@@ -255,7 +259,7 @@ class Bundle:
         return best if best is not None and t <= best.end + 1e-9 else None
 
 
-def _read_steps(path: Path, known: set[str]) -> tuple[list[int], list[float], list[dict[str, Pose]]]:
+def _read_steps(path: Path, known: set[str]) -> tuple[list[int], list[float], list[dict[str, CentrePose]]]:
     """steps.csv -> (steps, times, frames); rows grouped by step (one frame per recorded step)."""
     try:
         fh = path.open(newline="", encoding="utf-8")
@@ -272,7 +276,7 @@ def _read_steps(path: Path, known: set[str]) -> tuple[list[int], list[float], li
         i_v = col.get("speed")
         steps: list[int] = []
         times: list[float] = []
-        frames: list[dict[str, Pose]] = []
+        frames: list[dict[str, CentrePose]] = []
         for lineno, row in enumerate(reader, start=2):
             if not row:
                 continue
@@ -280,7 +284,7 @@ def _read_steps(path: Path, known: set[str]) -> tuple[list[int], list[float], li
                 step = int(row[i_step])
                 t = float(row[i_t])
                 vid = row[i_id]
-                pose = Pose(float(row[i_x]), float(row[i_y]), float(row[i_psi]),
+                pose = CentrePose(float(row[i_x]), float(row[i_y]), float(row[i_psi]),
                             float(row[i_v]) if i_v is not None else 0.0)
             except (ValueError, IndexError) as exc:
                 raise BundleError(f"{path}:{lineno}: bad row ({exc})") from None
@@ -310,7 +314,7 @@ def display_problem(command_hint: str) -> str | None:
 def _import_traci():
     """traci from the installed `traci` package, else from the eclipse-sumo wheel's tools folder."""
     try:
-        import traci  # noqa: F401
+        import traci
 
         return traci
     except ImportError:
@@ -421,7 +425,7 @@ class Replayer:
         try:
             with contextlib.redirect_stdout(io.StringIO()):  # traci prints every connection retry
                 self.conn = traci.connect(port, numRetries=600, proc=self._proc, waitBetweenRetries=0.1)
-        except Exception as exc:  # noqa: BLE001 - traci raises its own exception types
+        except Exception as exc:  # traci raises its own exception types
             raise BundleError(f"sumo-gui did not start ({exc}){self._sumo_says()}") from None
         self._setup()
 
@@ -576,7 +580,7 @@ class Replayer:
         if self.conn is not None:
             try:
                 self.conn.close()
-            except Exception:  # noqa: BLE001 - the GUI may already be gone
+            except Exception:  # the GUI may already be gone
                 pass
             self.conn = None
         if self._proc is not None:
@@ -590,7 +594,7 @@ class Replayer:
             self._stderr.close()
             self._stderr = None
 
-    def __enter__(self) -> "Replayer":
+    def __enter__(self) -> Replayer:
         if self.conn is None:
             self.start()
         return self

@@ -24,18 +24,20 @@ import bisect
 import csv
 import json
 import os
-import re
 import shutil
 import tempfile
 import time
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 from xml.sax.saxutils import quoteattr
 
 from tprl_sumo.errors import UserError
+from tprl_sumo.geometry import front_bumper, sumo_angle
+from tprl_sumo.layout import EPISODE_SIDE_FILES, RecordingDir, RunDir
 from tprl_sumo.replay import bundle_play as bp
 
 __all__ = ["RecordingError", "Source", "locate", "export_bundle", "build_timeline", "BRAKE_FLASH_S"]
@@ -43,8 +45,7 @@ __all__ = ["RecordingError", "Source", "locate", "export_bundle", "build_timelin
 #: without a trace, an emergency brake known only from events.json shows as warning for this long [s]
 BRAKE_FLASH_S = 1.0
 COMMAND_NAMES = {"0": "stay", "1": "left", "2": "right"}
-SIDE_FILES = ("trace.csv", "events.json", "plans.json", "metrics.json")
-_EPOCH = re.compile(r"^epoch_(\d+)$")
+SIDE_FILES = EPISODE_SIDE_FILES
 
 
 class RecordingError(UserError):
@@ -65,18 +66,12 @@ class Source:
 
 
 def _is_recording(d: Path) -> bool:
-    return (d / "steps.csv").is_file() and (d / "meta.json").is_file()
+    return RecordingDir(d).exists()
 
 
 def _episodes(run_dir: Path) -> dict[int, Path]:
-    ep = run_dir / "episodes"
-    out: dict[int, Path] = {}
-    if ep.is_dir():
-        for d in ep.iterdir():
-            m = _EPOCH.match(d.name)
-            if m and d.is_dir():
-                out[int(m.group(1))] = d
-    return out
+    run = RunDir(run_dir)
+    return {k: run.episode(k).root for k in run.recorded_epochs()}
 
 
 def locate(run_dir: str | Path, episode: int | None = None) -> Source:
@@ -103,7 +98,7 @@ def locate(run_dir: str | Path, episode: int | None = None) -> Source:
     else:
         base, label = root, str(root)
     rec = base if _is_recording(base) or not (base / "recording").is_dir() else base / "recording"
-    for name in ("steps.csv", "meta.json"):
+    for name in (RecordingDir(rec).steps.name, RecordingDir(rec).meta.name):
         if not (rec / name).is_file():
             where = f"{rec}" if rec == root else f"{rec} (looked up from {root})"
             raise RecordingError(f"{rec / name}: missing; {where} is not a recording (expected steps.csv and "
@@ -527,7 +522,7 @@ def sumocfg_xml(begin: float, end: float, step_length: float) -> str:
 """
 
 
-def _write_fcd(path: Path, bundle_steps: list[int], times: list[float], frames: list[dict[str, bp.Pose]],
+def _write_fcd(path: Path, bundle_steps: list[int], times: list[float], frames: list[dict[str, bp.CentrePose]],
                vehicles: dict[str, dict[str, Any]], dt: float) -> None:
     """SUMO-style FCD from steps.csv (front-bumper x, y; SUMO angle; times one step earlier, like SUMO's)."""
     with path.open("w", encoding="utf-8") as fh:
@@ -536,9 +531,9 @@ def _write_fcd(path: Path, bundle_steps: list[int], times: list[float], frames: 
         for t, frame in zip(times, frames):
             fh.write(f'    <timestep time="{t - dt:.3f}">\n')
             for vid, p in frame.items():
-                fx, fy = bp.front_bumper(p.x, p.y, p.psi, float(vehicles[vid]["length"]))
+                fx, fy = front_bumper(p.x, p.y, p.psi, float(vehicles[vid]["length"]))
                 fh.write(f'        <vehicle id={quoteattr(vid)} x="{fx:.4f}" y="{fy:.4f}" '
-                         f'angle="{bp.sumo_angle(p.psi):.4f}" type={quoteattr("vt_" + vid)} speed="{p.speed:.4f}"/>\n')
+                         f'angle="{sumo_angle(p.psi):.4f}" type={quoteattr("vt_" + vid)} speed="{p.speed:.4f}"/>\n')
             fh.write("    </timestep>\n")
         fh.write("</fcd-export>\n")
 
@@ -548,7 +543,7 @@ def _version() -> str:
         from importlib.metadata import version
 
         return version("tprl-sumo")
-    except Exception:  # noqa: BLE001 - not installed as a distribution
+    except Exception:  # not installed as a distribution
         return "unknown"
 
 
@@ -636,7 +631,8 @@ def export_bundle(
         raise UserError(f"--out {out}: already exists; choose a new directory or pass --force to replace it")
     src = locate(run_dir, episode)
     rec = src.recording
-    meta = _load_meta(rec / "meta.json")
+    files_in = RecordingDir(rec)
+    meta = _load_meta(files_in.meta)
     vehicles = {vid: {"role": str(spec.get("role", "target")), "length": float(spec["length"]),
                       "width": float(spec["width"])} for vid, spec in meta["vehicles"].items()}
     dt = float(meta["step_length"])
@@ -647,12 +643,12 @@ def export_bundle(
         hint = "" if net is not None else f" (named by {rec / 'meta.json'}; pass --net FILE if the net moved)"
         raise RecordingError(f"{net_file}: net file missing{hint}")
     try:
-        steps, times, frames = bp._read_steps(rec / "steps.csv", set(vehicles))
+        steps, times, frames = bp._read_steps(files_in.steps, set(vehicles))
     except bp.BundleError as exc:
         raise RecordingError(str(exc).replace("is not in bundle.json", "is not in meta.json")) from None
     step_time = dict(zip(steps, times))
     egos = [v for v, d in vehicles.items() if d["role"] == "ego"]
-    fcd_src = rec / "fcd.xml"
+    fcd_src = files_in.fcd
     n_fcd = _check_fcd(fcd_src) if fcd_src.exists() else None
     trace = rules = None
     if src.get("trace.csv"):
@@ -671,7 +667,7 @@ def export_bundle(
         for p in frame.values():
             xmin, ymin, xmax, ymax = min(xmin, p.x), min(ymin, p.y), max(xmax, p.x), max(ymax, p.y)
     boundary = (round(xmin, 4), round(ymin, 4), round(xmax, 4), round(ymax, 4))
-    for vid, d in vehicles.items():
+    for d in vehicles.values():
         d["color"] = list(bp.COLORS["stay"] if d["role"] == "ego" else bp.COLORS["target"])
 
     files = {"net": "net.net.xml", "steps": "steps.csv", "fcd": "fcd.xml", "sumocfg": "replay.sumocfg",
@@ -683,7 +679,7 @@ def export_bundle(
             files[key] = name
     if plans is not None:
         files["plans"] = "plans.json"
-    if (rec / "scenario.toml").is_file():
+    if files_in.scenario.is_file():
         files["scenario"] = "scenario.toml"
     manifest = {
         "format": bp.BUNDLE_FORMAT,
@@ -717,7 +713,7 @@ def export_bundle(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
         shutil.copyfile(net_file, tmp / files["net"])
-        shutil.copyfile(rec / "steps.csv", tmp / files["steps"])
+        shutil.copyfile(files_in.steps, tmp / files["steps"])
         if n_fcd is not None:
             shutil.copyfile(fcd_src, tmp / files["fcd"])
         else:
@@ -725,14 +721,14 @@ def export_bundle(
         (tmp / files["sumocfg"]).write_text(sumocfg_xml(times[0] - dt, times[-1], dt), encoding="utf-8")
         (tmp / files["view"]).write_text(view_xml(boundary, dt), encoding="utf-8")
         (tmp / files["timeline"]).write_text(json.dumps(timeline, indent=1), encoding="utf-8")
-        shutil.copyfile(rec / "meta.json", tmp / files["meta"])
+        shutil.copyfile(files_in.meta, tmp / files["meta"])
         for key, name in copies.items():
             if key in files:
                 shutil.copyfile(src.side[name], tmp / name)
         if plans is not None:
             (tmp / files["plans"]).write_text(json.dumps(plans), encoding="utf-8")
         if "scenario" in files:
-            shutil.copyfile(rec / "scenario.toml", tmp / files["scenario"])
+            shutil.copyfile(files_in.scenario, tmp / files["scenario"])
         player = tmp / files["player"]
         shutil.copyfile(Path(bp.__file__), player)
         player.chmod(0o755)

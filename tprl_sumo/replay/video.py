@@ -30,8 +30,9 @@ from PIL import Image, ImageDraw
 from tqdm import tqdm
 
 from tprl_sumo.errors import UserError
+from tprl_sumo.geometry import box_corners
 from tprl_sumo.replay import bundle_play as bp
-from tprl_sumo.replay.play import BundleUserError
+from tprl_sumo.replay.gui import BundleUserError
 
 __all__ = ["render_video", "frame_plan", "FORMATS", "find_ffmpeg"]
 
@@ -64,7 +65,7 @@ def find_ffmpeg() -> str | None:
         import imageio_ffmpeg
 
         return imageio_ffmpeg.get_ffmpeg_exe()
-    except Exception:  # noqa: BLE001 - not installed, or its binary is missing
+    except Exception:  # not installed, or its binary is missing
         return shutil.which("ffmpeg")
 
 
@@ -142,8 +143,8 @@ class _GifWriter:
 def _road_patch(net_file: Path):
     """One PathPatch of every lane (buffered centre line) and junction of the net, and the lane lines."""
     import sumolib
-    from matplotlib.path import Path as MPath
     from matplotlib.patches import PathPatch
+    from matplotlib.path import Path as MPath
     from shapely.geometry import LineString, Polygon
     from shapely.ops import unary_union
 
@@ -182,14 +183,6 @@ def _road_patch(net_file: Path):
             codes += [MPath.MOVETO] + [MPath.LINETO] * (len(xy) - 2) + [MPath.CLOSEPOLY]
     patch = PathPatch(MPath(verts, codes), facecolor=ROAD, edgecolor="none", zorder=1) if verts else None
     return patch, lines
-
-
-def _box(x: float, y: float, psi: float, length: float, width: float) -> np.ndarray:
-    """Corners (4, 2) [m] of a box centred at (x, y) heading psi [rad]."""
-    c, s = math.cos(psi), math.sin(psi)
-    lon = np.array([-0.5, 0.5, 0.5, -0.5]) * length
-    lat = np.array([-0.5, -0.5, 0.5, 0.5]) * width
-    return np.stack([x + c * lon - s * lat, y + s * lon + c * lat], axis=1)
 
 
 class _Scene:
@@ -285,7 +278,7 @@ class _Scene:
             spec = b.vehicles[vid]
             length, width = float(spec["length"]), float(spec["width"])
             box = self.boxes[vid]
-            box.set_xy(_box(pose.x, pose.y, pose.psi, length, width))
+            box.set_xy(box_corners(pose.x, pose.y, pose.psi, length, width))
             box.set_facecolor(_rgb(b.color(vid, step)))
             box.set_visible(True)
             ax.draw_artist(box)

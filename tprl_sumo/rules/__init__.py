@@ -36,7 +36,8 @@ from tprl_sumo.ltl import (
     parse,
     truth_values,
 )
-from .monitor import PAPER_RULES, RuleMonitor, Verdict, bench_monitors
+
+from .monitor import PAPER_RULES, RuleMonitor, Verdict
 
 __all__ = [
     "KNOWN_ATOMS",
@@ -66,7 +67,6 @@ __all__ = [
     "is_propositional",
     "Verdict",
     "RuleMonitor",
-    "bench_monitors",
     # labels and rewards (loaded on first use: they depend on the simulation layer, the formula layer does not)
     "Labeler",
     "LabelDetail",
@@ -75,7 +75,6 @@ __all__ = [
     "RuleBook",
     "StepRewards",
     "ViolationEvent",
-    "bench_rules",
 ]
 
 _LAZY = {
@@ -86,7 +85,6 @@ _LAZY = {
     "RuleBook": "reward",
     "StepRewards": "reward",
     "ViolationEvent": "reward",
-    "bench_rules": "reward",
 }
 
 

@@ -20,7 +20,8 @@ formulas, parameters and a worked example) are in docs/rules.md, "Labels (atomic
   occupies only lanes left / right of all the ego's lanes.
 * ``sd_front`` / ``sd_rear``: in every lane the ego occupies, the bumper gap (along that lane) to the nearest
   vehicle ahead / behind in range is at least the safe distance
-  ``max(0, v_f t_r + v_f^2 / (2 b_f) - v_l^2 / (2 b_l)) + min_safe_gap`` (follower f, leader l).
+  ``max(0, v_f t_r + v_f^2 / (2 b_f) - v_l^2 / (2 b_l)) + min_safe_gap`` (follower f, leader l;
+  `tprl_sumo.geometry.safe_distance`, re-exported here).
 
 The per-step path is plain Python scalar arithmetic on `VehicleState` fields (no numpy, no allocation but the
 returned dict): about 10 us per ego with one other vehicle on the 2-core test machine. Per-route lookup tables
@@ -36,33 +37,16 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from tprl_sumo.geometry import safe_distance
+from tprl_sumo.ltl import KNOWN_ATOMS
 from tprl_sumo.scenario import LabelParams
 from tprl_sumo.sim.route import RouteGeometry, read_net
-
-from tprl_sumo.ltl import KNOWN_ATOMS
 
 __all__ = ["Labeler", "LabelDetail", "compute_labels", "safe_distance", "route_tables", "RouteTables"]
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 _INF = math.inf  # gap when there is no vehicle ahead / behind in a lane
-
-
-def safe_distance(
-    v_follower: float, v_leader: float, reaction_time: float, follower_decel: float, leader_decel: float,
-    min_gap: float,
-) -> float:
-    """Required bumper gap [m] from a follower at ``v_follower`` [m/s] to a leader at ``v_leader`` [m/s].
-
-    RSS / Rizaldi-style: the follower drives on for ``reaction_time`` [s] and then brakes at ``follower_decel``
-    [m/s^2], the leader brakes at once at ``leader_decel`` [m/s^2]; the gap must cover the difference of the
-    stopping distances, never less than ``min_gap`` [m]:
-    ``max(0, v_f t_r + v_f^2 / (2 b_f) - v_l^2 / (2 b_l)) + min_gap``.
-    """
-    need = v_follower * reaction_time + v_follower * v_follower / (2.0 * follower_decel) - (
-        v_leader * v_leader / (2.0 * leader_decel)
-    )
-    return (need if need > 0.0 else 0.0) + min_gap
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -196,7 +180,7 @@ class RouteTables:
         return False
 
 
-_TABLES: "weakref.WeakKeyDictionary[RouteGeometry, RouteTables]" = weakref.WeakKeyDictionary()
+_TABLES: weakref.WeakKeyDictionary[RouteGeometry, RouteTables] = weakref.WeakKeyDictionary()
 
 
 def route_tables(geometry: RouteGeometry, net_file: str, vclass: str = "passenger") -> RouteTables:
@@ -277,8 +261,8 @@ class Labeler:
         # follower's braking b_f = ego_decel (the ego for sd_front, the vehicle behind for sd_rear); leader's
         # b_l = other_decel (the vehicle ahead for sd_front, the ego for sd_rear)
         self._consts = (
-            p.dense_radius * p.dense_radius, p.relation_range, p.reaction_time, 0.5 / p.ego_decel,
-            0.5 / p.other_decel, p.min_safe_gap, p.dense_count, p.lane_end_threshold,
+            p.dense_radius * p.dense_radius, p.relation_range, p.reaction_time, p.ego_decel,
+            p.other_decel, p.min_safe_gap, p.dense_count, p.lane_end_threshold,
         )
         self._front: list[float] = []
         self._frontq: list[float] = []
@@ -331,7 +315,7 @@ class Labeler:
             self._spec = spec
             self._dims = (0.5 * spec.length, 0.5 * spec.width)
         hl, hw = self._dims
-        r2, rng, tr, ibf, ibl, mg, count, thr = self._consts
+        r2, rng, tr, bf, bl, mg, count, thr = self._consts
         floor = math.floor
         cos = math.cos
         sin = math.sin
@@ -465,8 +449,7 @@ class Labeler:
             k1 = hi if hi < ohi else ohi
             if ds >= 0.0:
                 in_front = True
-                need = v_ego * tr + v_ego * v_ego * ibf - v_long * v_long * ibl
-                need = (need if need > 0.0 else 0.0) + mg
+                need = safe_distance(v_ego, v_long, tr, bf, bl, mg)
                 for k in range(k0, k1 + 1):
                     gap = ds - k * w * dh - e_hs - o_hs
                     if gap < front[k]:  # the nearest vehicle ahead in lane k is the one that counts
@@ -476,8 +459,7 @@ class Labeler:
             else:
                 behind = True
                 v_f = o.speed
-                need = v_f * tr + v_f * v_f * ibf - v_ego * v_ego * ibl
-                need = (need if need > 0.0 else 0.0) + mg
+                need = safe_distance(v_f, v_ego, tr, bf, bl, mg)
                 for k in range(k0, k1 + 1):
                     gap = k * w * dh - ds - e_hs - o_hs
                     if gap < rear[k]:

@@ -21,15 +21,11 @@ from __future__ import annotations
 import enum
 import functools
 import math
-import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
-import numpy as np
-
 from tprl_sumo.ltl import (
     FALSE,
-    KNOWN_ATOMS,
     TRUE,
     And,
     Atom,
@@ -49,7 +45,7 @@ from tprl_sumo.ltl import (
     parse,
 )
 
-__all__ = ["Verdict", "RuleMonitor", "bench_monitors", "PAPER_RULES"]
+__all__ = ["Verdict", "RuleMonitor", "PAPER_RULES"]
 
 #: The paper's two rules (R1 keep right unless dense, R2 change lanes only with a safe gap ahead).
 PAPER_RULES: dict[str, str] = {
@@ -528,67 +524,3 @@ class RuleMonitor:
             object.__setattr__(self, name, value)
         self._compile()
         self._state = self._prog.intern(residual)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Benchmark
-# ----------------------------------------------------------------------------------------------------------------
-
-
-def _time_loop(monitors: list[RuleMonitor], trace: list[dict[str, bool]]) -> float:
-    """Mean wall time [µs] per trace step of stepping all ``monitors``."""
-    for m in monitors:
-        m.reset()
-    steps = [m.step for m in monitors]
-    start = time.perf_counter()
-    if len(steps) == 1:
-        (s0,) = steps
-        for labels in trace:
-            s0(labels)
-    else:
-        for labels in trace:
-            for s in steps:
-                s(labels)
-    return (time.perf_counter() - start) / len(trace) * 1e6
-
-
-def bench_monitors(n_steps: int = 100_000, seed: int = 0) -> dict[str, Any]:
-    """Per-step cost [µs] of the paper's rules R1, R2 on random labels (all 9 known atoms, p = 0.5 each).
-
-    ``per_step_us`` is R1 + R2 for one ego on the default (fast) path, including the Python loop; multiply by the
-    number of egos for a simulation step. ``progression_per_step_us`` forces the general path on the same rules,
-    ``liveness_per_step_us`` times the non-safety rule ``G(lane_change -> F rightmost_lane)``.
-    """
-    if n_steps < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
-    rng = np.random.default_rng(seed)
-    names = sorted(KNOWN_ATOMS)
-    bits = rng.random((n_steps, len(names))) < 0.5
-    trace = [dict(zip(names, map(bool, row))) for row in bits.tolist()]
-    liveness = "G(lane_change -> F rightmost_lane)"
-
-    def monitors(fast: bool) -> list[RuleMonitor]:
-        return [RuleMonitor(text, name, fast_path=fast) for name, text in PAPER_RULES.items()]
-
-    fast = monitors(True)
-    _time_loop(fast, trace[: min(n_steps, 1000)])  # warm-up
-    per_rule = {m.name: _time_loop([m], trace) for m in fast}
-    both = _time_loop(fast, trace)
-    violations = {m.name: m.violations for m in fast}
-    slow = monitors(False)
-    _time_loop(slow, trace[: min(n_steps, 1000)])
-    progression = _time_loop(slow, trace)
-    live = [RuleMonitor(liveness, "liveness")]
-    _time_loop(live, trace[: min(n_steps, 1000)])
-    live_us = _time_loop(live, trace)
-    return {
-        "n_steps": n_steps,
-        "seed": seed,
-        "rules": dict(PAPER_RULES),
-        "per_step_us": both,
-        "per_rule_us": per_rule,
-        "progression_per_step_us": progression,
-        "liveness_rule": liveness,
-        "liveness_per_step_us": live_us,
-        "violations": violations,
-    }

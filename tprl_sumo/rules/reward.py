@@ -17,10 +17,8 @@ exists, and its scale, is explained in docs/rules.md, "Rewards and compliance".
 from __future__ import annotations
 
 import math
-import statistics
-import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from tprl_sumo.scenario import REWARD_PRESETS, LabelParams, RewardSpec, RuleSpec, Scenario
@@ -29,7 +27,7 @@ from .labels import Labeler
 from tprl_sumo.ltl import KNOWN_ATOMS
 from .monitor import RuleMonitor, Verdict
 
-__all__ = ["RuleBook", "StepRewards", "ViolationEvent", "bench_rules"]
+__all__ = ["RuleBook", "StepRewards", "ViolationEvent"]
 
 _VIOLATED = Verdict.VIOLATED
 
@@ -231,119 +229,3 @@ class RuleBook:
             f"RuleBook(rules={[r.name for r in self.rules]}, egos={list(self.egos)}, "
             f"preset={self.reward_spec.preset!r}, progress_weight={self.progress_weight})"
         )
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Benchmark
-# ----------------------------------------------------------------------------------------------------------------
-
-
-def _bench_once(scenario: Scenario, steps: int, warmup: int, seed: int | None) -> dict[str, float]:
-    """One timed run on a fresh episode; returns mean µs per step of the book, the labelers, the monitors."""
-    from tprl_sumo.sim.world import World
-
-    book = RuleBook.from_scenario(scenario)
-    # a second set of monitors, stepped on the same labels, times the monitors alone
-    shadow = {e: tuple(RuleMonitor(r.formula, r.name, r.weight) for r in scenario.rules) for e in book.egos}
-    labelers = {e: Labeler(e, scenario.labels, net_file=str(scenario.net_file)) for e in book.egos}
-    world = World(scenario)
-    try:
-        world.reset(seed)
-        book.reset()
-        while not all(world.states[e].present for e in book.egos) or not all(
-            s.present for s in world.states.values()
-        ):
-            world.step()
-            book.step(world)
-        for _ in range(warmup):
-            world.step()
-            book.step(world)
-            for lb in labelers.values():
-                lb.compute(world)
-        t_book = t_lab = t_mon = 0.0
-        true_counts = dict.fromkeys(sorted(KNOWN_ATOMS), 0)
-        labelled = 0
-        pc = time.perf_counter
-        for _ in range(steps):
-            world.step()
-            t0 = pc()
-            out = book.step(world)
-            t1 = pc()
-            for lb in labelers.values():
-                lb.compute(world)
-            t2 = pc()
-            for e, r in out.items():
-                for m in shadow[e]:
-                    m.step(r.labels)
-            t3 = pc()
-            t_book += t1 - t0
-            t_lab += t2 - t1
-            t_mon += t3 - t2
-            for r in out.values():
-                labelled += 1
-                for a, v in r.labels.items():
-                    true_counts[a] += v
-        book.finish()
-        return {
-            "per_step_us": t_book / steps * 1e6,
-            "labels_us": t_lab / steps * 1e6,
-            "monitors_us": t_mon / steps * 1e6,
-            "violations": book.violations(),
-            "label_true_fraction": {a: round(c / max(labelled, 1), 4) for a, c in true_counts.items()},
-        }
-    finally:
-        world.close()
-
-
-def bench_rules(
-    scenario: Scenario | str | None = None, steps: int = 5000, repeats: int = 5, warmup: int = 200,
-    seed: int | None = None, two_egos: bool = True,
-) -> dict[str, Any]:
-    """Cost of the rule machinery per simulation step [µs] on a real SUMO run (SUMO stepping not timed).
-
-    Runs the scenario (default ``oval_train``: 2 vehicles, 1 ego, rules R1 + R2) with its default drivers,
-    waits until every vehicle has departed, warms up, then times ``steps`` steps; medians over ``repeats``
-    episodes. ``per_step_us`` is the whole `RuleBook.step` (labels + monitors + reward terms for every ego);
-    ``labels_us`` / ``monitors_us`` time the labels alone and the monitors alone on the same states. With
-    ``two_egos``, the same is measured with the target turned into a second ego (``two_egos_*`` keys), the
-    multi-agent case: 2 vehicles, both labelled.
-    """
-    from tprl_sumo import scenario as scenario_mod
-
-    if scenario is None:
-        scenario = "oval_train"
-    sc = scenario_mod.load(scenario) if isinstance(scenario, str) else scenario
-    if steps < 1 or repeats < 1 or warmup < 0:
-        raise ValueError(f"steps and repeats must be >= 1, warmup >= 0 (got {steps}, {repeats}, {warmup})")
-    if not sc.egos:
-        raise ValueError(f"scenario {sc.name!r} has no ego to label")
-
-    def measure(s: Scenario) -> dict[str, Any]:
-        runs = [_bench_once(s, steps, warmup, seed) for _ in range(repeats)]
-        return {
-            "per_step_us": round(statistics.median(r["per_step_us"] for r in runs), 3),
-            "labels_us": round(statistics.median(r["labels_us"] for r in runs), 3),
-            "monitors_us": round(statistics.median(r["monitors_us"] for r in runs), 3),
-            "runs_per_step_us": [round(r["per_step_us"], 3) for r in runs],
-            "violations": runs[-1]["violations"],
-            "label_true_fraction": runs[-1]["label_true_fraction"],
-        }
-
-    res = measure(sc)
-    out: dict[str, Any] = {
-        "scenario": sc.name,
-        "steps": steps,
-        "repeats": repeats,
-        "warmup": warmup,
-        "vehicles": len(sc.vehicles),
-        "egos": [v.id for v in sc.egos],
-        "rules": {r.name: r.formula for r in sc.rules},
-        **res,
-        "target_per_step_us": 50.0,
-    }
-    if two_egos and len(sc.vehicles) >= 2 and len(sc.targets) >= 1:
-        both = replace(sc, vehicles=tuple(replace(v, role="ego") for v in sc.vehicles))
-        res2 = measure(both)
-        out.update({f"two_egos_{k}": v for k, v in res2.items()})
-        out["two_egos"] = [v.id for v in both.vehicles]
-    return out

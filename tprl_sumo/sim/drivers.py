@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import math
 
-from tprl_sumo.sim.world import Pose, World
+from tprl_sumo.geometry import front_bumper
+from tprl_sumo.sim.world import BumperPose, World
 
 __all__ = ["LaneKeepOverride", "idm_accel", "take_control"]
 
@@ -71,7 +72,7 @@ class LaneKeepOverride:
         self._s[vid] = st.s
         self._d[vid] = st.geometry.lane_centre_d(st.lane)
 
-    def control(self, world: World, vid: str) -> Pose:
+    def control(self, world: World, vid: str) -> BumperPose:
         st = world.states[vid]
         spec = st.spec
         dt = world.step_length
@@ -90,5 +91,5 @@ class LaneKeepOverride:
         stretch = 1.0 - frame.curvature_at(self._s[vid]) * d
         self._s[vid] = frame.wrap(self._s[vid] + 0.5 * (v + v_new) * dt / max(stretch, 0.2))
         x, y, psi = frame.pose_at(self._s[vid], d)
-        half = 0.5 * spec.length  # SUMO takes the front bumper; the body is rigid along the lane heading
-        return Pose(x + half * math.cos(psi), y + half * math.sin(psi), psi, v_new)
+        fx, fy = front_bumper(x, y, psi, spec.length)  # SUMO takes the front bumper; the body lies along the lane
+        return BumperPose(fx, fy, psi, v_new)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from typing import overload
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -59,11 +60,21 @@ class FrenetFrame:
         self._hseg = self._heading_seg.tolist()
 
     # ------------------------------------------------------------------ queries
+    @overload
+    def wrap(self, s: float) -> float: ...
+    @overload
+    def wrap(self, s: np.ndarray) -> np.ndarray: ...
+
     def wrap(self, s: np.ndarray | float) -> np.ndarray | float:
         """Map s into [0, length) on a loop; clip to [0, length] otherwise [m]."""
         if self.closed:
             return np.mod(s, self.length)
         return np.clip(s, 0.0, self.length)
+
+    @overload
+    def signed_gap(self, s_from: float, s_to: float) -> float: ...
+    @overload
+    def signed_gap(self, s_from: np.ndarray | float, s_to: np.ndarray | float) -> np.ndarray | float: ...
 
     def signed_gap(self, s_from: np.ndarray | float, s_to: np.ndarray | float) -> np.ndarray | float:
         """Longitudinal distance from `s_from` to `s_to` [m]; on a loop the shortest signed one."""
@@ -211,6 +222,13 @@ class FrenetFrame:
         h1 = self.heading(s + 0.5 * window)
         out = np.angle(np.exp(1j * (np.asarray(h1) - np.asarray(h0)))) / window
         return out if np.ndim(out) else float(out)
+
+    @overload
+    def project(self, x: float, y: float, s_hint: float | None = None, window: float = 5.0,
+                extend: bool = False) -> tuple[float, float]: ...
+    @overload
+    def project(self, x: np.ndarray | float, y: np.ndarray | float, s_hint: float | None = None,
+                window: float = 5.0, extend: bool = False) -> tuple[np.ndarray | float, np.ndarray | float]: ...
 
     def project(
         self,

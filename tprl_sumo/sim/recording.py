@@ -14,6 +14,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from tprl_sumo.atomic import atomic_write_text
+from tprl_sumo.layout import RecordingDir
 from tprl_sumo.sim.world import World
 
 __all__ = ["Recorder", "STEP_COLUMNS", "read_steps", "prepare_record_dir"]
@@ -52,15 +54,16 @@ class Recorder:
     def write(self, world: World, extra_meta: dict[str, Any] | None = None) -> None:
         """Write steps.csv, scenario.toml and meta.json atomically."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.out_dir / "steps.csv.tmp"
+        files = RecordingDir(self.out_dir)
+        tmp = files.steps.with_name(files.steps.name + ".tmp")
         with tmp.open("w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(STEP_COLUMNS)
             w.writerows(self.rows)
-        os.replace(tmp, self.out_dir / "steps.csv")
+        os.replace(tmp, files.steps)
         sc = world.scenario
         if sc.path is not None:
-            shutil.copyfile(sc.path, self.out_dir / "scenario.toml")
+            shutil.copyfile(sc.path, files.scenario)
         meta = {
             "scenario": sc.name,
             "scenario_path": str(sc.path) if sc.path else None,
@@ -74,9 +77,7 @@ class Recorder:
             "sumo_unconfirmed_collisions": [vars(c) for c in world.unconfirmed],
             **(extra_meta or {}),
         }
-        tmpm = self.out_dir / "meta.json.tmp"
-        tmpm.write_text(json.dumps(meta, indent=2))
-        os.replace(tmpm, self.out_dir / "meta.json")
+        atomic_write_text(files.meta, json.dumps(meta, indent=2))
 
 
 def read_steps(path: str | Path) -> list[dict[str, str]]:

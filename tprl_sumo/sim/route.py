@@ -6,8 +6,8 @@ lane widths and the lap length; it maps any (x, y) to route coordinates (s, d) a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 

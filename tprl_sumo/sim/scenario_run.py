@@ -8,11 +8,12 @@ from typing import Any, Callable
 
 from tqdm import tqdm
 
+from tprl_sumo.layout import RecordingDir
 from tprl_sumo.scenario import Scenario
 from tprl_sumo.sim.recording import Recorder
 from tprl_sumo.sim.world import EgoDriver, World
 
-__all__ = ["run_scenario", "bench_sim"]
+__all__ = ["run_scenario"]
 
 
 def run_scenario(
@@ -32,7 +33,7 @@ def run_scenario(
     SUMO's FCD output and the metadata are written there.
     """
     drivers = {v.id: make_driver(v.id) for v in scenario.egos} if make_driver else None
-    fcd = str(Path(record_dir) / "fcd.xml") if record_dir else None
+    fcd = str(RecordingDir(Path(record_dir)).fcd) if record_dir else None
     world = World(scenario, drivers, fcd_file=fcd)
     recorder = Recorder(record_dir) if record_dir else None
     if recorder:
@@ -93,40 +94,4 @@ def summarize(world: World, wall_s: float, driver_name: str) -> dict[str, Any]:
         "collision_events": [vars(c) for c in world.collisions],
         "teleports": world.teleports,
         "episode_complete": world.egos_done(),
-    }
-
-
-def bench_sim(scenario: Scenario, steps: int = 20000, repeats: int = 5) -> dict[str, Any]:
-    """Bare SUMO steps/s (no Python work per step) and World steps/s (state reading, Frenet, collisions).
-
-    Both on the given scenario, after every vehicle has departed; medians over `repeats` runs of `steps` steps.
-    """
-    import statistics
-
-    world = World(scenario)
-    bare, full = [], []
-    try:
-        for r in range(repeats):
-            world.reset_until_departed()
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                world.session.step()
-            bare.append(steps / (time.perf_counter() - t0))
-            world.reset_until_departed()
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                world.step()
-            full.append(steps / (time.perf_counter() - t0))
-    finally:
-        world.close()
-    b, f = statistics.median(bare), statistics.median(full)
-    return {
-        "scenario": scenario.name,
-        "steps": steps,
-        "repeats": repeats,
-        "bare_sumo_steps_per_s": round(b, 1),
-        "world_steps_per_s": round(f, 1),
-        "world_overhead_us_per_step": round((1 / f - 1 / b) * 1e6, 2),
-        "bare_runs": [round(x, 1) for x in bare],
-        "world_runs": [round(x, 1) for x in full],
     }

@@ -22,7 +22,7 @@ from tprl_sumo.scenario import Scenario
 
 __all__ = ["SumoSession", "display_available", "sumo_binary"]
 
-_ACTIVE: "SumoSession | None" = None
+_ACTIVE: SumoSession | None = None
 
 ROLE_COLORS = {"target": "0,110,255", "ego": "255,140,0"}
 BACKENDS = ("libsumo", "traci")
@@ -215,7 +215,7 @@ class SumoSession:
     def is_open(self) -> bool:
         return self._open
 
-    def __enter__(self) -> "SumoSession":
+    def __enter__(self) -> SumoSession:
         if not self._open:
             self.start()
         return self

@@ -14,18 +14,20 @@ from typing import Protocol
 
 import numpy as np
 
+from tprl_sumo.geometry import box_corners, centre_from_bumper, front_bumper, sumo_angle
 from tprl_sumo.scenario import Scenario, VehicleSpec
 from tprl_sumo.sim.route import RouteGeometry, route_geometry
 from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
 
-__all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "Pose", "CollisionEvent", "boxes_overlap"]
+__all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "BumperPose", "CollisionEvent", "boxes_overlap"]
 
 MOVE_EXACT_ON_ROUTE = 3  # moveToXY keepRoute bits: 1 = map onto the route, 2 = keep the exact position
 
 
 @dataclass
-class Pose:
-    """An overridden vehicle pose for the next step: front-bumper centre [m], heading [rad, CCW from +x], speed."""
+class BumperPose:
+    """An overridden vehicle pose for the next step: FRONT-BUMPER centre x, y [m] (what SUMO's moveToXY takes),
+    heading psi [rad, CCW from +x], speed [m/s]."""
 
     x: float
     y: float
@@ -38,10 +40,10 @@ class EgoDriver(Protocol):
 
     name: str
 
-    def attach(self, world: "World", vid: str) -> None:
+    def attach(self, world: World, vid: str) -> None:
         """Called once when the vehicle has departed (its state is valid)."""
 
-    def control(self, world: "World", vid: str) -> Pose | None:
+    def control(self, world: World, vid: str) -> BumperPose | None:
         """The pose the vehicle shall have after the coming step."""
 
 
@@ -50,12 +52,12 @@ class SumoDriver:
 
     name = "sumo"
 
-    def attach(self, world: "World", vid: str) -> None:
+    def attach(self, world: World, vid: str) -> None:
         spec = world.scenario.vehicle(vid)
         # 0b011001010101 = SUMO default (1621); 0 = no lane changes at all (the vehicle keeps its lane)
         world.traci.vehicle.setLaneChangeMode(vid, 1621 if spec.sumo_lane_changes else 0)
 
-    def control(self, world: "World", vid: str) -> Pose | None:
+    def control(self, world: World, vid: str) -> BumperPose | None:
         return None
 
 
@@ -90,8 +92,8 @@ class VehicleState:
 
     @property
     def front_xy(self) -> tuple[float, float]:
-        h = 0.5 * self.spec.length
-        return self.x + h * math.cos(self.psi), self.y + h * math.sin(self.psi)
+        """Front-bumper centre [m] (SUMO's position of the vehicle)."""
+        return front_bumper(self.x, self.y, self.psi, self.spec.length)
 
 
 @dataclass(frozen=True)
@@ -109,13 +111,6 @@ class CollisionEvent:
     b: str
     source: str
     detail: str = ""
-
-
-def _corners(x: float, y: float, psi: float, length: float, width: float) -> np.ndarray:
-    c, s = math.cos(psi), math.sin(psi)
-    hl, hw = 0.5 * length, 0.5 * width
-    local = np.array([[hl, hw], [hl, -hw], [-hl, -hw], [-hl, hw]])
-    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> bool:
@@ -164,7 +159,7 @@ class World:
         self._touching: set[tuple[str, str]] = set()
         self._unconfirmed_pairs: set[tuple[str, str]] = set()  # unconfirmed last step (rising edges only)
         self._unconfirmed_now: set[tuple[str, str]] = set()
-        self._pending: dict[str, Pose] = {}
+        self._pending: dict[str, BumperPose] = {}
         self.listeners: list = []  # callables(world) after every step (recorders, monitors)
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -195,7 +190,7 @@ class World:
     def close(self) -> None:
         self.session.close()
 
-    def __enter__(self) -> "World":
+    def __enter__(self) -> World:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -226,7 +221,7 @@ class World:
             st.overridden = pose is not None
             if pose is not None:
                 self._pending[vid] = pose
-                tv.moveToXY(vid, "", -1, pose.x, pose.y, 90.0 - math.degrees(pose.psi), MOVE_EXACT_ON_ROUTE)
+                tv.moveToXY(vid, "", -1, pose.x, pose.y, sumo_angle(pose.psi), MOVE_EXACT_ON_ROUTE)
                 tv.setPreviousSpeed(vid, max(pose.speed, 0.0))
         self.session.step()
         new = self._refresh()
@@ -282,7 +277,7 @@ class World:
             st.speed = tv.getSpeed(vid)
             st.accel = tv.getAcceleration(vid)
             sumo_sd = (g.frame.wrap(s_front - h) if g.closed else s_front - h, d_front)
-        st.x, st.y = fx - h * math.cos(st.psi), fy - h * math.sin(st.psi)
+        st.x, st.y = centre_from_bumper(fx, fy, st.psi, st.spec.length)
         index = tv.getRouteIndex(vid)
         if index != st.route_index:
             n_lap = len(st.spec.route)
@@ -321,8 +316,8 @@ class World:
             pair = tuple(sorted((c.collider, c.victim)))
             a, b = self.states.get(pair[0]), self.states.get(pair[1])
             if a is not None and b is not None and a.present and b.present and (a.overridden or b.overridden) \
-                    and not boxes_overlap(_corners(a.x, a.y, a.psi, a.spec.length, a.spec.width),
-                                          _corners(b.x, b.y, b.psi, b.spec.length, b.spec.width)):
+                    and not boxes_overlap(box_corners(a.x, a.y, a.psi, a.spec.length, a.spec.width),
+                                          box_corners(b.x, b.y, b.psi, b.spec.length, b.spec.width)):
                 if pair not in self._touching and pair not in self._unconfirmed_pairs:
                     self.unconfirmed.append(CollisionEvent(
                         now, pair[0], pair[1], "sumo-unconfirmed",
@@ -339,8 +334,8 @@ class World:
                 reach = ra + 0.5 * math.hypot(b.spec.length, b.spec.width)  # circumscribed circles
                 if (a.x - b.x) ** 2 + (a.y - b.y) ** 2 > reach * reach:
                     continue
-                ca = _corners(a.x, a.y, a.psi, a.spec.length, a.spec.width) if ca is None else ca
-                cb = _corners(b.x, b.y, b.psi, b.spec.length, b.spec.width)
+                ca = box_corners(a.x, a.y, a.psi, a.spec.length, a.spec.width) if ca is None else ca
+                cb = box_corners(b.x, b.y, b.psi, b.spec.length, b.spec.width)
                 if boxes_overlap(ca, cb):
                     pair = tuple(sorted((a.id, b.id)))
                     if pair not in touching and pair not in self._touching:

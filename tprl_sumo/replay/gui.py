@@ -1,4 +1,4 @@
-"""`tprl replay play`: the bundle's own player (bundle_play.py, also shipped as BUNDLE/play.py) run from tprl-sumo.
+"""`tprl replay play`: the bundle's own player (bundle_play.py, shipped as BUNDLE/play.py) run from tprl-sumo.
 
 The player needs only traci and sumo-gui; this wrapper turns its errors into the CLI's: a missing display is a
 `DisplayError` whose message suggests `xvfb-run -a tprl replay play BUNDLE ...`, a bad bundle a `UserError`

@@ -19,7 +19,7 @@ from typing import Any
 from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.scenario import TRAIN_SCENARIO
 
-__all__ = ["bench_train", "format_bench", "TARGET_EPOCH_S"]
+__all__ = ["TARGET_EPOCH_S", "bench_train", "format_bench"]
 
 TARGET_EPOCH_S = 20.0
 
@@ -30,7 +30,9 @@ def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per
     `env_split_steps` env steps. Returns `collect_sim_steps_per_s`, `update_s_per_epoch`, `epoch_s` and a
     `breakdown` (seconds per epoch) — see the module docstring."""
     from tprl_sumo.agents.config import TrainConfig
-    from tprl_sumo.agents.run import MetricsLog, RunDir, train
+    from tprl_sumo.agents.metrics_log import MetricsLog
+    from tprl_sumo.agents.train import train
+    from tprl_sumo.layout import RunDir
 
     path = scenario_mod.resolve_path(scenario).resolve()
     cfg = TrainConfig().with_overrides({

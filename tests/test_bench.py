@@ -1,0 +1,31 @@
+"""`tprl bench ...`: the benchmark modules (tprl_sumo.bench) run and report their keys. No timing assertions."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from tprl_sumo.cli import main
+
+
+def test_cli_bench_env_json_reports_world_and_env_runs(capsys) -> None:
+    assert main(["bench", "env", "--steps", "300", "--repeats", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["steps"] == 300 and out["repeats"] == 1 and out["env_variant"] == "no-skip"
+    # the World run (the keys docs/performance.md quotes) and the same rule-policy drive through the env
+    for key in ("sim_steps_per_s", "bare_sumo_steps_per_s", "ratio", "per_step_us",
+                "env_sim_steps_per_s", "env_ratio", "env_per_step_us", "rss_mb", "peak_rss_mb"):
+        assert out[key] > 0, key
+    for key in ("sumo_step_us", "driver_us", "mpc_us", "world_rest_us"):
+        assert out["breakdown_us_per_step"][key] > 0, key
+    for key in ("sumo_step_us", "world_us", "rules_us", "policy_us", "env_rest_us"):
+        assert out["env_breakdown_us_per_step"][key] > 0, key
+    assert len(out["full_runs"]) == len(out["bare_runs"]) == len(out["env_runs"]) == 1
+
+
+def test_light_benchmarks_load_neither_torch_nor_sumo() -> None:
+    code = ("import sys, tprl_sumo.bench, tprl_sumo.bench.mpc, tprl_sumo.bench.planner, tprl_sumo.bench.rules; "
+            "print(sorted(m for m in ('torch', 'torchrl', 'libsumo') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == "[]"

@@ -1,0 +1,68 @@
+"""Library functions in spawned child processes, their output in a log file.
+
+libsumo runs one simulation per process, so work that needs a simulation of its own while this process holds
+one (a greedy episode recorded during training, the jobs of a reproduction) runs in a child. The child maps
+errors the way the CLI does (`errors.exit_status`): 0 done, 2 a `UserError` (its message in the log), 130
+interrupted, 1 any other exception (its traceback in the log).
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from tprl_sumo.errors import exit_status
+
+__all__ = ["ChildJob", "start_child"]
+
+
+class ChildJob:
+    """A running child: `wait()` for its exit status, `poll()` without blocking."""
+
+    def __init__(self, process: multiprocessing.process.BaseProcess, log: Path) -> None:
+        self.process = process
+        self.log = log
+
+    def poll(self) -> int | None:
+        """The exit status, or None while it runs."""
+        return None if self.process.is_alive() else self._status()
+
+    def wait(self) -> int:
+        """Block until the child ends; its exit status."""
+        self.process.join()
+        return self._status()
+
+    def _status(self) -> int:
+        code = self.process.exitcode
+        if code is None:
+            return -1
+        return 128 - code if code < 0 else code  # killed by signal k: 128 + k, as a shell reports it
+
+
+def start_child(fn: Callable[..., Any], *args: Any, log: Path, **kwargs: Any) -> ChildJob:
+    """Run `fn(*args, **kwargs)` (a picklable module-level function) in a new spawned process; its stdout and
+    stderr are appended to `log`."""
+    log = Path(log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    proc = multiprocessing.get_context("spawn").Process(
+        target=_child_main, args=(functools.partial(fn, *args, **kwargs), str(log)), daemon=False)
+    proc.start()
+    return ChildJob(proc, log)
+
+
+def _child_main(call: Callable[[], Any], log: str) -> None:
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)  # line-buffered: the log follows the work
+    sys.stderr = open(2, "w", buffering=1, closefd=False)
+    code = exit_status(call)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    sys.exit(code)

@@ -56,7 +56,7 @@ def test_every_public_name_of_a_subpackage_resolves(name):
     for attr in pkg.__all__:
         assert getattr(pkg, attr) is not None, f"tprl_sumo.{name}.{attr}"
     with pytest.raises(AttributeError):
-        getattr(pkg, "no_such_name")
+        _ = pkg.no_such_name
     assert not [a for a in pkg.__all__ if a.startswith("bench")], "benchmarks live in tprl_sumo.bench"
 
 
@@ -96,3 +96,17 @@ def test_child_process_exit_status_and_log(tmp_path):
     assert "tprl: error: field x: expected a number" in log.read_text()
     assert start_child(_crash, log=log).wait() == 1
     assert "RuntimeError: boom" in log.read_text()
+
+
+def test_architecture_doc_names_every_module():
+    """docs/architecture.md has one line per module: a new module without its line fails here."""
+    root = Path(tprl_sumo.__file__).resolve().parent
+    doc = (root.parent / "docs" / "architecture.md").read_text()
+    missing = []
+    for f in sorted(root.rglob("*.py")):
+        if f.name in ("__init__.py", "__main__.py"):
+            continue
+        grouped = f.parent.name in ("bench", "cli")  # listed by stem on their package's line
+        if (f.stem if grouped else f.name) not in doc:
+            missing.append(str(f.relative_to(root)))
+    assert not missing, f"docs/architecture.md does not list {missing}"

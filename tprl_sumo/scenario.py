@@ -494,6 +494,7 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
     )
     if ck.problems:
         raise ScenarioError(shown, ck.problems)
+    assert net_file is not None  # a missing or bad net is one of the problems above
     return Scenario(
         name=name, path=Path(path).resolve() if path != "<string>" else None, net=net_name, net_file=net_file,
         step_length=step_length, seed=seed, episode=episode, decision_period=period, vehicles=tuple(vehicles),

@@ -20,7 +20,7 @@ def bench_sim(scenario: Scenario, steps: int = 20000, repeats: int = 5) -> dict[
     world = World(scenario)
     bare, full = [], []
     try:
-        for r in range(repeats):
+        for _ in range(repeats):
             world.reset_until_departed()
             t0 = time.perf_counter()
             for _ in range(steps):

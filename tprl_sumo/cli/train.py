@@ -11,6 +11,7 @@ from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.agents.config import ALGOS, TrainConfig, load_config, parse_value
 from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
+from tprl_sumo.layout import RunDir
 
 __all__ = ["register", "config_from_args", "cmd_train"]
 
@@ -69,7 +70,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """Resolve the config: base (defaults, or the run's config.toml on --resume) < --config < flags < --set."""
     base = TrainConfig()
     if args.resume:
-        saved = args.out / "config.toml"
+        saved = RunDir(args.out).config
         if not saved.is_file():
             raise UserError(f"--resume: {args.out} holds no config.toml (not a `tprl train` run directory)")
         base = load_config(saved)
@@ -99,7 +100,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         summary = train(cfg, args.out, resume=args.resume)
     except KeyboardInterrupt:
-        print(f"tprl train: interrupted; the last finished epoch is in {args.out / 'checkpoints' / 'latest.pt'}; "
+        print(f"tprl train: interrupted; the last finished epoch is in {RunDir(args.out).latest}; "
               f"continue with: tprl train --out {args.out} --resume", file=sys.stderr)
         return 130
     last = summary.get("last", {})

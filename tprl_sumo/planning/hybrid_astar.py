@@ -444,7 +444,7 @@ class HybridAStar:
         if not np.all(cor.inside(cs, cd, self._radius, 0.0)):
             return PlanResult(False, Refusal.OFF_ROAD, plan_ms=self._ms(clock0),
                               detail=f"start footprint outside d in [{cor.d_min}, {cor.d_max}] (d={d0:.3f})")
-        ok0 = self._dynamic_ok(S, circ0[None, None], cs[None, None, self._mid], 
+        ok0 = self._dynamic_ok(S, circ0[None, None], cs[None, None, self._mid],
                                (cd.min() - self._radius) * np.ones((1, 1)), (cd.max() + self._radius) * np.ones((1, 1)),
                                np.full((1, 1), t0), np.full((1, 1), v0))
         if not bool(ok0[0]):
@@ -500,13 +500,14 @@ class HybridAStar:
                 keep_t = (tt >= t0 - 1.0) & (tt <= t_end + 1.0)
                 rel = np.asarray(cor.gap(s0, sr[keep_t]))
                 ahead = np.minimum(v_hi * np.maximum(tt[keep_t] - t0, 0.0), cfg.goal_s_max) + reach_extra
-                jump = float(np.abs(np.diff(sr)).max())
-                if not np.any((rel > -reach_extra - jump) & (rel < ahead + jump)):
+                max_jump = float(np.abs(np.diff(sr)).max())
+                if not np.any((rel > -reach_extra - max_jump) & (rel < ahead + max_jump)):
                     continue
             xy, psi = ob.pose_at(tg)
             if ob.s is not None and n_raw > 1:
                 slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
                 s_raw = np.interp(tg, ob.times, ob.s) + slope * np.maximum(tg - ob.times[-1], 0.0)
+                assert ob.d is not None  # given with s (ObstaclePrediction checks both)
                 d_g = np.interp(tg, ob.times, ob.d)
                 aligned = True
             else:
@@ -667,7 +668,9 @@ class HybridAStar:
             viol = np.where(ds >= 0.0, ds - half < req_f, other_lane & (-ds - half < req_r))
             if viol.any():
                 bad[tuple(i[viol] for i in ii)] = True
-        return ~bad.any(axis=-1)
+        # numpy types any(axis=...) as `np.bool | NDArray` (its stubs cannot see the ndim); `bad` is (..., m)
+        # with the non-empty leading shape of every call here, so this is an array
+        return ~bad.any(axis=-1)  # type: ignore[return-value]
 
     # ------------------------------------------------------------------------------------------ speed
     @staticmethod

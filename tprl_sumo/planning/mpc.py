@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import overload
 
 import numpy as np
 import osqp
@@ -193,8 +194,18 @@ class MPCTracker:
         self._build_problem()
 
     # ------------------------------------------------------------------ set-up (once)
+    @overload
+    def _xi(self, k: int, i: int) -> int: ...
+    @overload
+    def _xi(self, k: NDArray[np.int_], i: int) -> NDArray[np.int_]: ...
+
     def _xi(self, k: int | NDArray[np.int_], i: int) -> NDArray[np.int_] | int:
         return NX * k + i
+
+    @overload
+    def _ui(self, k: int, j: int) -> int: ...
+    @overload
+    def _ui(self, k: NDArray[np.int_], j: int) -> NDArray[np.int_]: ...
 
     def _ui(self, k: int | NDArray[np.int_], j: int) -> NDArray[np.int_] | int:
         return self._iu0 + NU * k + j
@@ -493,6 +504,7 @@ class MPCTracker:
             gap = shifted[0][0] - x0
             if math.hypot(gap[0], gap[1]) > dev_p or abs(gap[2]) > dev_psi:
                 shifted = None
+        z_warm: FloatArray | None
         if shifted is not None:
             xs_nom, us_nom = shifted
             z_warm = np.concatenate([xs_nom.ravel(), us_nom.ravel()])
@@ -540,7 +552,7 @@ class MPCTracker:
             solver.warm_start(x=z_warm)
         try:
             res = solver.solve(raise_error=False)
-        except Exception as exc:  # noqa: BLE001 - the control loop must never die on a solver error
+        except Exception as exc:  # the control loop must never die on a solver error
             return self._fallback(x0, prev, f"OSQP raised {type(exc).__name__}: {exc}", t_start)
         status = str(res.info.status)
         iters = int(res.info.iter)

@@ -123,14 +123,14 @@ def polyline_frame(kind: str, rng: np.random.Generator | None = None) -> tuple[F
         # starts from 3 m before the first curve to 2 m into it
         return fr, {"s_lo": straight - 3.0, "s_hi": straight + 2.0}
     if kind in ("turn_left", "turn_right"):
-        left = kind == "turn_left"
-        r = 1.2 + (0.25 if left else -0.25)  # lane 0 radius: outside of a left turn, inside of a right turn
+        is_left = kind == "turn_left"
+        r = 1.2 + (0.25 if is_left else -0.25)  # lane 0 radius: outside of a left turn, inside of a right turn
         l_in, l_out = 14.0, 7.0
         n_in = int(l_in / ds)
         p_in = np.stack([np.linspace(-l_in, 0, n_in, endpoint=False), np.zeros(n_in)], 1)
         n_a = max(int(0.5 * math.pi * r / ds), 4)
         a = np.linspace(0, 0.5 * math.pi, n_a, endpoint=False)
-        sign = 1.0 if left else -1.0
+        sign = 1.0 if is_left else -1.0
         arc = np.stack([r * np.sin(a), sign * r * (1 - np.cos(a))], 1)
         n_out = int(l_out / ds) + 1
         yy = sign * r + sign * np.linspace(0, l_out, n_out)
@@ -146,7 +146,7 @@ def ego_state_on(frame: FrenetFrame, s: float, d: float, v: float, params: Vehic
     """Rear-axle state whose body centre sits at (s, d) heading along the lane (+ dpsi)."""
     c = np.asarray(frame.xy(s, d))
     psi = float(frame.heading(s)) + dpsi
-    back = params.length / 2.0 - float(params.rear_overhang)
+    back = params.rear_axle_to_centre_dist
     return np.array([c[0] - back * math.cos(psi), c[1] - back * math.sin(psi), psi, v])
 
 
@@ -215,7 +215,8 @@ def make_case(rng: np.random.Generator, kind: str, params: VehicleParams, cfg: P
                     occupied.append((s_o, tgt))
                     break
     if not frame.closed:
-        on_road = [o for o in obstacles if 0.0 <= float(o.s[0]) <= frame.length]
+        # (predict_along_frame fills every obstacle's s)
+        on_road = [o for o in obstacles if o.s is not None and 0.0 <= float(o.s[0]) <= frame.length]
         if len(on_road) < len(obstacles):
             blocked = False  # the platoon lost its tail at the road's start: waiting may open a gap
         obstacles = on_road
@@ -250,7 +251,7 @@ def witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerC
     kmax = math.tan(params.max_steer) / params.wheelbase * 0.97
     decel = min(cfg.decel, params.max_decel)
     obs = case["obstacles"]
-    back = params.length / 2.0 - float(params.rear_overhang)
+    back = params.rear_axle_to_centre_dist
     dt = 0.1
     t = np.arange(0.0, cfg.horizon, dt)
     profiles = [(0.3, 99.0, 0.0), (0.0, 99.0, 0.0), (-0.25, 99.0, 0.0), (-0.5, 99.0, 0.0),
@@ -289,7 +290,7 @@ def witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerC
             pts = pts + (np.asarray(start[:2]) - pts[0]) * (1.0 - np.clip(sg / max(s_end, 1e-9), 0.0, 1.0))[:, None]
             seg = np.diff(pts, axis=0)
             seg_l = np.hypot(seg[:, 0], seg[:, 1])
-            l = np.concatenate([[0.0], np.cumsum(seg_l)])
+            path_l = np.concatenate([[0.0], np.cumsum(seg_l)])
             th = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
             kap = np.diff(th) / np.maximum(0.5 * (seg_l[1:] + seg_l[:-1]), 1e-9)
             if np.abs(np.convolve(kap, np.ones(5) / 5, mode="same")).max() > kmax:  # 0.1 m window
@@ -302,15 +303,15 @@ def witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerC
             if cdg.min() < corridor.d_min + 0.03 or cdg.max() > corridor.d_max - 0.03:
                 continue
             for v, arc in zip(speeds, arcs):
-                if arc[-1] < l[-1]:
+                if arc[-1] < path_l[-1]:
                     continue  # does not finish within the horizon
-                n_t = int(np.searchsorted(arc, l[-1])) + 1
+                n_t = int(np.searchsorted(arc, path_l[-1])) + 1
                 vt = v[:n_t]
-                lt = np.minimum(arc[:n_t], l[-1])
-                sr = np.interp(lt, l, sg)
-                px = np.interp(lt, l, pts[:, 0])
-                py = np.interp(lt, l, pts[:, 1])
-                psi = np.interp(lt, l, psi_g)
+                lt = np.minimum(arc[:n_t], path_l[-1])
+                sr = np.interp(lt, path_l, sg)
+                px = np.interp(lt, path_l, pts[:, 0])
+                py = np.interp(lt, path_l, pts[:, 1])
+                psi = np.interp(lt, path_l, psi_g)
                 corners = footprint_corners(np.stack([px, py, psi, vt], axis=1), params)
                 dd = np.interp(sr, sg, dg)
                 dpsi = psi - np.asarray(corridor.ref_heading(s0 + sr))

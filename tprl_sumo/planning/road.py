@@ -148,7 +148,7 @@ class Corridor:
         """s into [0, length) on a loop (unchanged on an open route) [m]."""
         return np.mod(s, self.length) if self.closed else s
 
-    def gap(self, s_from: np.ndarray, s_to: np.ndarray) -> np.ndarray:
+    def gap(self, s_from: np.ndarray | float, s_to: np.ndarray | float) -> np.ndarray:
         """Signed longitudinal distance s_to - s_from [m]; on a loop the shortest one."""
         ds = np.asarray(s_to, dtype=float) - np.asarray(s_from, dtype=float)
         if self.closed:

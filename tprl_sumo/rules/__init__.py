@@ -7,64 +7,18 @@ True
 >>> RuleMonitor(r1, "R1").step({"dense": False, "rightmost_lane": False})
 <Verdict.VIOLATED: 'violated'>
 
-Grammar, semantics and the monitor's verdict rules: docs/rules.md.
+The formula language itself is the leaf module `tprl_sumo.ltl` (scenario validation uses it too); it is
+re-exported here whole. Grammar, semantics and the monitor's verdict rules: docs/rules.md.
 """
 
-from tprl_sumo.ltl import (
-    FALSE,
-    KNOWN_ATOMS,
-    MAX_NESTING,
-    TRUE,
-    And,
-    Atom,
-    Const,
-    Finally,
-    Formula,
-    FormulaError,
-    Globally,
-    Iff,
-    Implies,
-    MissingAtomError,
-    Next,
-    Not,
-    Or,
-    Until,
-    atoms,
-    has_future_operators,
-    holds,
-    is_propositional,
-    parse,
-    truth_values,
-)
-
-from .monitor import PAPER_RULES, RuleMonitor, Verdict
+from tprl_sumo import ltl
+from tprl_sumo.lazy import lazy_exports
+from tprl_sumo.ltl import *  # noqa: F403 - the formula language, re-exported whole (its names: ltl.__all__)
+from tprl_sumo.rules.monitor import PAPER_RULES, RuleMonitor, Verdict
 
 __all__ = [
-    "KNOWN_ATOMS",
-    "MAX_NESTING",
+    *ltl.__all__,
     "PAPER_RULES",
-    "Formula",
-    "Atom",
-    "Const",
-    "TRUE",
-    "FALSE",
-    "Not",
-    "And",
-    "Or",
-    "Implies",
-    "Iff",
-    "Next",
-    "Globally",
-    "Finally",
-    "Until",
-    "FormulaError",
-    "MissingAtomError",
-    "parse",
-    "holds",
-    "truth_values",
-    "atoms",
-    "has_future_operators",
-    "is_propositional",
     "Verdict",
     "RuleMonitor",
     # labels and rewards (loaded on first use: they depend on the simulation layer, the formula layer does not)
@@ -77,24 +31,7 @@ __all__ = [
     "ViolationEvent",
 ]
 
-_LAZY = {
-    "Labeler": "labels",
-    "LabelDetail": "labels",
-    "compute_labels": "labels",
-    "safe_distance": "labels",
-    "RuleBook": "reward",
-    "StepRewards": "reward",
-    "ViolationEvent": "reward",
-}
-
-
-def __getattr__(name: str):
-    """Lazy exports of `labels` and `reward` (`tprl_sumo.rules.RuleBook` etc.)."""
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, {
+    "Labeler": "labels", "LabelDetail": "labels", "compute_labels": "labels", "safe_distance": "labels",
+    "RuleBook": "reward", "StepRewards": "reward", "ViolationEvent": "reward",
+})

@@ -310,6 +310,7 @@ class Labeler:
             raise ValueError(f"ego {self.vid!r} is not present (not departed yet, or arrived): no labels")
         g = ego.geometry
         tab = self._tab if g is self._geometry else self._bind(g, world)
+        assert tab is not None  # bound together with its geometry
         spec = ego.spec
         if spec is not self._spec:
             self._spec = spec

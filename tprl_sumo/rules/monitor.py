@@ -108,14 +108,14 @@ def _compile_predicate(f: Formula) -> Callable[[Mapping[str, Any]], Any]:
     lines += [f"    {local[name]} = L[{name!r}]" for name in names]  # names are validated identifiers
     lines.append(f"    return {_python_source(f, local)}")
     namespace: dict[str, Any] = {}
-    exec("\n".join(lines), {"__builtins__": {}}, namespace)  # noqa: S102 - generated from a validated AST
+    exec("\n".join(lines), {"__builtins__": {}}, namespace)  # generated from a validated AST
     return namespace["predicate"]
 
 
 def _compile_key(names: tuple[str, ...]) -> Callable[[Mapping[str, Any]], tuple]:
     """One lambda reading the formula's atoms from a labels mapping into a tuple (the memo key)."""
     items = "".join(f"L[{name!r}], " for name in names)
-    return eval(f"lambda L: ({items})", {"__builtins__": {}}, {})  # noqa: S307 - generated from validated names
+    return eval(f"lambda L: ({items})", {"__builtins__": {}}, {})  # generated from validated names
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -133,7 +133,7 @@ def _sort_key(f: Formula) -> str:
     return str(f)
 
 
-def _flatten(kind: type, items: Iterable[Formula]) -> list[Formula]:
+def _flatten(kind: type[And] | type[Or], items: Iterable[Formula]) -> list[Formula]:
     out: list[Formula] = []
     stack = list(items)[::-1]
     while stack:
@@ -459,6 +459,7 @@ class RuleMonitor:
                 f"rule {self.name!r}: finish() without any step since reset(); LTLf traces are non-empty"
             )
         verdict = self.last_verdict
+        assert verdict is not None  # set by every step()
         if verdict is _UNDECIDED:
             if self._pred is not None or self._accepts:
                 verdict = _SATISFIED

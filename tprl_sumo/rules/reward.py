@@ -21,10 +21,10 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from tprl_sumo.ltl import KNOWN_ATOMS
 from tprl_sumo.scenario import REWARD_PRESETS, LabelParams, RewardSpec, RuleSpec, Scenario
 
 from .labels import Labeler
-from tprl_sumo.ltl import KNOWN_ATOMS
 from .monitor import RuleMonitor, Verdict
 
 __all__ = ["RuleBook", "StepRewards", "ViolationEvent"]
@@ -123,7 +123,7 @@ class RuleBook:
         self._finished = False
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, egos: Sequence[str] | None = None) -> "RuleBook":
+    def from_scenario(cls, scenario: Scenario, egos: Sequence[str] | None = None) -> RuleBook:
         """The scenario's rules, label parameters and reward preset for its egos (or the ``egos`` given)."""
         ids = tuple(v.id for v in scenario.egos) if egos is None else tuple(egos)
         return cls(scenario.rules, ids, scenario.labels, scenario.reward, net_file=str(scenario.net_file))

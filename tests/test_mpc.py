@@ -13,7 +13,9 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+import osqp
 import pytest
+import scipy.sparse as sp
 
 from tprl_sumo.bench import mpc as mpc_bench
 from tprl_sumo.bench.mpc import bench_mpc
@@ -387,6 +389,296 @@ def test_reset_forgets_previous_plan() -> None:
     far = reference_from_path(line, 20.0, 0.5, DT, H)
     sol = tracker.solve([20.0, 0.05, 0.0, 0.5], far, 0.0)
     assert sol.ok and sol.steer < 0.0
+
+
+# ---------------------------------------------------------------- the QP handed to OSQP (fast assembly)
+
+def _reference_linearise(xs: np.ndarray, us: np.ndarray, dt: float, wb: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bicycle's Jacobian ``(H, 11)`` (``_jac_pattern`` order) and next states: the plain per-entry formulas."""
+    psi, v = xs[:, 2], xs[:, 3]
+    a, d = us[:, 0], us[:, 1]
+    s = v * dt + 0.5 * a * dt * dt
+    tan_d = np.tan(d)
+    kap = tan_d / wb
+    th = 0.5 * kap * s
+    th2 = th * th
+    if float(np.max(np.abs(th))) < 0.2:
+        g = 1.0 - th2 * (1.0 / 6.0 - th2 / 120.0)
+        dg = th * (th2 / 30.0 - 1.0 / 3.0)
+    else:
+        small = np.abs(th) < 1e-4
+        th_safe = np.where(small, 1.0, th)
+        g = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th_safe)
+        dg = np.where(small, -th / 3.0, (np.cos(th) - g) / th_safe)
+    mid = psi + th
+    c, sn = np.cos(mid), np.sin(mid)
+    sg = s * g
+    dth_x = s * (dg * c - g * sn)
+    dth_y = s * (dg * sn + g * c)
+    ds_x = g * c + dth_x * 0.5 * kap
+    ds_y = g * sn + dth_y * 0.5 * kap
+    dk_th = 0.5 * s * (1.0 + tan_d * tan_d) / wb
+    jac = np.column_stack([-sg * sn, ds_x * dt, ds_x * (0.5 * dt * dt), dth_x * dk_th,
+                           sg * c, ds_y * dt, ds_y * (0.5 * dt * dt), dth_y * dk_th,
+                           kap * dt, kap * (0.5 * dt * dt), 2.0 * dk_th])
+    nxt = np.column_stack([xs[:, 0] + sg * c, xs[:, 1] + sg * sn, psi + 2.0 * th, v + a * dt])
+    return jac, nxt
+
+
+def reference_qp(tracker: MPCTracker, plan: tuple[np.ndarray, np.ndarray] | None, state: np.ndarray,
+                 reference: np.ndarray, prev_steer: float) -> dict[str, np.ndarray | None]:
+    """The QP of one solve built from scratch: dense P (upper triangle) and A placed block by block per stage
+    (no index maps, no fixed pattern), q, l, u and the warm start, with the formulas of the module docstring
+    written out as plain numpy (each number by the same operations as before the fast assembly).
+    ``plan`` = the tracker's previous ``(states, inputs)`` before the call."""
+    cfg, prm, h, dt = tracker.config, tracker.params, tracker.config.horizon, tracker.config.dt
+    two_pi = 2.0 * math.pi
+    x0 = np.array(state, dtype=float)
+    x0[3] = max(x0[3], 0.0)
+    prev = min(max(float(prev_steer), -prm.max_steer), prm.max_steer)
+    ref = np.array(reference, dtype=float)
+    psi = ref[:, 2].copy()  # unwrapped onto the state's branch
+    dpsi = np.diff(psi)
+    ref[:, 2] = np.cumsum(np.concatenate([[psi[0] + two_pi * round((x0[2] - psi[0]) / two_pi)],
+                                          dpsi - two_pi * np.round(dpsi / two_pi)]))
+    # feed-forward inputs of the reference
+    ds = np.hypot(np.diff(ref[:, 0]), np.diff(ref[:, 1]))
+    kap = np.where(ds > 1e-6, np.diff(ref[:, 2]) / np.maximum(ds, 1e-6), 0.0)
+    u_ref = np.column_stack([np.clip(np.diff(ref[:, 3]) / dt, -prm.max_decel, prm.max_accel),
+                             np.clip(np.arctan(prm.wheelbase * kap), -prm.max_steer, prm.max_steer)])
+    # nominal: the previous plan shifted by one control period, unless it is too far from the state
+    xs = us = None
+    if cfg.warm_start and plan is not None:
+        states, inputs = plan
+        ext_s = np.concatenate([states, 2.0 * states[-1:] - states[-2:-1]])
+        ext_u = np.concatenate([inputs, inputs[-1:]])
+        if cfg.period / dt == 1.0:
+            xs, us = ext_s[1:].copy(), ext_u[1:]
+        else:  # linear interpolation at t_k + period
+            t = np.arange(h + 1) + cfg.period / dt
+            i0 = np.minimum(np.floor(t).astype(np.int64), h)
+            frac = (t - i0)[:, None]
+            xs = (1.0 - frac) * ext_s[i0] + frac * ext_s[np.minimum(i0 + 1, h + 1)]
+            us = ext_u[i0[:h]]
+        turns = round((x0[2] - xs[0, 2]) / two_pi)
+        if turns:
+            xs[:, 2] += two_pi * turns
+        gap = xs[0] - x0
+        if math.hypot(gap[0], gap[1]) > cfg.max_nominal_dev[0] or abs(gap[2]) > cfg.max_nominal_dev[1]:
+            xs = us = None
+    if xs is None or us is None:
+        xs, us = ref, u_ref
+        warm = np.concatenate([ref.ravel(), u_ref.ravel()]) if cfg.warm_start else None
+    else:
+        warm = np.concatenate([xs.ravel(), us.ravel()])
+    jac, nxt = _reference_linearise(xs[:h], us, dt, prm.wheelbase)
+    xu = np.concatenate([xs[:h], us], axis=1)
+    off = nxt - xu[:, :4]  # f(xbar, ubar) - A_k xbar - B_k ubar, the identity and v+ = v + a dt folded in
+    off[:, :3] -= np.add.reduceat(jac * xu[:, [2, 3, 4, 5, 2, 3, 4, 5, 3, 4, 5]], [0, 4, 8], axis=1)
+    off[:, 3] -= dt * us[:, 0]
+
+    n, iu0 = 4 * (h + 1) + 2 * h, 4 * (h + 1)
+    def ix(k: int, i: int) -> int:
+        return 4 * k + i
+    def iu(k: int, j: int) -> int:
+        return iu0 + 2 * k + j
+    P, q = np.zeros((n, n)), np.zeros(n)
+    w_rate = cfg.w_steer_rate / dt**2
+    for k in range(1, h + 1):
+        wk = cfg.terminal_factor if k == h else 1.0
+        w = 2.0 * wk
+        c, s = np.cos(ref[k, 2]), np.sin(ref[k, 2])
+        bxx = w * (cfg.w_lon * c * c + cfg.w_lat * s * s)  # 2 R^T diag(w_lon, w_lat) R
+        bxy = w * ((cfg.w_lon - cfg.w_lat) * c * s)
+        byy = w * (cfg.w_lon * s * s + cfg.w_lat * c * c)
+        P[ix(k, 0), ix(k, 0)], P[ix(k, 0), ix(k, 1)], P[ix(k, 1), ix(k, 1)] = bxx, bxy, byy
+        P[ix(k, 2), ix(k, 2)] = 2.0 * cfg.w_heading * wk
+        P[ix(k, 3), ix(k, 3)] = 2.0 * cfg.w_speed * wk
+        q[ix(k, 0)] = -(bxx * ref[k, 0] + bxy * ref[k, 1])
+        q[ix(k, 1)] = -(bxy * ref[k, 0] + byy * ref[k, 1])
+        q[ix(k, 2)] = -2.0 * (cfg.w_heading * wk) * ref[k, 2]
+        q[ix(k, 3)] = -2.0 * (cfg.w_speed * wk) * ref[k, 3]
+    for k in range(h):
+        P[iu(k, 0), iu(k, 0)] = 2.0 * cfg.w_accel
+        P[iu(k, 1), iu(k, 1)] = 2.0 * (cfg.w_steer + (2.0 * w_rate if k < h - 1 else w_rate))
+        if k:
+            P[iu(k - 1, 1), iu(k, 1)] = -2.0 * w_rate
+        q[iu(k, 0)] = -2.0 * cfg.w_accel * u_ref[k, 0]
+        q[iu(k, 1)] = -2.0 * cfg.w_steer * u_ref[k, 1]
+    q[iu(0, 1)] -= 2.0 * w_rate * prev
+
+    m = 4 + 4 * h + 2 * h + h + h
+    A, lo, hi = np.zeros((m, n)), np.zeros(m), np.zeros(m)
+    for i in range(4):  # x_0 = state
+        A[i, ix(0, i)] = 1.0
+        lo[i] = hi[i] = x0[i]
+    for k in range(h):  # x_{k+1} - A_k x_k - B_k u_k = off_k
+        jk = jac[k]
+        a_k = np.eye(4)
+        a_k[0, 2:], a_k[1, 2:], a_k[2, 3] = jk[[0, 1]], jk[[4, 5]], jk[8]
+        b_k = np.array([jk[[2, 3]], jk[[6, 7]], jk[[9, 10]], [dt, 0.0]])
+        rows = slice(4 + 4 * k, 8 + 4 * k)
+        A[rows, ix(k + 1, 0):ix(k + 1, 4)] = np.eye(4)
+        A[rows, ix(k, 0):ix(k, 4)] = -a_k
+        A[rows, iu(k, 0):iu(k, 2)] = -b_k
+        lo[rows] = hi[rows] = off[k]
+    r_box, r_rate, r_v = 4 + 4 * h, 4 + 6 * h, 4 + 7 * h
+    for k in range(h):
+        A[r_box + 2 * k, iu(k, 0)] = A[r_box + 2 * k + 1, iu(k, 1)] = 1.0
+        lo[r_box + 2 * k], hi[r_box + 2 * k] = -prm.max_decel, prm.max_accel
+        lo[r_box + 2 * k + 1], hi[r_box + 2 * k + 1] = -prm.max_steer, prm.max_steer
+        A[r_rate + k, iu(k, 1)] = 1.0
+        if k:
+            A[r_rate + k, iu(k - 1, 1)] = -1.0
+            lo[r_rate + k], hi[r_rate + k] = -prm.max_steer_rate * dt, prm.max_steer_rate * dt
+        A[r_v + k, ix(k + 1, 3)] = 1.0
+        hi[r_v + k] = max(prm.max_speed, x0[3] - prm.max_decel * dt * (k + 1))
+    dd0 = prm.max_steer_rate * min(cfg.period, dt)
+    lo[r_rate], hi[r_rate] = prev - dd0, prev + dd0
+    inf = osqp.constant("OSQP_INFTY")
+    return {"P": P, "q": q, "A": A, "l": np.maximum(lo, -inf), "u": np.minimum(hi, inf), "warm": warm}
+
+
+class _HandOver:
+    """Stands in for OSQP's extension object under a tracker: records the data of every solve, then forwards."""
+
+    def __init__(self, ext: object) -> None:
+        self.ext, self.calls, self._cur = ext, [], {}
+
+    def update_data_vec(self, q: np.ndarray, l: np.ndarray, u: np.ndarray) -> None:  # noqa: E741
+        self._cur = {"q": q.copy(), "l": l.copy(), "u": u.copy(), "warm": None}
+        self.ext.update_data_vec(q=q, l=l, u=u)
+
+    def update_data_mat(self, P_x: np.ndarray, P_i: None, A_x: np.ndarray, A_i: None) -> None:
+        assert P_i is None and A_i is None  # every entry, in the fixed pattern's order
+        self._cur.update(Px=P_x.copy(), Ax=A_x.copy())
+        self.ext.update_data_mat(P_x=P_x, P_i=None, A_x=A_x, A_i=None)
+
+    def warm_start(self, x: np.ndarray, y: None) -> None:
+        self._cur["warm"] = x.copy()
+        self.ext.warm_start(x, y)
+
+    def solve(self) -> None:
+        self.calls.append(self._cur)
+        self.ext.solve()
+
+    def __getattr__(self, name: str) -> object:  # info, solution
+        return getattr(self.ext, name)
+
+
+def assert_hands_over_the_reference_qp(tracker: MPCTracker, calls: list) -> None:
+    """Drive ``tracker`` through ``calls`` = [(state, reference, prev_steer)] and compare each QP handed to
+    OSQP with :func:`reference_qp` of the same inputs: every matrix entry and vector element exactly equal."""
+    assert tracker._ext is not None
+    hand = _HandOver(tracker._ext)
+    tracker._ext = hand
+    (p_ind, p_ptr), (a_ind, a_ptr) = tracker._pattern["P"], tracker._pattern["A"]
+    n = tracker._n
+    m = len(tracker._l)
+    for state, reference, prev_steer in calls:
+        plan = tracker._prev
+        expect = reference_qp(tracker, plan, state, reference, prev_steer)
+        tracker.solve(state, reference, prev_steer)
+        got = hand.calls[-1]
+        assert len(got["Px"]) == len(p_ind) and len(got["Ax"]) == len(a_ind)  # the fixed pattern
+        np.testing.assert_array_equal(sp.csc_matrix((got["Px"], p_ind, p_ptr), shape=(n, n)).toarray(), expect["P"])
+        np.testing.assert_array_equal(sp.csc_matrix((got["Ax"], a_ind, a_ptr), shape=(m, n)).toarray(), expect["A"])
+        for key in ("q", "l", "u"):
+            np.testing.assert_array_equal(got[key], expect[key], err_msg=key)
+        if expect["warm"] is None:
+            assert got["warm"] is None
+        else:
+            np.testing.assert_array_equal(got["warm"], expect["warm"])
+    assert len(hand.calls) == len(calls)
+
+
+def _bench_case(name: str) -> tuple[MPCConfig, FrenetFrame, Callable[[float, np.ndarray], np.ndarray], np.ndarray]:
+    """The bench's scenarios (`tprl_sumo.bench.mpc`): config, path, reference(t, state), start state."""
+    if name == "lane_change":
+        t, traj = mpc_bench.lane_change_trajectory(0.5, 3.0, 0.556)
+        return CFG, FrenetFrame(traj[:, :2]), lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H), traj[0]
+    if name == "curve":
+        path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), math.pi / 2,
+                                             [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
+        speed, cfg = 0.556, CFG
+    else:  # the junction turn, also at the faster control rate (previous plan shifted by a fraction of dt)
+        path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), 0.0, [(1.0, 0.0), (math.pi / 2 * 1.2, -1 / 1.2),
+                                                                 (1.5, 0.0)]))
+        speed, cfg = 0.278, (MPCConfig(control_period=0.04) if name == "junction_fast" else CFG)
+    return cfg, path, lane_keeping(path, speed), np.array([*path.pose_at(0.0), speed])
+
+
+@pytest.mark.parametrize("name", ["lane_change", "curve", "junction", "junction_fast"])
+def test_fast_assembly_equals_reference_build_in_closed_loop(name: str) -> None:
+    """The bench's drives: every QP handed to OSQP is exactly the reference build of the same inputs."""
+    cfg, path, reference, x = _bench_case(name)
+    tracker = MPCTracker(P, cfg)
+    every = int(round(cfg.period / SIM_DT))
+    calls, steer, accel = [], 0.0, 0.0
+    probe = MPCTracker(P, cfg)  # drives the loop; the tracker under test replays the same calls
+    for i in range(int(round((path.length - 1.0) / x[3] / SIM_DT))):
+        if i % every == 0:
+            meas = x.copy()
+            meas[2] = wrap_angle(meas[2])
+            ref = reference(i * SIM_DT, meas)
+            calls.append((meas, ref, steer))
+            sol = probe.solve(meas, ref, steer)
+            accel, steer = sol.accel, sol.steer
+        x = step(x, accel, steer, SIM_DT, P)
+    assert len(calls) > 50
+    assert_hands_over_the_reference_qp(tracker, calls)
+    # and the tracker under test drove exactly as the probe did (same QPs, same solutions)
+    np.testing.assert_array_equal(tracker._prev[0], probe._prev[0])
+
+
+@pytest.mark.parametrize("name", ["lane_change", "curve", "junction", "junction_fast"])
+def test_fast_assembly_equals_reference_build_on_random_states(name: str) -> None:
+    """Random states about the bench's references: offsets that keep or drop the shifted plan, speeds above
+    max_speed, steer angles outside the limits, resets; and fast, tight curves (the large-angle branch of the
+    linearisation, |th| >= 0.2)."""
+    cfg, path, reference, x_start = _bench_case(name)
+    rng = np.random.default_rng(sum(map(ord, name)))
+    tracker = MPCTracker(P, cfg)
+    calls = []
+    for i in range(60):
+        t = rng.uniform(0.0, 0.8 * path.length / x_start[3])
+        x = np.array([*path.pose_at(min(x_start[3] * t, path.length)), x_start[3]])
+        x[:2] += rng.normal(scale=rng.choice([0.01, 0.2]), size=2)
+        x[2] = wrap_angle(x[2] + rng.normal(scale=rng.choice([0.05, 0.6])))
+        x[3] = rng.choice([0.0, rng.uniform(0.0, 0.8), rng.uniform(1.0, 2.0)])
+        ref = reference(t, x)
+        if i % 7 == 3:  # a random walk of a reference, fast
+            ref = np.cumsum(rng.normal(scale=0.2, size=(H + 1, 4)), axis=0) + x
+            ref[:, 3] = np.abs(ref[:, 3])
+        calls.append((x, ref, float(rng.uniform(-0.8, 0.8))))
+    # fast and tight: a 0.6 m radius at 3 m/s from a cold start (the nominal is the reference itself)
+    arc = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), 0.0, [(0.3, 0.0), (math.pi * 0.6, 1 / 0.6), (2.0, 0.0)]))
+    fast = reference_from_path(arc, 0.0, 3.0, DT, H)
+    assert_hands_over_the_reference_qp(tracker, calls[:30])
+    tracker.reset()
+    assert_hands_over_the_reference_qp(tracker, [(fast[0], fast, 0.3)] + calls[30:])
+    # that curve saturates the feed-forward steer, so th = tan(max_steer) / L * (3 m/s * dt) / 2 on it
+    assert math.atan(P.wheelbase / 0.6) > P.max_steer and 0.5 * math.tan(P.max_steer) / P.wheelbase * 3.0 * DT > 0.2
+
+
+def test_public_osqp_api_gives_the_same_solutions() -> None:
+    """Without the direct extension calls (another OSQP build): the same QPs through `OSQP.update`/`solve`
+    give bit-for-bit the same solutions."""
+    cfg, path, reference, x = _bench_case("curve")
+    fast, public = MPCTracker(P, cfg), MPCTracker(P, cfg)
+    public._ext = None
+    steer = 0.0
+    for i in range(80):
+        meas = x.copy()
+        meas[2] = wrap_angle(meas[2])
+        ref = reference(i * DT, meas)
+        a, b = fast.solve(meas, ref, steer), public.solve(meas, ref, steer)
+        assert a.status == b.status and a.iterations == b.iterations
+        np.testing.assert_array_equal(a.inputs, b.inputs)
+        np.testing.assert_array_equal(a.states, b.states)
+        steer = a.steer
+        for _ in range(5):
+            x = step(x, a.accel, a.steer, SIM_DT, P)
 
 
 # ---------------------------------------------------------------- benchmark smoke test

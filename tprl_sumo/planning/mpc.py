@@ -5,7 +5,11 @@ call. The QP (states and inputs over the horizon, sparse) is set up once with a 
 :meth:`MPCTracker.solve` only recomputes the numbers -- the bicycle's discrete Jacobians along a nominal
 trajectory, the cost's rotation into the reference frame, the bounds -- writes them into OSQP's CSC data
 through a precomputed index map and calls ``update`` + ``solve`` warm-started from the shifted previous
-solution.
+solution. The per-call numbers are computed with few, stacked numpy operations (a call on a 20-element
+array costs about as much as its arithmetic, so the count of calls is the cost), each entry by the same
+floating-point operations in the same order as the plain per-entry formulas (the QP is bit-for-bit the
+one they give; ``tests/test_mpc.py`` checks that against a reference build), and OSQP's extension object
+is called directly, without the Python wrapper's per-call bookkeeping.
 
 Model: the exact discrete bicycle of :func:`tprl_sumo.planning.vehicle.step` (constant inputs over ``dt``
 move the rear axle on an arc), linearised at each stage about the nominal trajectory (the previous
@@ -53,6 +57,10 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 NX, NU = 4, 2
 _TWO_PI = 2.0 * math.pi
+# Row layout of the stacked Jacobian (11, n) of `MPCTracker._jacobian`: d(x+, y+)/d psi, then d(x+, y+, psi+)/d v,
+# / d a, / d delta. `_JAC_ROWS[e]` is the row of entry e of `MPCTracker._jac_pattern`.
+_JAC_ROWS = np.array([0, 2, 5, 8, 1, 3, 6, 9, 4, 7, 10])
+_SWAP_SIGN = np.array([[-1.0], [1.0]])  # [a; b][::-1] * _SWAP_SIGN = [-b; a]
 
 
 @dataclass
@@ -169,13 +177,17 @@ class MPCSolution:
         return not self.status.startswith("fallback")
 
 
-def _unwrap_near(psi: FloatArray, psi0: float) -> FloatArray:
-    """Headings made continuous (steps < pi), on the 2 pi branch whose first value is nearest ``psi0``."""
+def _unwrap_near(psi: FloatArray, psi0: float, out: FloatArray | None = None) -> FloatArray:
+    """Headings made continuous (steps < pi), on the 2 pi branch whose first value is nearest ``psi0``.
+
+    ``out`` may be ``psi`` itself (in place). (``np.rint`` is what ``np.round`` calls for 0 decimals, and
+    ``np.add.accumulate`` is ``np.cumsum``, without their Python-level wrappers.)
+    """
     d = np.empty_like(psi)
     d[0] = psi[0] + _TWO_PI * round((psi0 - psi[0]) / _TWO_PI)
     steps = psi[1:] - psi[:-1]
-    d[1:] = steps - _TWO_PI * np.round(steps / _TWO_PI)
-    return np.cumsum(d)
+    d[1:] = steps - _TWO_PI * np.rint(steps / _TWO_PI)
+    return np.add.accumulate(d, out=out)
 
 
 class MPCTracker:
@@ -222,7 +234,6 @@ class MPCTracker:
         p_vals: list[FloatArray] = []
         stage_w = np.ones(h)
         stage_w[-1] = cfg.terminal_factor
-        self._stage_w = stage_w
         ix, iy = self._xi(k1, 0), self._xi(k1, 1)
         # variable entries first, in a known order: (x,x), (x,y), (y,y) for k = 1..H
         p_rows += [ix, ix, iy]
@@ -245,6 +256,9 @@ class MPCTracker:
         P, p_perm = self._csc_with_map(rows, cols, self._n, self._n)
         self._p_var_pos = np.argsort(p_perm)[:n_var_p]  # CSC positions of the variable entries
         self._Px = vals[p_perm].copy()
+        self._w2 = 2.0 * stage_w  # stage factor of the (x, y) blocks
+        self._w_lon_lat = np.array([cfg.w_lon, cfg.w_lat]).reshape(2, 1, 1)
+        self._blocks = np.empty((3, h))  # scratch: the (x,x), (x,y), (y,y) entries, in _p_var_pos order
 
         # ---- constraints A. Row blocks: x0 (4) | dynamics (4H) | input box (2H) | steer rate (H) | speed (H)
         r_dyn0 = NX
@@ -263,8 +277,6 @@ class MPCTracker:
             (1, "x", 2), (1, "x", 3), (1, "u", 0), (1, "u", 1),
             (2, "x", 3), (2, "u", 0), (2, "u", 1),
         ]
-        # column of [x, y, psi, v, a, delta] each Jacobian entry multiplies
-        self._jac_src = np.array([j if kind == "x" else NX + j for _, kind, j in self._jac_pattern])
         var_r = np.empty((h, len(self._jac_pattern)), dtype=np.int64)
         var_c = np.empty_like(var_r)
         for e, (i, kind, j) in enumerate(self._jac_pattern):
@@ -301,6 +313,11 @@ class MPCTracker:
         A, a_perm = self._csc_with_map(rows, cols, m, self._n)
         self._a_var_pos = np.argsort(a_perm)[:n_var_a]
         self._Ax = vals[a_perm].copy()
+        # the same positions for the stacked Jacobian (11, H) of _jacobian: row _JAC_ROWS[e] is entry e
+        self._a_jac_pos = np.empty((len(self._jac_pattern), h), dtype=np.int64)
+        self._a_jac_pos[_JAC_ROWS] = self._a_var_pos.reshape(h, -1).T
+        self._dt_factors = np.array([cfg.dt, 0.5 * cfg.dt * cfg.dt]).reshape(2, 1, 1)  # d s / d v, d s / d a
+        self._pattern = {"P": (P.indices.copy(), P.indptr.copy()), "A": (A.indices.copy(), A.indptr.copy())}
 
         # ---- constant bounds
         self._l = np.zeros(m)
@@ -318,6 +335,7 @@ class MPCTracker:
         self._q_u = np.array([-2.0 * cfg.w_accel, -2.0 * cfg.w_steer])
         self._u_lo = np.array([-prm.max_decel, -prm.max_steer])
         self._u_hi = np.array([prm.max_accel, prm.max_steer])
+        self._v_brake = prm.max_decel * cfg.dt * k1  # speed comfortable braking removes by stage k
 
         # Set up with a representative nominal (straight, half speed, slight steer) so every numeric entry
         # is meaningful for OSQP's scaling; the first solve overwrites all of them.
@@ -339,6 +357,13 @@ class MPCTracker:
             settings["time_limit"] = cfg.time_limit
         self._solver = osqp.OSQP()
         self._solver.setup(P, self._q, A, self._l, self._u, **settings)
+        # OSQP's extension object under the Python wrapper: solve() calls it directly with what the wrapper's
+        # update/warm_start/solve would pass (l, u clipped to +-OSQP_INFTY), skipping the wrapper's per-call
+        # bookkeeping (the adjoint-derivative cache, an info namespace). None: the public API (another OSQP).
+        ext = getattr(self._solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution")
+        self._ext = ext if ext is not None and all(hasattr(ext, k) for k in needed) else None
+        self._inf = float(self._solver.constant("OSQP_INFTY"))
 
     @staticmethod
     def _csc_with_map(rows: NDArray[np.int_], cols: NDArray[np.int_], m: int, n: int
@@ -357,23 +382,28 @@ class MPCTracker:
         return mat, perm
 
     # ------------------------------------------------------------------ per call
-    def _linearise(self, xs: FloatArray, us: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Jacobian entries ``(H, 11)`` (order of ``_jac_pattern``) and exact next states ``(H, 4)``.
+    def _jacobian(self, xs: FloatArray, us: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Stacked Jacobian entries ``(11, n)`` and state increments ``(4, n)`` along a nominal ``(n, 4)``, ``(n, 2)``.
 
         Discrete map of :func:`~tprl_sumo.planning.vehicle.step` without the stop clamp (the QP keeps
         ``v >= 0``): ``s = v dt + a dt^2/2``, ``kappa = tan(delta)/L``, ``th = kappa s / 2``,
         ``x+ = x + s g(th) cos(psi + th)``, ``y+ = y + s g(th) sin(psi + th)``, ``psi+ = psi + 2 th``,
-        ``v+ = v + a dt`` with ``g = sin(th)/th``.
+        ``v+ = v + a dt`` with ``g = sin(th)/th``. Jacobian rows (``_JAC_ROWS``): d(x+, y+)/d psi, d(x+, y+, psi+)/d v,
+        /d a, /d delta; increments: ``[s g cos, s g sin, 2 th, a dt]`` (next state = state + increment).
+        Rows that share a formula are computed by one stacked operation; every entry takes the same
+        floating-point operations in the same order as the per-row formula in its comment (exactly those values).
         """
         dt, wb = self.config.dt, self.params.wheelbase
+        n = xs.shape[0]
         psi, v = xs[:, 2], xs[:, 3]
         a, d = us[:, 0], us[:, 1]
         s = v * dt + 0.5 * a * dt * dt
         tan_d = np.tan(d)
-        kap = tan_d / wb
+        w = np.empty((3, n))  # [d x+/d s, d y+/d s, kappa]
+        kap = np.divide(tan_d, wb, out=w[2])
         th = 0.5 * kap * s
         th2 = th * th
-        if float(np.max(np.abs(th))) < 0.2:  # always, for the model cars: |th| <= 0.09 at max steer, 1 m/s
+        if float(np.abs(th).max()) < 0.2:  # always, for the model cars: |th| <= 0.09 at max steer, 1 m/s
             g = 1.0 - th2 * (1.0 / 6.0 - th2 / 120.0)  # sin(th)/th, error < 2e-8
             dg = th * (th2 / 30.0 - 1.0 / 3.0)  # g'(th), error < 4e-7
         else:
@@ -381,43 +411,53 @@ class MPCTracker:
             th_safe = np.where(small, 1.0, th)
             g = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th_safe)
             dg = np.where(small, -th / 3.0, (np.cos(th) - g) / th_safe)
+        cs = np.empty((2, n))  # [c, sn] = cos, sin of psi + th
         mid = psi + th
-        c, sn = np.cos(mid), np.sin(mid)
-        sg = s * g
-        dth_x = s * (dg * c - g * sn)  # d x+ / d th
-        dth_y = s * (dg * sn + g * c)
-        ds_x = g * c + dth_x * 0.5 * kap  # d x+ / d s
-        ds_y = g * sn + dth_y * 0.5 * kap
+        np.cos(mid, out=cs[0])
+        np.sin(mid, out=cs[1])
+        gcs = g * cs  # [g c, g sn]
+        dth = np.empty((3, n))  # [d x+/d th, d y+/d th, 2 = d psi+/d th]
+        np.multiply(s, dg * cs + gcs[::-1] * _SWAP_SIGN, out=dth[:2])  # s (dg c - g sn), s (dg sn + g c)
+        np.add(gcs, dth[:2] * 0.5 * kap, out=w[:2])  # g c + dth_x 0.5 kap, g sn + dth_y 0.5 kap
+        dth[2] = 2.0
         dk_th = 0.5 * s * (1.0 + tan_d * tan_d) / wb  # d th / d delta
-        jac = np.empty((xs.shape[0], 11))
-        jac[:, 0] = -sg * sn  # x+/psi
-        jac[:, 1] = ds_x * dt  # x+/v
-        jac[:, 2] = ds_x * (0.5 * dt * dt)  # x+/a
-        jac[:, 3] = dth_x * dk_th  # x+/delta
-        jac[:, 4] = sg * c  # y+/psi
-        jac[:, 5] = ds_y * dt  # y+/v
-        jac[:, 6] = ds_y * (0.5 * dt * dt)  # y+/a
-        jac[:, 7] = dth_y * dk_th  # y+/delta
-        jac[:, 8] = kap * dt  # psi+/v
-        jac[:, 9] = kap * (0.5 * dt * dt)  # psi+/a
-        jac[:, 10] = 2.0 * dk_th  # psi+/delta
-        nxt = np.empty_like(xs)
-        nxt[:, 0] = xs[:, 0] + sg * c
-        nxt[:, 1] = xs[:, 1] + sg * sn
-        nxt[:, 2] = psi + 2.0 * th
-        nxt[:, 3] = v + a * dt
-        return jac, nxt
+        jac = np.empty((11, n))
+        inc = np.empty((4, n))
+        np.multiply(s * g, cs, out=inc[:2])  # sg c, sg sn
+        np.multiply(inc[1::-1], _SWAP_SIGN, out=jac[:2])  # x+/psi = -sg sn, y+/psi = sg c
+        np.multiply(w, self._dt_factors, out=jac[2:8].reshape(2, 3, n))  # /v = w dt, /a = w dt^2/2
+        np.multiply(dth, dk_th, out=jac[8:])  # /delta = dth_x dk_th, dth_y dk_th, 2 dk_th
+        np.multiply(th, 2.0, out=inc[2])
+        np.multiply(a, dt, out=inc[3])
+        return jac, inc
+
+    def _linearise(self, xs: FloatArray, us: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Jacobian entries ``(H, 11)`` (order of ``_jac_pattern``) and exact next states ``(H, 4)``.
+
+        The per-stage view of :meth:`_jacobian` (same numbers), for the set-up and the model's tests.
+        """
+        jac, inc = self._jacobian(xs, us)
+        return jac[_JAC_ROWS].T.copy(), xs + inc.T
 
     def _pos_blocks(self, psi_ref: FloatArray) -> FloatArray:
-        """P entries ``(3, H)`` = 2 R^T diag(w_lon, w_lat) R per stage: (x,x), (x,y), (y,y)."""
+        """P entries ``(3, H)`` = 2 R^T diag(w_lon, w_lat) R per stage: (x,x), (x,y), (y,y).
+
+        Per stage ``w = 2 stage_w``: ``w (w_lon c c + w_lat s s)``, ``w ((w_lon - w_lat) c s)``,
+        ``w (w_lon s s + w_lat c c)`` (the products left to right). Returns the tracker's scratch array.
+        """
         cfg = self.config
-        c, s = np.cos(psi_ref), np.sin(psi_ref)
-        w = 2.0 * self._stage_w
-        return np.stack([
-            w * (cfg.w_lon * c * c + cfg.w_lat * s * s),
-            w * ((cfg.w_lon - cfg.w_lat) * c * s),
-            w * (cfg.w_lon * s * s + cfg.w_lat * c * c),
-        ])
+        cs = np.empty((2, len(psi_ref)))
+        np.cos(psi_ref, out=cs[0])
+        np.sin(psi_ref, out=cs[1])
+        kk = self._w_lon_lat * cs  # [[w_lon c, w_lon s], [w_lat c, w_lat s]]
+        kk *= cs  # [[w_lon c c, w_lon s s], [w_lat c c, w_lat s s]]
+        out = self._blocks
+        diag = out[::2]  # (x,x), (y,y)
+        np.add(kk[0], kk[1, ::-1], out=diag)
+        np.multiply(self._w2, diag, out=diag)
+        np.multiply((cfg.w_lon - cfg.w_lat) * cs[0], cs[1], out=out[1])
+        np.multiply(self._w2, out[1], out=out[1])
+        return out
 
     def _first_rate_bound(self) -> float:
         """Largest steer change from ``prev_steer`` to the first input [rad].
@@ -434,42 +474,122 @@ class MPCTracker:
 
     def _reference_inputs(self, ref: FloatArray) -> FloatArray:
         """Feed-forward ``[a, delta]`` ``(H, 2)`` implied by consecutive reference samples."""
-        prm, dt = self.params, self.config.dt
-        dp = ref[1:, :2] - ref[:-1, :2]
-        ds = np.hypot(dp[:, 0], dp[:, 1])
-        dpsi = ref[1:, 2] - ref[:-1, 2]
-        kap = np.where(ds > 1e-6, dpsi / np.maximum(ds, 1e-6), 0.0)
+        prm = self.params
+        dr = ref[1:] - ref[:-1]
+        ds = np.hypot(dr[:, 0], dr[:, 1])
+        kap = np.where(ds > 1e-6, dr[:, 2] / np.maximum(ds, 1e-6), 0.0)
         u = np.empty((self._h, NU))
+        np.divide(dr[:, 3], self.config.dt, out=u[:, 0])
+        np.arctan(prm.wheelbase * kap, out=u[:, 1])
         # (np.minimum/np.maximum: np.clip costs ~5x more on tiny arrays)
-        u[:, 0] = np.minimum(np.maximum((ref[1:, 3] - ref[:-1, 3]) / dt, -prm.max_decel), prm.max_accel)
-        u[:, 1] = np.minimum(np.maximum(np.arctan(prm.wheelbase * kap), -prm.max_steer), prm.max_steer)
+        np.minimum(np.maximum(u, self._u_lo, out=u), self._u_hi, out=u)
         return u
 
-    def _shifted_previous(self, psi0: float) -> tuple[FloatArray, FloatArray] | None:
-        """Previous predicted states ``(H+1, 4)`` and inputs ``(H, 2)`` shifted by one control period."""
+    def _shifted_previous(self, psi0: float) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """Previous predicted states ``(H+1, 4)`` and inputs ``(H, 2)`` shifted by one control period.
+
+        Both are views into the third array, ``z`` = ``[states.ravel(), inputs.ravel()]`` (the QP's variable
+        order, i.e. OSQP's warm start), new on every call.
+        """
         if self._prev is None:
             return None
         states, inputs = self._prev
         h = self._h
         shift = self.config.period / self.config.dt
+        z = np.empty(self._n)
+        xs = z[:self._iu0].reshape(h + 1, NX)
+        us = z[self._iu0:].reshape(h, NU)
         # extend by one linearly extrapolated state (only a linearisation point: exactness not needed)
-        ext_s = np.concatenate([states, 2.0 * states[-1:] - states[-2:-1]])
-        ext_u = np.concatenate([inputs, inputs[-1:]])
         if shift == 1.0:  # the usual case, control period = dt
-            xs, us = ext_s[1:], ext_u[1:]
+            xs[:h] = states[1:]
+            np.subtract(2.0 * states[-1], states[-2], out=xs[h])
+            us[:h - 1] = inputs[1:]
+            us[h - 1] = inputs[-1]
         else:
+            ext_s = np.concatenate([states, 2.0 * states[-1:] - states[-2:-1]])
+            ext_u = np.concatenate([inputs, inputs[-1:]])
             t = np.arange(h + 1) + shift
             i0 = np.minimum(np.floor(t).astype(np.int64), h)
             frac = (t - i0)[:, None]
             i1 = np.minimum(i0 + 1, h + 1)
-            xs = (1.0 - frac) * ext_s[i0] + frac * ext_s[i1]
-            us = ext_u[i0[:h]]
+            xs[:] = (1.0 - frac) * ext_s[i0] + frac * ext_s[i1]
+            us[:] = ext_u[i0[:h]]
         # bring the headings to the branch of the current state
         turns = round((psi0 - xs[0, 2]) / _TWO_PI)
         if turns:
-            xs = xs.copy()
             xs[:, 2] += _TWO_PI * turns
-        return xs, us
+        return xs, us, z
+
+    def _assemble(self, x0: FloatArray, ref: FloatArray, prev: float) -> FloatArray | None:
+        """Write the QP of one solve into the fixed-pattern data ``_q``, ``_l``, ``_u``, ``_Px``, ``_Ax``.
+
+        ``x0`` (speed already >= 0), ``ref`` (a private copy: its headings are unwrapped in place) and
+        ``prev`` (clamped) as :meth:`solve` prepared them. Returns OSQP's warm start (``None``: none).
+        """
+        cfg, prm, h = self.config, self.params, self._h
+        # heading continuity: unwrap the reference, then put it on the state's branch
+        _unwrap_near(ref[:, 2], x0[2], out=ref[:, 2])
+        u_ref = self._reference_inputs(ref)
+
+        # nominal trajectory for the linearisation
+        shifted = self._shifted_previous(x0[2]) if cfg.warm_start else None
+        if shifted is not None:
+            dev_p, dev_psi = cfg.max_nominal_dev
+            gap = shifted[0][0] - x0
+            if math.hypot(gap[0], gap[1]) > dev_p or abs(gap[2]) > dev_psi:
+                shifted = None
+        z_warm: FloatArray | None
+        if shifted is not None:
+            xs_nom, us_nom, z_warm = shifted
+        else:
+            xs_nom, us_nom = ref, u_ref
+            # OSQP's own warm start would be the last solution, possibly far away (reset, teleport)
+            z_warm = np.concatenate([ref.ravel(), u_ref.ravel()]) if cfg.warm_start else None
+        xs_nom = xs_nom[:h]
+        jac, inc = self._jacobian(xs_nom, us_nom)
+
+        # dynamics rows: x_{k+1} - A_k x_k - B_k u_k = f(xbar_k, ubar_k) - A_k xbar_k - B_k ubar_k
+        # (the identity part of A_k and the constant v+ = v + a dt row are folded in): per stage
+        # off = (xbar + inc) - xbar - sum_e jac_e * source_e, the sum as numpy's reduceat adds a row of the
+        # (H, 11) layout: first + ((second + third) + fourth) for x+ and y+, first + (second + third) for psi+
+        lo, hi = self._l, self._u
+        r_dyn0, r_box0, r_rate0, r_v0 = self._rows
+        xbar = xs_nom.T
+        off = lo[r_dyn0:r_box0].reshape(h, NX).T  # (4, H) view: written in place
+        np.add(xbar, inc, out=off)
+        off -= xbar
+        t_v = jac[2:5] * xbar[3]  # (x+, y+, psi+) / v times v
+        t_ad = jac[5:].reshape(2, 3, h) * us_nom.T[:, None, :]  # / a times a, / delta times delta
+        t_xy = t_v[:2] + t_ad[0, :2]
+        t_xy += t_ad[1, :2]
+        t_xy += jac[:2] * xbar[2]
+        off[:2] -= t_xy
+        off[2] -= t_v[2] + (t_ad[0, 2] + t_ad[1, 2])
+        off[3] -= inc[3]
+        np.negative(jac, out=jac)
+        self._Ax[self._a_jac_pos] = jac
+
+        lo[:NX] = x0
+        hi[:NX] = x0
+        hi[r_dyn0:r_box0] = lo[r_dyn0:r_box0]
+        dd0 = self._first_rate_bound()
+        lo[r_rate0] = prev - dd0
+        hi[r_rate0] = prev + dd0
+        # above max_speed (e.g. handed over fast), allow what comfortable braking can reach
+        np.maximum(prm.max_speed, x0[3] - self._v_brake, out=hi[r_v0:])
+
+        # cost: stage k = 1..H on x_k, inputs on u_k
+        pr = ref[1:]
+        blocks = self._pos_blocks(pr[:, 2])
+        self._Px[self._p_var_pos] = blocks.ravel()
+        q = self._q
+        qx = q[NX:self._iu0].reshape(h, NX)  # views into q
+        # -(b_xx x + b_xy y), -(b_xy x + b_yy y)
+        np.negative(blocks[:2] * pr[:, 0] + blocks[1:] * pr[:, 1], out=qx[:, :2].T)
+        np.multiply(self._q_psi_v, pr[:, 2:], out=qx[:, 2:])
+        np.multiply(self._q_u, u_ref, out=q[self._iu0:].reshape(h, NU))
+        q[self._iu0 + 1] -= 2.0 * self._w_rate * prev
+        return z_warm
 
     def solve(self, state: ArrayLike, reference: ArrayLike, prev_steer: float = 0.0) -> MPCSolution:
         """Optimal inputs from ``state`` [x, y, psi, v] tracking ``reference`` ``(H+1, 4)``.
@@ -492,77 +612,40 @@ class MPCTracker:
         if not math.isfinite(float(x0.sum()) + float(ref.sum())):  # any nan/inf makes the sum non-finite
             return self._fallback(x0, prev, "non-finite state or reference", t_start)
         x0[3] = max(x0[3], 0.0)
+        z_warm = self._assemble(x0, ref, prev)
 
-        # heading continuity: unwrap the reference, then put it on the state's branch
-        ref[:, 2] = _unwrap_near(ref[:, 2], x0[2])
-        u_ref = self._reference_inputs(ref)
-
-        # nominal trajectory for the linearisation
-        shifted = self._shifted_previous(x0[2]) if cfg.warm_start else None
-        if shifted is not None:
-            dev_p, dev_psi = cfg.max_nominal_dev
-            gap = shifted[0][0] - x0
-            if math.hypot(gap[0], gap[1]) > dev_p or abs(gap[2]) > dev_psi:
-                shifted = None
-        z_warm: FloatArray | None
-        if shifted is not None:
-            xs_nom, us_nom = shifted
-            z_warm = np.concatenate([xs_nom.ravel(), us_nom.ravel()])
+        ext = self._ext
+        if ext is not None:  # what OSQP.update / warm_start / solve(raise_error=False) hand to the extension
+            lo, hi = self._l, self._u
+            np.maximum(lo, -self._inf, out=lo)  # a no-op unless a bound is beyond OSQP_INFTY
+            np.minimum(hi, self._inf, out=hi)
+            ext.update_data_vec(q=self._q, l=lo, u=hi)
+            ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
+            if z_warm is not None:
+                ext.warm_start(z_warm, None)
+            try:
+                ext.solve()
+            except Exception as exc:  # the control loop must never die on a solver error
+                return self._fallback(x0, prev, f"OSQP raised {type(exc).__name__}: {exc}", t_start)
+            info = ext.info
+            status, iters, z = str(info.status), int(info.iter), ext.solution.x
         else:
-            xs_nom, us_nom = ref, u_ref
-            # OSQP's own warm start would be the last solution, possibly far away (reset, teleport)
-            z_warm = np.concatenate([ref.ravel(), u_ref.ravel()]) if cfg.warm_start else None
-        jac, nxt = self._linearise(xs_nom[:h], us_nom)
-
-        # dynamics rows: x_{k+1} - A_k x_k - B_k u_k = f(xbar_k, ubar_k) - A_k xbar_k - B_k ubar_k
-        # (the identity part of A_k and the constant v+ = v + a dt row are folded in below)
-        xu = np.concatenate([xs_nom[:h], us_nom], axis=1)
-        off = nxt - xu[:, :NX]
-        off[:, :3] -= np.add.reduceat(jac * xu[:, self._jac_src], [0, 4, 8], axis=1)
-        off[:, 3] -= cfg.dt * us_nom[:, 0]
-        self._Ax[self._a_var_pos] = -jac.ravel()
-
-        r_dyn0, r_box0, r_rate0, r_v0 = self._rows
-        lo, hi = self._l, self._u
-        lo[:NX] = x0
-        hi[:NX] = x0
-        lo[r_dyn0:r_box0] = off.ravel()
-        hi[r_dyn0:r_box0] = lo[r_dyn0:r_box0]
-        dd0 = self._first_rate_bound()
-        lo[r_rate0] = prev - dd0
-        hi[r_rate0] = prev + dd0
-        # above max_speed (e.g. handed over fast), allow what comfortable braking can reach
-        hi[r_v0:] = np.maximum(prm.max_speed, x0[3] - prm.max_decel * cfg.dt * np.arange(1, h + 1))
-
-        # cost: stage k = 1..H on x_k, inputs on u_k
-        pr = ref[1:]
-        blocks = self._pos_blocks(pr[:, 2])
-        self._Px[self._p_var_pos] = blocks.ravel()
-        q = self._q
-        qx = q[NX:self._iu0].reshape(h, NX)  # views into q
-        qx[:, 0] = -(blocks[0] * pr[:, 0] + blocks[1] * pr[:, 1])
-        qx[:, 1] = -(blocks[1] * pr[:, 0] + blocks[2] * pr[:, 1])
-        np.multiply(self._q_psi_v, pr[:, 2:], out=qx[:, 2:])
-        np.multiply(self._q_u, u_ref, out=q[self._iu0:].reshape(h, NU))
-        q[self._iu0 + 1] -= 2.0 * self._w_rate * prev
-
-        solver = self._solver
-        solver.update(q=q, l=lo, u=hi, Px=self._Px, Ax=self._Ax)
-        if z_warm is not None:
-            solver.warm_start(x=z_warm)
-        try:
-            res = solver.solve(raise_error=False)
-        except Exception as exc:  # the control loop must never die on a solver error
-            return self._fallback(x0, prev, f"OSQP raised {type(exc).__name__}: {exc}", t_start)
-        status = str(res.info.status)
-        iters = int(res.info.iter)
-        z = res.x
-        if status not in ("solved", "solved inaccurate") or z is None or not np.all(np.isfinite(z)):
+            solver = self._solver
+            solver.update(q=self._q, l=self._l, u=self._u, Px=self._Px, Ax=self._Ax)
+            if z_warm is not None:
+                solver.warm_start(x=z_warm)
+            try:
+                res = solver.solve(raise_error=False)
+            except Exception as exc:  # the control loop must never die on a solver error
+                return self._fallback(x0, prev, f"OSQP raised {type(exc).__name__}: {exc}", t_start)
+            status, iters, z = str(res.info.status), int(res.info.iter), res.x
+        if status not in ("solved", "solved inaccurate") or z is None or not np.isfinite(z).all():
             return self._fallback(x0, prev, f"OSQP status '{status}'", t_start, iters)
         states = z[:self._iu0].reshape(h + 1, NX).copy()
         inputs = z[self._iu0:].reshape(h, NU).copy()
         # OSQP meets the constraints to eps: clip so the applied input is strictly within the limits
         np.minimum(np.maximum(inputs, self._u_lo, out=inputs), self._u_hi, out=inputs)
+        dd0 = self._first_rate_bound()
         inputs[0, 1] = min(max(inputs[0, 1], prev - dd0), prev + dd0)
         # exact speed limit while the first input is held (v = v0 + a T is linear: a plain bound on a)
         hold = min(cfg.period, cfg.dt)

@@ -17,7 +17,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tprl_sumo.bench.planner import bench_planner
-from tprl_sumo.planning import oracle
+from tprl_sumo.planning import hybrid_astar, oracle
+from tprl_sumo.planning.commands import Refusal
 from tprl_sumo.planning.hybrid_astar import (
     Corridor,
     HybridAStar,
@@ -330,7 +331,9 @@ def test_budget_is_counted_not_timed() -> None:
     and a budget smaller than a search needs fails with 'timeout' after spending at most that budget."""
     fr = frame_of("straight")
     platoon = [vehicle(fr, s, 1, 0.5, f"p{k}") for k, s in enumerate(np.arange(-4.0, 16.0, 0.6))]
-    pl = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig(work_budget=5000))
+    # this blocked case is refused before the search by default (test_proof_*); without the proof the search
+    # itself runs into the budget, which is what this test is about
+    pl = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig(work_budget=5000, prove_refusals=False))
     runs = [pl.plan(ego_state(fr, 5.0, 0.0, 0.5), 0.0, 1, platoon, None, 0.556) for _ in range(3)]
     assert {(r.reason, r.work, r.expansions) for r in runs} == {(runs[0].reason, runs[0].work, runs[0].expansions)}
     assert runs[0].reason == "timeout" and 0 < runs[0].work <= 5000 and "work budget" in runs[0].detail
@@ -338,3 +341,256 @@ def test_budget_is_counted_not_timed() -> None:
     assert free.ok and 0 < free.work <= 5000
     with pytest.raises(ValueError, match="work_budget"):
         PlannerConfig(work_budget=0)
+
+
+# ------------------------------------------------------------------------------------------------ proven refusals
+def _map_corridors() -> dict[str, Corridor]:
+    """The real maps' ego routes, as `tprl bench planner` uses them."""
+    from tprl_sumo import scenario
+    from tprl_sumo.planning.driver import corridor_for
+    from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
+    from tprl_sumo.sim.route import route_geometry
+
+    out = {}
+    for path in (TRAIN_SCENARIO, TEST_SCENARIO):
+        sc = scenario.load(path)
+        ego = sc.egos[0]
+        out[sc.net] = corridor_for(route_geometry(str(sc.net_file), ego.route, ego.loop))
+    return out
+
+
+@cache
+def oracle_cases() -> tuple[dict[str, Corridor], list[tuple[str, str, dict]]]:
+    """(corridors, [(set, kind, case)]): the 240 cases of `tprl bench planner` (seed 0, both maps) and 120 more
+    seeded ones on the synthetic geometries (the bench's default kinds)."""
+    cfg = PlannerConfig()
+    cors = _map_corridors()
+    out = []
+    rng = np.random.default_rng(0)
+    kinds = tuple(cors)
+    for i in range(240):
+        kind = kinds[i % len(kinds)]
+        out.append(("bench", kind, oracle.make_case(rng, kind, PARAMS, cfg, cors[kind])))
+    rng = np.random.default_rng(7)
+    synthetic = ("straight", "oval", "turn_left", "straight", "oval", "turn_right")
+    for i in range(120):
+        kind = synthetic[i % len(synthetic)]
+        case = oracle.make_case(rng, kind, PARAMS, cfg)
+        cors.setdefault(kind, Corridor(case["frame"], W, 2))
+        out.append(("synthetic", kind, case))
+    return cors, out
+
+
+@cache
+def oracle_planners(prove: bool = True) -> dict[str, HybridAStar]:
+    cors, _ = oracle_cases()
+    return {k: HybridAStar(c, PARAMS, PlannerConfig(prove_refusals=prove)) for k, c in cors.items()}
+
+
+def plan_case(pl: HybridAStar, case: dict) -> PlanResult:
+    return pl.plan(case["start"], 0.0, case["target"], case["obstacles"], case["leader_speed"], case["v_des"],
+                   case["s_hint"])
+
+
+@cache
+def oracle_results() -> list[PlanResult]:
+    _, cases = oracle_cases()
+    pls = oracle_planners()
+    return [plan_case(pls[kind], case) for _, kind, case in cases]
+
+
+def test_proof_refuses_every_blocked_case_and_no_solvable_one() -> None:
+    """Every blocked-by-construction case (the bench's 43 and the synthetic ones) is refused before the search
+    (no work spent); no refuted case is solvable: the oracle's witness finds no free lane change and the search
+    itself (without the proof, full budget) finds no plan either."""
+    cors, cases = oracle_cases()
+    search = oracle_planners(False)
+    n_blocked = n_refuted = 0
+    for (which, kind, case), res in zip(cases, oracle_results()):
+        if case["blocked"]:
+            n_blocked += 1
+            assert res.refuted_by == "target lane gap", (which, kind, res.reason, res.detail)
+        if res.refuted_by:
+            n_refuted += 1
+            assert not res.ok and res.reason == Refusal.NO_PATH and res.work == 0 and res.expansions == 0
+            assert res.trajectory is None and "never has a gap" in res.detail
+            assert not oracle.witness(case, cors[kind], PARAMS, search[kind].config), (which, kind)
+            assert not plan_case(search[kind], case).ok, (which, kind)
+    assert n_blocked >= 43 + 10 and n_refuted >= n_blocked
+
+
+def test_proof_assumptions_hold_at_the_end_of_every_plan() -> None:
+    """Where the proof assumes an accepted plan ends, every plan found does: its last sample's body centre and
+    rear axle lie in the assumed ranges, the rear axle could get there by then, and no target-lane vehicle's
+    forbidden interval contains the centre (margins measured on the returned trajectories)."""
+    cors, cases = oracle_cases()
+    pls = oracle_planners()
+    checked = 0
+    for (_, kind, case), res in zip(cases, oracle_results()):
+        if not res.ok:
+            continue
+        pl, cor, tr = pls[kind], cors[kind], res.trajectory
+        S, st = pl._setup(case["start"], 0.0, case["target"], case["obstacles"], case["leader_speed"], case["v_des"],
+                          case["s_hint"], 0.0)
+        g = pl._goal_gaps(S, case["target"], st[3])
+        if g is None:
+            continue
+        c = pl._centre_lon
+        sr, _ = cor.project_near(tr.x[-1:], tr.y[-1:], tr.s[-1:])
+        sc, _ = cor.project_near(tr.x[-1:] + c * np.cos(tr.psi[-1:]), tr.y[-1:] + c * np.sin(tr.psi[-1:]),
+                                 tr.s[-1:] + c)
+        x_r, x_c = float(cor.gap(S.s_start, sr[0])), float(cor.gap(S.s_start, sc[0]))
+        k = min(int((tr.t[-1] - 0.0) / S.obs.dt), S.obs.K - 2)
+        assert -0.1 <= x_c - x_r <= g.lead
+        assert pl.config.goal_s_min - 0.1 <= x_r <= pl.config.goal_s_max + 0.1
+        assert g.lo <= x_c <= g.hi
+        assert g.need(x_c) <= g.path[k] and g.free[k] and g.first[k] <= x_c
+        assert not np.any((g.iv_lo[k] < x_c) & (x_c < g.iv_hi[k]))
+        checked += 1
+    assert checked > 250
+
+
+def test_proof_keeps_every_plan_of_the_search() -> None:
+    """The proof only ends searches that could not succeed: with and without it the same plans (same work and
+    trajectory) on every case the search solves, the same refusals where it does not refute."""
+    _, cases = oracle_cases()
+    search = oracle_planners(False)
+    for (_, kind, case), res in list(zip(cases, oracle_results()))[::3]:
+        if res.refuted_by:
+            continue
+        again = plan_case(search[kind], case)
+        assert (again.ok, again.reason, again.work, again.expansions) == (res.ok, res.reason, res.work,
+                                                                          res.expansions)
+        if res.ok:
+            np.testing.assert_array_equal(again.trajectory.states(), res.trajectory.states())
+
+
+#: recorded with the planner before the proof and the speed work (issue 12): bench case index, reason, work,
+#: expansions, trajectory samples, last t, x, y, sum of x
+RECORDED = [
+    (0, "ok", 1825, 0, 112, 5.5031819712416175, -0.609383350855486, -2.7499999999999996, -234.349639188904),
+    (1, "ok", 1825, 0, 113, 5.594529642261211, 0.7499999999999992, 1.1103193158317461, 56.21910627247972),
+    (2, "ok", 1825, 0, 89, 4.39513609773301, -1.6792492721418721, -2.2500000000000013, -254.11881365555047),
+    (3, "ok", 1825, 0, 132, 6.518132959968765, -5.261655691549324, -2.304332262257578, -610.7604215733629),
+    (4, "ok", 1825, 0, 107, 5.260268317585353, 6.002080110665718, 2.554471920671293, 730.8309024542475),
+    (5, "ok", 1825, 0, 173, 8.571574787080232, 3.763890286335762, 4.33956802026757, 477.62130153992746),
+    (6, "ok", 1825, 0, 115, 5.6758095503538835, 5.476823220384558, -2.700712369329631, 452.90813237982604),
+    (7, "ok", 1825, 0, 144, 7.140567059593414, 0.250000000000003, -1.0681008486749393, 78.76033018692468),
+    (9, "ok", 1825, 0, 108, 5.338700911900867, 5.229047362684704, 3.4123696709058895, 436.8569083148781),
+    (11, "ok", 1825, 0, 70, 3.434455292359942, 4.106447692150116, -4.70411884416744, 316.77846828466306),
+    (12, "ok", 5290, 0, 109, 5.362573954943618, -7.709376196862499, -0.43426944896096265, -776.6158310095212),
+    (13, "ok", 1825, 0, 196, 9.71076829563637, 3.9651297179328786, -4.156168289746634, 989.2217366678019),
+    (14, "ok", 1825, 0, 170, 8.419642605085517, 7.042660547038068, -0.9288351112468332, 1064.8504973603372),
+    (15, "ok", 1825, 0, 264, 13.128855531655296, 0.25, -1.1572741538690339, 207.94421400466138),
+    (26, "ok", 5290, 0, 254, 12.618736487446881, 4.618513262488693, 2.250025556732189, 1668.6822041130927),
+    (39, "ok", 3484, 0, 174, 8.606733989668843, -5.245427330984038, -3.3871087494929903, -585.3585139381839),
+    (41, "ok", 7243, 0, 272, 13.515677165351574, -3.4926659088581067, 5.176062909971308, -1331.267830029983),
+    (49, "ok", 5290, 0, 279, 13.867668304756132, 0.7500000000000002, -1.3503105743737025, 89.79513534787998),
+    (50, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+    (60, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+    (68, "ok", 5290, 0, 286, 14.207994530366516, 3.572208184780461, -2.75, 266.9495357700939),
+    (80, "ok", 9322, 0, 183, 9.099901102520098, -2.8432112396657447, 2.75, -64.82034171099872),
+    (81, "ok", 5290, 0, 288, 14.307284380345541, -1.726638526488758, 0.7742636973923402, -117.74859805509412),
+    (82, "ok", 3484, 0, 120, 5.941590215612546, -3.1018543711095705, 2.75, -191.80156137134728),
+    (87, "ok", 3484, 0, 137, 6.760444248587507, 3.797812086328469, -4.956122308763949, 654.3283049069084),
+    (101, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+    (118, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+    (161, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+    (167, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+    (182, "ok", 16951, 5, 153, 7.581945436471862, 6.111319590026022, 2.5086516300448825, 1050.970449946879),
+    (192, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+    (197, "ok", 25537, 29, 250, 12.418734695220081, 2.0498428801202193, 0.24754872841854614, 1029.7329901511573),
+    (213, "timeout", 29830, 41, 0, 0.0, 0.0, 0.0, 0.0),
+]
+
+
+@pytest.mark.parametrize("i,reason,work,expansions,n,t_end,x_end,y_end,x_sum", RECORDED)
+def test_same_plans_as_recorded(i, reason, work, expansions, n, t_end, x_end, y_end, x_sum) -> None:
+    """The search finds the plans it found before the proof and the vectorisation (same counted work, same
+    trajectory within 1e-9 m), and the cases it could not solve still end with the same budget spent."""
+    _, cases = oracle_cases()
+    which, kind, case = cases[i]
+    assert which == "bench"
+    res = oracle_results()[i]
+    assert (res.reason, res.work, res.expansions) == (reason, work, expansions)
+    if res.ok:
+        tr = res.trajectory
+        assert len(tr) == n
+        np.testing.assert_allclose([tr.t[-1], tr.x[-1], tr.y[-1], tr.x.sum()], [t_end, x_end, y_end, x_sum],
+                                   rtol=0, atol=1e-9)
+
+
+def test_proof_goal_beyond_the_road_end() -> None:
+    """On an open road the plan's goal region must lie on the road: a change commanded too close to its end is
+    refused at once."""
+    fr = frame_of("straight")
+    pl = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig())
+    res = pl.plan(ego_state(fr, fr.length - 0.5, 0.0, 0.5), 0.0, 1, [], None, 0.556)
+    assert not res.ok and res.reason == "no path" and res.refuted_by == "goal off road" and res.work == 0
+    res = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig(prove_refusals=False)).plan(
+        ego_state(fr, fr.length - 0.5, 0.0, 0.5), 0.0, 1, [], None, 0.556)
+    assert not res.ok
+
+
+def test_blocked_platoon_is_refused_before_the_search() -> None:
+    fr = frame_of("straight")
+    platoon = [vehicle(fr, s, 1, 0.5, f"p{k}") for k, s in enumerate(np.arange(-4.0, 16.0, 0.6))]
+    res = HybridAStar(Corridor(fr, W, 2), PARAMS, PlannerConfig()).plan(ego_state(fr, 5.0, 0.0, 0.5), 0.0, 1,
+                                                                        platoon, None, 0.556)
+    assert not res.ok and res.reason == Refusal.NO_PATH and res.refuted_by == "target lane gap"
+    assert res.work == 0 and res.expansions == 0 and res.shots == 0
+
+
+def test_counted_work_is_deterministic_and_independent_of_the_clock(monkeypatch) -> None:
+    """Same request, same result and same counted work, also when the clock runs 50 ms per reading (a loaded
+    machine): a proven refusal, a search that spends its budget, a plan found after expansions."""
+    _, cases = oracle_cases()
+    pls, search = oracle_planners(), oracle_planners(False)
+    blocked = next(i for i, (_, _, c) in enumerate(cases) if c["blocked"])
+    expanded = next(i for i, r in enumerate(oracle_results()) if r.ok and r.expansions > 0)
+    timeout = next(i for i, r in enumerate(oracle_results()) if r.reason == "timeout")
+
+    def signature(pl: HybridAStar, i: int) -> tuple:
+        r = plan_case(pl, cases[i][2])
+        traj = None if r.trajectory is None else r.trajectory.states().tobytes()
+        return r.ok, str(r.reason), r.refuted_by, r.work, r.expansions, r.shots, traj
+
+    def both(i: int) -> tuple:
+        kind = cases[i][1]
+        return signature(pls[kind], i), signature(search[kind], i)
+
+    runs = [both(i) for i in (blocked, expanded, timeout)]
+    assert [both(i) for i in (blocked, expanded, timeout)] == runs
+    clock = iter(np.arange(0.0, 1e6, 0.05))
+    monkeypatch.setattr(hybrid_astar.time, "perf_counter", lambda: float(next(clock)))
+    assert [both(i) for i in (blocked, expanded, timeout)] == runs
+    (proof, searched), (found, found_again), (spent, spent_again) = runs
+    assert proof[2] == "target lane gap" and proof[3] == 0 and searched[1] == "timeout" and searched[3] > 0
+    assert found == found_again and found[0] and found[4] > 0
+    assert spent == spent_again and spent[1] == "timeout" and spent[3] <= PlannerConfig().work_budget
+
+
+def test_obstacle_table_vectorised_equals_one_vehicle_at_a_time(monkeypatch) -> None:
+    """The obstacle table built for all vehicles at once is bit for bit the one built vehicle by vehicle."""
+    _, cases = oracle_cases()
+    pls = oracle_planners()
+
+    def tables() -> list:
+        out = []
+        for _, kind, case in cases[::4]:
+            S, _ = pls[kind]._setup(case["start"], 0.0, case["target"], case["obstacles"], case["leader_speed"],
+                                    case["v_des"], case["s_hint"], 0.0)
+            out.append([a.tobytes() for a in S.obs.col] + [S.obs.hx.tobytes(), S.obs.reach.tobytes()])
+        return out
+
+    fast = tables()
+
+    def one_by_one(self, obs, times, tg, t0, x0, y0, s0, v_hi, reach_extra, t_end):
+        tracks = [self._track(ob, tg, t0, x0, y0, s0, v_hi, reach_extra, t_end) for ob in obs]
+        sel = [i for i, tr in enumerate(tracks) if tr is not None]
+        if not sel:
+            return [], np.zeros((0, len(tg)))
+        return sel, np.concatenate([np.stack([tracks[i][j] for i in sel]) for j in range(5)])
+
+    monkeypatch.setattr(HybridAStar, "_tracks_along", one_by_one)
+    assert tables() == fast

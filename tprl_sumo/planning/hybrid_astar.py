@@ -53,6 +53,18 @@ Integration contract
       feed-forward atan(wheelbase * kappa)); A*-prefixed plans have curvature steps between primitives.
     - ok=False (reason 'no lane on that side', 'off road', 'unsafe', 'no path', 'timeout'): keep the lane.
 
+Refusals proven before the search
+    A blocked target lane would otherwise cost the whole work budget. Before searching, `_goal_gaps` tests a
+    necessary condition of every plan the search can accept: its last sample lies in the goal region on the
+    target lane centre, where the gap rules apply to every vehicle of the target lane, so at some time of the
+    horizon that lane must leave the ego's body a gap of at least its length + front_min_gap + rear_min_gap
+    (+ the rear time gap) at a route position the ego can have reached by then (at most max(v_hi, v0) x time
+    of path, in route s at most that plus the projection's jumps on the inner side of bends). When no such
+    window exists the plan is refused at once as 'no path' with `refuted_by` = 'target lane gap' (or 'goal off
+    road' when the goal region lies beyond an open road's end) and no work spent. The condition only uses the
+    obstacle table the search checks against and bounds of what the search's own checks require, so it never
+    refuses a request the search could solve (`prove_refusals=False` turns it off).
+
 Units: metres, seconds, radians; times are absolute simulation times.
 """
 
@@ -85,13 +97,52 @@ FloatArray = NDArray[np.float64]
 _TWO_PI = 2.0 * math.pi
 
 
-def _gather(a: np.ndarray, idx: tuple[np.ndarray, ...]) -> np.ndarray:
+def _gather(a: np.ndarray, idx: tuple[np.ndarray, ...], shape: tuple[int, ...] | None = None) -> np.ndarray:
     """a[idx] for an `a` that is broadcastable to the indexed shape (its size-1 axes are indexed with 0); extra
-    trailing axes of `a` are kept. `idx` are equal-length index arrays (e.g. from np.nonzero)."""
+    trailing axes of `a` are kept. `idx` are equal-length index arrays (e.g. from np.nonzero) into an array of
+    leading shape `shape` (when given and `a` has it, a plain a[idx])."""
+    if shape is not None and a.shape[:len(idx)] == shape[:len(idx)]:
+        return a[idx]
     zero = np.zeros_like(idx[0])
     pad = max(len(idx) - a.ndim, 0)
     sel = tuple(zero if a.shape[d - pad] == 1 else i for d, i in enumerate(idx) if d >= pad and d - pad < a.ndim)
     return a[sel]
+
+
+def _same_profile(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    """Speed profiles that agree in every field: both non-finite, or both finite and within 1e-3."""
+    for x, y in zip(a, b):
+        if x == y:
+            continue
+        fx, fy = math.isfinite(x), math.isfinite(y)
+        if fx != fy or (fx and abs(x - y) > 1e-3):
+            return False
+    return True
+
+
+def _unwrap(p: FloatArray, period: float) -> FloatArray:
+    """np.unwrap(p, period=period) of a 1-D array, bit for bit; without a step of half a period or more (the usual
+    case along a plan) that is p with 0.0 added after its first element, which needs no modulo."""
+    if len(p) > 1 and np.abs(np.diff(p)).max() < 0.5 * period:
+        up = p.copy()
+        up[1:] += 0.0
+        return up
+    return np.unwrap(p, period=period)
+
+
+def _interp_rows(x: FloatArray, xp: FloatArray, fp: FloatArray) -> FloatArray:
+    """np.interp(x, xp, fp[i]) for every row i of fp (M, len(xp)) at once, bit for bit: numpy's formula
+    slope * (x - xp[j]) + fp[j] with slope = (fp[j+1] - fp[j]) / (xp[j+1] - xp[j]), fp[j] where x == xp[j] and
+    the end values outside [xp[0], xp[-1]]. xp increasing, len >= 2, no NaN."""
+    n = len(xp)
+    j = np.searchsorted(xp, x, side="right") - 1
+    jc = np.minimum(np.maximum(j, 0), n - 2)
+    xa, xb = xp[jc], xp[jc + 1]
+    fa = fp[:, jc]
+    out = (fp[:, jc + 1] - fa) / (xb - xa) * (x - xa) + fa
+    out = np.where((j >= 0) & (j < n - 1) & (xa == x), fa, out)
+    out = np.where(j < 0, fp[:, :1], out)
+    return np.where(j >= n - 1, fp[:, -1:], out)
 
 
 # ============================================================================================== configuration
@@ -103,10 +154,17 @@ class PlannerConfig:
     """Search budget per plan [checked candidate samples: one sample = one pose of one candidate motion tested
     against the road and the obstacle table]; when the next step would exceed it the plan fails with reason
     'timeout'. Counted, not timed, so that one seed gives one trajectory on a loaded machine too. A median plan
-    uses ~1.8k samples (4 ms); spending all 30k takes ~150 ms here (`tprl bench planner` prints both)."""
+    uses ~1.8k samples (~2.5 ms); spending all 30k takes ~30 ms with a few vehicles around, ~100 ms with thirty
+    (`tprl bench planner` prints both). Blocked target lanes are usually refused before the search
+    (`prove_refusals`), without spending any."""
     time_budget_ms: float | None = None
     """Optional wall-clock cap per plan [ms] on top of the work budget (None: off). With a cap, plans depend on
     the machine's speed and load; use it only where a real-time bound matters more than reproducibility."""
+    prove_refusals: bool = True
+    """Before the search, test necessary conditions of any plan the search could accept (the target lane has a
+    gap at some time of the horizon where the plan could end, see `HybridAStar._goal_gaps`); when one fails the
+    plan is refused at once as 'no path' (`PlanResult.refuted_by` names it) instead of spending the budget.
+    Never changes a plan that the search finds (False: always search, e.g. to exercise the budget)."""
     heading_bins: int = 72
     """Heading bins of the closed set (72 = 5 deg)."""
     xy_cell: float = 0.1
@@ -252,7 +310,8 @@ class PlanResult:
     """Outcome of one plan.
 
     reason: 'ok' | 'no lane on that side' | 'off road' (start footprint outside the road) | 'unsafe' (start state
-    already collides or violates a gap rule) | 'no path' (search space exhausted) | 'timeout' (budget spent).
+    already collides or violates a gap rule) | 'no path' (search space exhausted, or proven before the search:
+    then `refuted_by` names the failed necessary condition and `work` is 0) | 'timeout' (budget spent).
     """
 
     ok: bool
@@ -265,6 +324,7 @@ class PlanResult:
     work: int = 0  #: checked candidate samples spent (what `PlannerConfig.work_budget` counts)
     start_state: np.ndarray | None = None
     t0: float | None = None
+    refuted_by: str = ""  #: the necessary condition that refuted the request before the search ('' otherwise)
 
 
 # ============================================================================================== internals
@@ -272,22 +332,65 @@ class PlanResult:
 class _ObstacleTable:
     """Obstacle poses and route coordinates on a uniform time grid, built once per plan.
 
-    tab (K, 8, n): centre x, y [m], cos, sin of heading, unwrapped route s of the centre [m], speed along the
-    route [m/s], low edge of its lane band [m] (+1e6 for vehicles not driving along the route: no gap rules),
+    col: 8 arrays (K, n): centre x, y [m], cos, sin of heading, unwrapped route s of the centre [m], speed along
+    the route [m/s], low edge of its lane band [m] (+1e6 for vehicles not driving along the route: no gap rules),
     Cartesian speed [m/s].
     """
 
     t0: float
     dt: float
     K: int
-    tab: FloatArray
+    col: list[FloatArray]
     hx: FloatArray  # (n,) half length [m]
     hy: FloatArray  # (n,) half width [m]
     reach: FloatArray  # (n,) centre distance beyond which the bodies cannot touch (before stretching) [m]
+    # pairs of columns stacked (2, K, n) and their row differences (2, K - 1, n), gathered with one `take`:
+    # x, y; cos, sin; s, route speed
+    xy: FloatArray = field(init=False)
+    dxy: FloatArray = field(init=False)
+    cs: FloatArray = field(init=False)
+    dcs: FloatArray = field(init=False)
+    sv: FloatArray = field(init=False)
+    dsv: FloatArray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.xy, self.cs, self.sv = (np.stack(self.col[j:j + 2]) for j in (0, 2, 4))
+        self.dxy, self.dcs, self.dsv = (a[:, 1:] - a[:, :-1] for a in (self.xy, self.cs, self.sv))
 
     @property
     def n(self) -> int:
-        return self.tab.shape[2]
+        return self.col[0].shape[1]
+
+
+@dataclass
+class _GoalGaps:
+    """`HybridAStar._goal_gaps`: where an accepted plan's last sample can put the ego's body centre (route s
+    relative to the start's rear axle: x) in each time bracket k of the obstacle table [t_k, t_k+1].
+
+    lo, hi: the range of x from the goal region [m]; lead: how far the centre's s can be ahead of the rear
+    axle's there [m]; xg, gained: the rear axle's progress grid from its start and the projection jumps up to
+    each grid point [m] (a progress p in (xg[q-1], xg[q]] needs a path >= p - gained[q]); path (K-1,): the
+    longest path of the rear axle by the bracket's end [m]; iv_lo, iv_hi (K-1, m): the forbidden open intervals
+    of x, sorted by start (+inf/-inf: unused); first (K-1,): the lowest x >= lo outside them; free (K-1,): some
+    x in [first, hi] may be reachable by then.
+    """
+
+    lo: float
+    hi: float
+    lead: float
+    xg: np.ndarray
+    gained: np.ndarray
+    path: np.ndarray
+    iv_lo: np.ndarray
+    iv_hi: np.ndarray
+    first: np.ndarray
+    free: np.ndarray
+
+    def need(self, x: float) -> float:
+        """The least path [m] of the rear axle that lets the centre reach x at the end (a lower bound)."""
+        p = x - self.lead
+        q = int(np.clip(np.searchsorted(self.xg, p, side="left"), 1, len(self.xg) - 1))
+        return float(p - self.gained[q])
 
 
 @dataclass
@@ -330,6 +433,8 @@ class HybridAStar:
             same attribute names).
         config: planner settings.
     """
+
+    _SHOT_CHUNKS = (1, 1 << 30)  # candidates of an analytic shot checked per round, cheapest first
 
     def __init__(self, corridor: Corridor, params: VehicleParams | None = None,
                  config: PlannerConfig | None = None) -> None:
@@ -379,6 +484,7 @@ class HybridAStar:
         self._blend_cache: dict[int, FloatArray] = {}
         self._tau_cache: dict[int, FloatArray] = {}
         self._hbin = 2.0 * math.pi / cfg.heading_bins
+        self._jump_cache: FloatArray | None = None
 
     # ------------------------------------------------------------------------------------------ public API
     def plan(
@@ -420,6 +526,36 @@ class HybridAStar:
         if not (0 <= int(target_lane) < cor.n_lanes):
             return PlanResult(False, Refusal.NO_LANE, plan_ms=self._ms(clock0),
                               detail=f"target_lane={target_lane!r}, road has lanes 0..{cor.n_lanes - 1}")
+        S, (x0, y0, psi0, v0, s0, d0) = self._setup(start_state, t0, target_lane, obstacles, leader_speed,
+                                                    desired_speed, s_hint, clock0)
+        # ---- start state checks
+        circ0 = self._circles_world(x0, y0, psi0)  # (C, 2)
+        cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, 0.4, 0.4)
+        if not np.all(cor.inside(cs, cd, self._radius, 0.0)):
+            return PlanResult(False, Refusal.OFF_ROAD, plan_ms=self._ms(clock0),
+                              detail=f"start footprint outside d in [{cor.d_min}, {cor.d_max}] (d={d0:.3f})")
+        ok0 = self._dynamic_ok(S, circ0[None, None], cs[None, None, self._mid],
+                               (cd.min() - self._radius) * np.ones((1, 1)), (cd.max() + self._radius) * np.ones((1, 1)),
+                               np.full((1, 1), t0), np.full((1, 1), v0))
+        if not bool(ok0[0]):
+            return PlanResult(False, Refusal.UNSAFE, plan_ms=self._ms(clock0),
+                              detail="start state collides with or is too close to another vehicle")
+        # ---- necessary conditions: a refusal proven before the search (no work spent)
+        if cfg.prove_refusals:
+            proof = self._refutation(S, int(target_lane), v0)
+            if proof is not None:
+                return PlanResult(False, Refusal.NO_PATH, plan_ms=self._ms(clock0), detail=proof[1],
+                                  refuted_by=proof[0])
+        # ---- search
+        res = self._search(S, x0, y0, psi0, v0, s0, d0, clock0)
+        res.work = S.work  # the start checks above are not counted: only the search spends the budget
+        return res
+
+    def _setup(self, start_state: np.ndarray, t0: float, target_lane: int, obstacles: list[ObstaclePrediction],
+               leader_speed: float | None, desired_speed: float, s_hint: float | None,
+               clock0: float) -> tuple[_Search, tuple[float, ...]]:
+        """The per-plan state: the start's route coordinates, the speeds and the obstacle table."""
+        cfg, cor = self.config, self.corridor
         x0, y0, psi0, v0 = (float(a) for a in np.asarray(start_state, dtype=float)[:4])
         v0 = max(v0, 0.0)
         if s_hint is None:
@@ -438,22 +574,144 @@ class HybridAStar:
                     v_des=v_des, v_hi=v_hi, v_follow=v_follow, t_max=t0 + cfg.horizon,
                     deadline=clock0 + cfg.time_budget_ms * 1e-3 if cfg.time_budget_ms is not None else math.inf,
                     work_budget=cfg.work_budget)
-        # ---- start state checks
-        circ0 = self._circles_world(x0, y0, psi0)  # (C, 2)
-        cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, 0.4, 0.4)
-        if not np.all(cor.inside(cs, cd, self._radius, 0.0)):
-            return PlanResult(False, Refusal.OFF_ROAD, plan_ms=self._ms(clock0),
-                              detail=f"start footprint outside d in [{cor.d_min}, {cor.d_max}] (d={d0:.3f})")
-        ok0 = self._dynamic_ok(S, circ0[None, None], cs[None, None, self._mid],
-                               (cd.min() - self._radius) * np.ones((1, 1)), (cd.max() + self._radius) * np.ones((1, 1)),
-                               np.full((1, 1), t0), np.full((1, 1), v0))
-        if not bool(ok0[0]):
-            return PlanResult(False, Refusal.UNSAFE, plan_ms=self._ms(clock0),
-                              detail="start state collides with or is too close to another vehicle")
-        # ---- search
-        res = self._search(S, x0, y0, psi0, v0, s0, d0, clock0)
-        res.work = S.work  # the start checks above are not counted: only the search spends the budget
-        return res
+        return S, (x0, y0, psi0, v0, s0, d0)
+
+    # ------------------------------------------------------------------------------------------ refutation
+    def _refutation(self, S: _Search, target_lane: int, v0: float) -> tuple[str, str] | None:
+        """(condition, explanation) of a failed necessary condition of every plan the search could accept, or
+        None when all hold (then only the search can tell). Cheap: O(table rows x target-lane vehicles)."""
+        g = self._goal_gaps(S, target_lane, v0)
+        if g is None or g.free.any():
+            return None
+        cfg, s0 = self.config, S.s_start
+        if g.hi < g.lo:
+            return ("goal off road", f"the goal region (route s from {s0 + g.lo:.2f} m) lies beyond the road's end "
+                                     f"({self.corridor.length:.2f} m)")
+        return ("target lane gap",
+                f"lane {target_lane} never has a gap of >= ego length + {cfg.front_min_gap + cfg.rear_min_gap:.2f} m "
+                f"(+ the rear time gap) where the plan could end (body centre at route s {s0 + g.lo:.2f}.."
+                f"{s0 + g.hi:.2f} m, reachable in time) within the {cfg.horizon:g} s horizon")
+
+    def _goal_gaps(self, S: _Search, target_lane: int, v0: float) -> _GoalGaps | None:
+        """Where the last checked sample of an accepted plan can lie, against the target lane's vehicles.
+
+        Every accepted plan ends (its last checked sample: a goal node's last primitive sample or a shot's last
+        point, at a time t_f in (t0, t0 + horizon]) with the rear axle in the goal region (the start's route s +
+        [goal_s_min, goal_s_max]) on the target lane centre (|d - d_goal| <= goal_d_tol, heading error <=
+        goal_heading_tol). There the footprint's lateral band overlaps the target lane's band (by ~0.2 m), so
+        `_dynamic_ok` applies the gap rules to every vehicle in that band (row k of the table in the time bracket
+        [t_k, t_k+1]): a vehicle ahead needs a bumper gap >= front_min_gap (the time-gap and closing terms only
+        add), one behind >= rear_min_gap + rear_time_gap * v_other (v_other >= the smaller of its two bracketing
+        table speeds; the closing term only adds). So each vehicle forbids an open interval of the route s of the
+        ego's body centre (the planner's gap s), in a whole bracket at least the intersection of its intervals at
+        the bracket's two ends (the vehicle's s is linear in between).
+
+        Where the centre can be at the end: (a) within [-0.1, 2.5 x rear-axle-to-centre + 0.1] m (`lead`) of the
+        rear axle's route s (heading aligned with the lane; 2.5: the planner's largest lane-curvature projection
+        ratio), the rear axle within 0.1 m of the goal region (the shots' smoothed reference) and, on an open
+        road, not beyond its end; (b) the rear axle reachable by t_f: its path is at most v_max (t_f - t0) long
+        (every primitive and shot is timed by arc length / mean speed, and no speed exceeds
+        v_max = max(v_hi, v0, min_speed)), and a point's projected route s advances by at most its path length
+        plus, at every polyline vertex it passes, the jump 2 d tan(|turn| / 2) of the nearest-segment
+        projection on the inner side at a distance d <= the road's edge minus the circle radius (`_jump_cum`).
+        If in no bracket a point of the range that is reachable by the bracket's end escapes the forbidden
+        intervals, no plan the search could accept exists.
+
+        None when the test does not apply (target lane = start lane; a loop too short for it).
+        """
+        cfg, cor, ob = self.config, self.corridor, S.obs
+        if target_lane == S.start_lane:
+            return None
+        n_br = ob.K - 1
+        lo = cfg.goal_s_min - 0.1 - 0.1
+        hi = cfg.goal_s_max + 0.1 + 2.5 * self._centre_lon + 0.1
+        if not cor.closed:
+            hi = min(hi, cor.length - S.s_start)
+            lo = max(lo, -S.s_start)
+        lead = 2.5 * self._centre_lon + 0.1
+        path = max(S.v_hi, v0, cfg.min_speed) * ob.dt * np.arange(1, n_br + 1) + 0.05  # (K-1,) [m]
+        if hi < lo:
+            none = np.zeros((n_br, 0))
+            return _GoalGaps(lo, hi, lead, np.zeros(1), np.zeros(1), path, none, none, np.full(n_br, np.inf),
+                             np.zeros(n_br, dtype=bool))
+        # (b) the rear axle's progress p [m] from the start needs a path of at least need(p): on the grid of polyline
+        # vertices j (at j * ds), for p in (xg[q-1], xg[q]]: p - gained[q], gained[q] = the jumps of the vertices
+        # i0 - 1 .. j + 1 (one more on either side than passed: a jump lands d tan(turn / 2) off its vertex)
+        jc = self._jump_cum()
+        n_v = len(jc) - 1
+        i0 = int(math.floor(S.s_start / cor.ds))
+        n_grid = int(math.ceil((hi - lead + 0.2) / cor.ds)) + 2
+        if cor.closed and i0 + n_grid + 2 > n_v:
+            return None  # a loop shorter than the range (the jump table covers two laps)
+        j = i0 + np.arange(max(n_grid, 2))
+        xg = j * cor.ds - S.s_start  # xg[0] <= 0
+        gained = jc[np.minimum(j + 2, n_v)] - jc[max(i0 - 1, 0)]
+        # the least path that reaches any progress beyond xg[q - 1]: suffix minimum of the cells' left ends
+        left = xg[:-1] - gained[1:]  # cell q = 1.. : infimum of need over (xg[q-1], xg[q]]
+        suffix = np.minimum.accumulate(left[::-1])[::-1]
+        # (a) against the target lane's vehicles, per bracket
+        if ob.n:
+            tgt_blo = (target_lane - 0.5) * cor.lane_width
+            band = np.abs(ob.col[6][:-1] - tgt_blo) < 1e-6  # (K-1, n) in the target band at the bracket's row k
+        if not ob.n or not band.any():
+            iv_lo = iv_hi = np.zeros((n_br, 0))
+            first = np.full(n_br, lo)
+        else:
+            s_k, step = ob.col[4][:-1], ob.dsv[0]
+            if cor.closed:  # the vehicle's s relative to the start's, shortest on the loop, at row k
+                rel_k = np.mod(s_k - S.s_start + 0.5 * cor.length, cor.length) - 0.5 * cor.length
+            else:
+                rel_k = s_k - S.s_start
+            rel_k1 = rel_k + step
+            half = 0.5 * self.params.length + ob.hx[None, :]
+            v_low = np.minimum(ob.col[5][:-1], ob.col[5][1:])
+            behind = np.maximum(half + cfg.rear_min_gap + cfg.rear_time_gap * v_low, 0.0)  # needed if the ego leads
+            ahead = half + cfg.front_min_gap  # needed if the vehicle leads
+            if cor.closed:
+                # gap() is the shortest signed distance: one interval per vehicle holds while it cannot wrap
+                # around the loop into the range from the other side
+                wrap = np.maximum(ahead, behind) + np.abs(step) >= 0.5 * cor.length - max(abs(lo), abs(hi))
+                if np.any(band & wrap):
+                    return None
+            # the centre x (relative s) is forbidden where -behind < rel - x < ahead, i.e. x in (rel - ahead,
+            # rel + behind), during the whole bracket: (max(rel) - ahead, min(rel) + behind), shrunk by 1e-6 m
+            iv_lo = np.where(band, np.maximum(rel_k, rel_k1) - ahead + 1e-6, np.inf)
+            iv_hi = np.where(band, np.minimum(rel_k, rel_k1) + behind - 1e-6, -np.inf)
+            order = np.argsort(iv_lo, axis=1)
+            iv_lo = np.take_along_axis(iv_lo, order, axis=1)
+            iv_hi = np.take_along_axis(iv_hi, order, axis=1)
+            # covered from lo up to the running maximum of the upper ends; the first uncovered point is where the
+            # next interval starts at or beyond it (touching counts as uncovered: the intervals are open)
+            cover = np.maximum.accumulate(np.concatenate([np.full((n_br, 1), lo), iv_hi], axis=1), axis=1)
+            starts = np.concatenate([iv_lo, np.full((n_br, 1), np.inf)], axis=1)
+            at = np.argmax(starts >= cover, axis=1)
+            first = cover[np.arange(n_br), at]
+        # the least path to a rear-axle progress that lets the centre reach the first uncovered point (or beyond)
+        xf = first - lead
+        q = np.clip(np.searchsorted(xg, xf, side="left"), 1, len(xg) - 1)
+        need = np.minimum(xf - gained[q], np.append(suffix, np.inf)[q])
+        free = (first <= hi) & (need <= path)
+        return _GoalGaps(lo, hi, lead, xg, gained, path, iv_lo, iv_hi, first, free)
+
+    def _jump_cum(self) -> FloatArray:
+        """Cumulative projection jumps [m] over the corridor's polyline vertices (vertex i at s = i * ds): entry i
+        sums the vertices before i. On a loop it covers two laps (2 n + 1 entries). Cached per planner."""
+        jc = self._jump_cache
+        if jc is None:
+            cor = self.corridor
+            u = cor._u
+            if cor.closed:
+                prev = np.roll(u, 1, axis=0)
+            else:
+                prev = np.vstack([u[:1], u[:-1]])  # no turn at the first vertex
+            turn = np.arctan2(prev[:, 0] * u[:, 1] - prev[:, 1] * u[:, 0], np.sum(prev * u, axis=1))
+            # the rear axle stays within 2 mm of the rear circle's centre, whose circle is inside the road
+            inner = np.where(turn > 0, cor.d_max - self._radius, -(cor.d_min + self._radius)) + 0.01
+            jump = 2.0 * np.abs(np.tan(0.5 * turn)) * np.maximum(inner, 0.0) + 1e-9
+            if cor.closed:
+                jump = np.concatenate([jump, jump])
+            jc = self._jump_cache = np.concatenate([[0.0], np.cumsum(jump)])
+        return jc
 
     # ------------------------------------------------------------------------------------------ helpers
     @property
@@ -481,55 +739,50 @@ class HybridAStar:
         tg = t0 + dt * np.arange(K)
         reach_extra = self.params.length + 2.5  # ego front + obstacle half diagonal + largest gap rule [m]
         t_end = t0 + cfg.horizon
-        xs, ys, ps, ss, ds, al, hx, hy = [], [], [], [], [], [], [], []
-        for ob in obstacles:
-            n_raw = len(ob.times)
-            # cheap reject on the raw samples (+ the distance it may cover between / after them)
-            if n_raw > 1:
-                step = np.hypot(*np.diff(ob.xy, axis=0).T)
-                slack = float(step.max()) + float(np.hypot(*ob._vel_end)) * max(t_end - ob.times[-1], 0.0)
+        # predictions along the route on one shared time grid (predict_along_frame's) are resampled all at once,
+        # with the same arithmetic as one at a time (np.interp's formula, see _interp_rows); others one by one
+        groups: dict[tuple, list[int]] = {}
+        single: list[int] = []
+        for i, ob in enumerate(obstacles):
+            if ob.s is not None and len(ob.times) > 1:
+                groups.setdefault((len(ob.times), float(ob.times[0]), float(ob.times[-1])), []).append(i)
             else:
-                slack = 0.0
-            if float(np.hypot(ob.xy[:, 0] - x0, ob.xy[:, 1] - y0).min()) - slack > v_hi * cfg.horizon + reach_extra:
-                continue
-            if ob.s is not None and n_raw > 1:
-                # along the route: relevant only if it comes near the ego's reachable s interval at some time
-                slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
-                tt = np.append(ob.times, max(t_end, ob.times[-1]))
-                sr = np.append(ob.s, ob.s[-1] + slope * max(t_end - ob.times[-1], 0.0))
-                keep_t = (tt >= t0 - 1.0) & (tt <= t_end + 1.0)
-                rel = np.asarray(cor.gap(s0, sr[keep_t]))
-                ahead = np.minimum(v_hi * np.maximum(tt[keep_t] - t0, 0.0), cfg.goal_s_max) + reach_extra
-                max_jump = float(np.abs(np.diff(sr)).max())
-                if not np.any((rel > -reach_extra - max_jump) & (rel < ahead + max_jump)):
-                    continue
-            xy, psi = ob.pose_at(tg)
-            if ob.s is not None and n_raw > 1:
-                slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
-                s_raw = np.interp(tg, ob.times, ob.s) + slope * np.maximum(tg - ob.times[-1], 0.0)
-                assert ob.d is not None  # given with s (ObstaclePrediction checks both)
-                d_g = np.interp(tg, ob.times, ob.d)
-                aligned = True
-            else:
-                s_raw, d_g, aligned_arr = self._project_track(xy, psi, s0)
-                aligned = bool(aligned_arr[0])
-            xs.append(xy[:, 0])
-            ys.append(xy[:, 1])
-            ps.append(psi)
-            ss.append(s_raw)
-            ds.append(d_g)
-            al.append(aligned)
-            hx.append(0.5 * ob.length)
-            hy.append(0.5 * ob.width)
+                single.append(i)
+        grouped: list[tuple[list[int], FloatArray]] = []
+        for members in groups.values():
+            times = obstacles[members[0]].times
+            same = [i for i in members if np.array_equal(obstacles[i].times, times)]
+            single += [i for i in members if i not in same]
+            sel, rows = self._tracks_along([obstacles[i] for i in same], times, tg, t0, x0, y0, s0, v_hi,
+                                           reach_extra, t_end)
+            grouped.append(([same[q] for q in sel], rows))
+        if not single and len(grouped) == 1:  # the usual case: the columns straight from the group's rows
+            kept_ids, rows = grouped[0]
+            m = len(kept_ids)
+            cols5 = [np.ascontiguousarray(rows[j * m:(j + 1) * m].T) for j in range(5)]  # (K, m) each
+            al = [True] * m
+            hx = [0.5 * obstacles[i].length for i in kept_ids]
+            hy = [0.5 * obstacles[i].width for i in kept_ids]
+        else:
+            tracks: list[tuple | None] = [None] * len(obstacles)
+            for i in single:
+                tracks[i] = self._track(obstacles[i], tg, t0, x0, y0, s0, v_hi, reach_extra, t_end)
+            for kept_ids, rows in grouped:
+                m = len(kept_ids)
+                for r, i in enumerate(kept_ids):
+                    tracks[i] = (*(rows[j * m + r] for j in range(5)), True, 0.5 * obstacles[i].length,
+                                 0.5 * obstacles[i].width)
+            kept = [tr for tr in tracks if tr is not None]
+            m = len(kept)
+            cols5 = [np.stack([tr[j] for tr in kept], axis=1) if kept else np.zeros((K, 0)) for j in range(5)]
+            al = [tr[5] for tr in kept]
+            hx = [tr[6] for tr in kept]
+            hy = [tr[7] for tr in kept]
         hxa, hya = np.asarray(hx), np.asarray(hy)
         ego_r = abs(self._circ_lon[-1] - self._centre_lon) + self._radius + cfg.safety_margin
-        if not xs:
-            return _ObstacleTable(t0, dt, K, np.zeros((K, 8, 0)), hxa, hya, np.zeros(0))
-        x = np.stack(xs, axis=1)  # (K, n)
-        y = np.stack(ys, axis=1)
-        psi = np.stack(ps, axis=1)
-        s_raw = np.stack(ss, axis=1)
-        d_g = np.stack(ds, axis=1)
+        if not m:
+            return _ObstacleTable(t0, dt, K, [np.zeros((K, 0)) for _ in range(8)], hxa, hya, np.zeros(0))
+        x, y, psi, s_raw, d_g = cols5  # (K, n)
         if cor.closed:  # unwrap s along time (period = lap length)
             jump = np.diff(s_raw, axis=0)
             jump -= cor.length * np.round(jump / cor.length)
@@ -544,9 +797,81 @@ class HybridAStar:
         along = np.asarray(al)[None, :] & (head_err < 0.8) & (d_g > cor.d_min - 0.2) & (d_g < cor.d_max + 0.2)
         lane = np.minimum(np.maximum(np.floor(d_g * (1.0 / cor.lane_width) + 0.5), 0.0), cor.n_lanes - 1)
         blo = np.where(along, lane * cor.lane_width - 0.5 * cor.lane_width, 1e6)
-        tab = np.ascontiguousarray(np.stack([x, y, np.cos(psi), np.sin(psi), s_un, v_g, blo, speed], axis=1))
+        col = [np.ascontiguousarray(a) for a in (x, y, np.cos(psi), np.sin(psi), s_un, v_g, blo, speed)]
         # bodies cannot touch beyond: ego centre-to-farthest-circle + radius + margin + obstacle half diagonal
-        return _ObstacleTable(t0, dt, K, tab, hxa, hya, ego_r + np.hypot(hxa, hya) + 1e-3)
+        return _ObstacleTable(t0, dt, K, col, hxa, hya, ego_r + np.hypot(hxa, hya) + 1e-3)
+
+    def _track(self, ob: ObstaclePrediction, tg: np.ndarray, t0: float, x0: float, y0: float, s0: float,
+               v_hi: float, reach_extra: float, t_end: float) -> tuple | None:
+        """One vehicle's table columns (x, y, psi, s, d on the grid `tg`, aligned, half length, half width), or None
+        when the ego cannot reach it."""
+        cfg, cor = self.config, self.corridor
+        n_raw = len(ob.times)
+        # cheap reject on the raw samples (+ the distance it may cover between / after them)
+        if n_raw > 1:
+            step = np.hypot(*np.diff(ob.xy, axis=0).T)
+            slack = float(step.max()) + float(np.hypot(*ob._vel_end)) * max(t_end - ob.times[-1], 0.0)
+        else:
+            slack = 0.0
+        if float(np.hypot(ob.xy[:, 0] - x0, ob.xy[:, 1] - y0).min()) - slack > v_hi * cfg.horizon + reach_extra:
+            return None
+        if ob.s is not None and n_raw > 1:
+            # along the route: relevant only if it comes near the ego's reachable s interval at some time
+            slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
+            tt = np.append(ob.times, max(t_end, ob.times[-1]))
+            sr = np.append(ob.s, ob.s[-1] + slope * max(t_end - ob.times[-1], 0.0))
+            keep_t = (tt >= t0 - 1.0) & (tt <= t_end + 1.0)
+            rel = np.asarray(cor.gap(s0, sr[keep_t]))
+            ahead = np.minimum(v_hi * np.maximum(tt[keep_t] - t0, 0.0), cfg.goal_s_max) + reach_extra
+            max_jump = float(np.abs(np.diff(sr)).max())
+            if not np.any((rel > -reach_extra - max_jump) & (rel < ahead + max_jump)):
+                return None
+        xy, psi = ob.pose_at(tg)
+        if ob.s is not None and n_raw > 1:
+            slope = (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2])
+            s_raw = np.interp(tg, ob.times, ob.s) + slope * np.maximum(tg - ob.times[-1], 0.0)
+            assert ob.d is not None  # given with s (ObstaclePrediction checks both)
+            d_g = np.interp(tg, ob.times, ob.d)
+            aligned = True
+        else:
+            s_raw, d_g, aligned_arr = self._project_track(xy, psi, s0)
+            aligned = bool(aligned_arr[0])
+        return xy[:, 0], xy[:, 1], psi, s_raw, d_g, aligned, 0.5 * ob.length, 0.5 * ob.width
+
+    def _tracks_along(self, obs: list[ObstaclePrediction], times: np.ndarray, tg: np.ndarray, t0: float, x0: float,
+                      y0: float, s0: float, v_hi: float, reach_extra: float,
+                      t_end: float) -> tuple[list[int], FloatArray]:
+        """`_track` of vehicles that all have route coordinates and the same prediction times (>= 2), vectorised
+        over the vehicles with the same arithmetic element by element: the indices of the kept ones (m) and their
+        x, y, psi, s, d on the grid `tg`, stacked by quantity (5 m, K)."""
+        cfg, cor = self.config, self.corridor
+        xy = np.stack([ob.xy for ob in obs])  # (M, T, 2)
+        s_p = np.stack([ob.s for ob in obs])  # type: ignore[misc]  # (M, T); s and d are set for these
+        tail = max(t_end - times[-1], 0.0)
+        vel = np.stack([ob._vel_end for ob in obs])
+        dxy = np.diff(xy, axis=1)
+        slack = np.hypot(dxy[..., 0], dxy[..., 1]).max(axis=1) + np.hypot(vel[:, 0], vel[:, 1]) * tail
+        near = np.hypot(xy[..., 0] - x0, xy[..., 1] - y0).min(axis=1) - slack <= v_hi * cfg.horizon + reach_extra
+        slope = (s_p[:, -1] - s_p[:, -2]) / (times[-1] - times[-2])  # (M,)
+        tt = np.append(times, max(t_end, times[-1]))
+        sr = np.concatenate([s_p, (s_p[:, -1] + slope * tail)[:, None]], axis=1)
+        keep_t = (tt >= t0 - 1.0) & (tt <= t_end + 1.0)
+        rel = np.asarray(cor.gap(s0, sr[:, keep_t]))
+        ahead = np.minimum(v_hi * np.maximum(tt[keep_t] - t0, 0.0), cfg.goal_s_max) + reach_extra
+        max_jump = np.abs(np.diff(sr, axis=1)).max(axis=1)[:, None]
+        near &= np.any((rel > -reach_extra - max_jump) & (rel < ahead + max_jump), axis=1)
+        sel = np.flatnonzero(near)
+        if not len(sel):
+            return [], np.zeros((0, len(tg)))
+        late = np.maximum(tg - times[-1], 0.0)
+        m = len(sel)
+        rows = _interp_rows(tg, times, np.concatenate([
+            xy[sel, :, 0], xy[sel, :, 1], np.stack([obs[i]._psi_un for i in sel]), s_p[sel],
+            np.stack([obs[i].d for i in sel])]))  # type: ignore[misc]  # (5 m, K)
+        rows[:m] += vel[sel, 0:1] * late
+        rows[m:2 * m] += vel[sel, 1:2] * late
+        rows[3 * m:4 * m] += slope[sel, None] * late
+        return sel.tolist(), rows
 
     def _project_track(self, xy: FloatArray, psi: FloatArray, s_ego: float) -> tuple[FloatArray, FloatArray,
                                                                                      np.ndarray]:
@@ -596,17 +921,16 @@ class HybridAStar:
         (sample, obstacle) pairs that pass a cheap distance / lane-band filter are evaluated in detail.
         """
         ob = S.obs
-        lead = np.broadcast_shapes(circ.shape[:-3], cs.shape[:-1], times.shape[:-1])
         if ob.n == 0:
-            return np.ones(lead, dtype=bool)
+            return np.ones(np.broadcast_shapes(circ.shape[:-3], cs.shape[:-1], times.shape[:-1]), dtype=bool)
         cfg, cor = self.config, self.corridor
+        col = ob.col
         f = (times - ob.t0) * (1.0 / ob.dt)
         k = np.minimum(f.astype(np.int64), ob.K - 2)
         w = (f - k)[..., None]
-        a0 = ob.tab.take(k, axis=0)  # (..., m, 8, n)
-        da = ob.tab.take(k + 1, axis=0) - a0
-        ox = a0[..., 0, :] + da[..., 0, :] * w
-        oy = a0[..., 1, :] + da[..., 1, :] * w
+        # table rows k and k + 1 interpolated by w: row k + (row k+1 - row k) * w, per column (..., m, n)
+        oxy = ob.xy.take(k, axis=1) + ob.dxy.take(k, axis=1) * w
+        ox, oy = oxy[0], oxy[1]
         # half the time between this sample and its neighbours [s]
         if times.shape[-1] > 1:
             gap_t = np.diff(times, axis=-1)
@@ -614,7 +938,7 @@ class HybridAStar:
                                        np.concatenate([gap_t, gap_t[..., -1:]], axis=-1))
         else:
             half_dt = np.full(times.shape, 0.05)
-        stretch = a0[..., 7, :] * half_dt[..., None]  # (..., m, n)
+        stretch = col[7].take(k, axis=0) * half_dt[..., None]  # (..., m, n)
         mid = circ[..., self._mid, :]
         ddx = mid[..., 0][..., None] - ox
         ddy = mid[..., 1][..., None] - oy
@@ -622,52 +946,48 @@ class HybridAStar:
         near = ddx * ddx + ddy * ddy < reach * reach  # (..., m, n) full shape
         full = near.shape
         bad = np.zeros(full[:-1], dtype=bool)
-        # --- covering circles vs oriented, motion-stretched boxes, for the near pairs only
-        if near.any():
-            idx = np.nonzero(near)
-            ii = idx[:-1]
-            o = idx[-1]
-            cx = _gather(circ[..., 0], ii)  # (P, C)
-            cy = _gather(circ[..., 1], ii)
-            px = _gather(ox, idx)[:, None]
-            py = _gather(oy, idx)[:, None]
-            ka, wa = _gather(k, ii), _gather(w[..., 0], ii)
-            c0 = ob.tab[ka, 2, o]
-            s0 = ob.tab[ka, 3, o]
-            pc = (c0 + (ob.tab[ka + 1, 2, o] - c0) * wa)[:, None]
-            ps = (s0 + (ob.tab[ka + 1, 3, o] - s0) * wa)[:, None]
-            dx = cx - px
-            dy = cy - py
-            qx = np.abs(dx * pc + dy * ps) - (ob.hx[o] + _gather(stretch, idx))[:, None]
-            qy = np.abs(dy * pc - dx * ps) - ob.hy[o][:, None]
-            sd = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
-            hit = (sd < self._radius + cfg.safety_margin).any(axis=1)
-            if hit.any():
-                bad[tuple(i[hit] for i in ii)] = True
-        # --- gap rules along the route (only vehicles that drive along it), for lane-band overlaps only
-        blo = a0[..., 6, :]
+        # --- gap rules along the route (only vehicles that drive along it), where the lane bands overlap; evaluated
+        # on the full (..., m, n) shape (elementwise the same arithmetic as on the overlapping pairs only)
+        blo = col[6].take(k, axis=0)
         over = (lo[..., None] < blo + cor.lane_width) & (hi[..., None] > blo)
         if over.any():
-            idx = np.nonzero(np.broadcast_to(over, full))
-            ii = idx[:-1]
-            o = idx[-1]
-            ka, wa = _gather(k, ii), _gather(w[..., 0], ii)
-            s_a = ob.tab[ka, 4, o]
-            v_a = ob.tab[ka, 5, o]
-            o_s = s_a + (ob.tab[ka + 1, 4, o] - s_a) * wa
-            vo = v_a + (ob.tab[ka + 1, 5, o] - v_a) * wa
-            ds = cor.gap(_gather(cs, ii), o_s)
-            ve = _gather(v, ii)
-            half = 0.5 * self.params.length + ob.hx[o]
+            osv = ob.sv.take(k, axis=1) + ob.dsv.take(k, axis=1) * w
+            o_s, vo = osv[0], osv[1]
+            ds = cor.gap(cs[..., None], o_s)
+            ve = v[..., None]
+            half = 0.5 * self.params.length + ob.hx
             cf = np.maximum(ve - vo, 0.0)
             cr = np.maximum(vo - ve, 0.0)
             inv2b = 0.5 / self._decel
             req_f = cfg.front_min_gap + cfg.front_time_gap * ve + cf * cf * inv2b
             req_r = cfg.rear_min_gap + cfg.rear_time_gap * vo + cr * cr * inv2b
-            other_lane = np.abs(_gather(blo, idx) - S.start_blo) > 1e-6
-            viol = np.where(ds >= 0.0, ds - half < req_f, other_lane & (-ds - half < req_r))
-            if viol.any():
-                bad[tuple(i[viol] for i in ii)] = True
+            other_lane = np.abs(blo - S.start_blo) > 1e-6
+            viol = over & np.where(ds >= 0.0, ds - half < req_f, other_lane & (-ds - half < req_r))
+            bad |= viol.any(axis=-1)
+            # a candidate already rejected needs no collision test (its verdict is the same either way)
+            gone = np.asarray(bad.any(axis=-1))
+            if gone.any():
+                near &= ~gone[..., None, None]
+        # --- covering circles vs oriented, motion-stretched boxes, for the near pairs only
+        if near.any():
+            idx = np.nonzero(near)
+            ii = idx[:-1]
+            o = idx[-1]
+            cx = _gather(circ[..., 0], ii, full)  # (P, C)
+            cy = _gather(circ[..., 1], ii, full)
+            px = _gather(ox, idx, full)[:, None]
+            py = _gather(oy, idx, full)[:, None]
+            ka, wa = _gather(k, ii, full), _gather(w[..., 0], ii, full)
+            pcs = (ob.cs[:, ka, o] + ob.dcs[:, ka, o] * wa)[:, :, None]
+            pc, ps = pcs[0], pcs[1]
+            dx = cx - px
+            dy = cy - py
+            qx = np.abs(dx * pc + dy * ps) - (ob.hx[o] + _gather(stretch, idx, full))[:, None]
+            qy = np.abs(dy * pc - dx * ps) - ob.hy[o][:, None]
+            sd = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
+            hit = (sd < self._radius + cfg.safety_margin).any(axis=1)
+            if hit.any():
+                bad[tuple(i[hit] for i in ii)] = True
         # numpy types any(axis=...) as `np.bool | NDArray` (its stubs cannot see the ndim); `bad` is (..., m)
         # with the non-empty leading shape of every call here, so this is an array
         return ~bad.any(axis=-1)  # type: ignore[return-value]
@@ -1060,26 +1380,13 @@ class HybridAStar:
         heading[:, 0] = psi
         heading[:, 1:-1] = 0.5 * (th[:, 1:] + th[:, :-1])
         heading[:, -1] = th[:, -1]
-        # footprint circles (points 1..n-1; point 0 is node i, already checked) and road check
+        # footprint circles (points 1..n-1; point 0 is node i, already checked)
         cpsi, spsi = np.cos(heading[:, 1:, None]), np.sin(heading[:, 1:, None])
         cl = self._circ_lon
         circ = np.stack([pts_x[:, 1:, None] + cpsi * cl, pts_y[:, 1:, None] + spsi * cl], axis=-1)  # (G,n-1,C,2)
         ratio = np.minimum(np.maximum(1.0 / np.maximum(1.0 - rk[:, 1:] * dq[:, 1:], 1e-3), 0.5), 2.5)
         hint = sq[:, 1:, None] + ratio[..., None] * cl
-        cs, cd = cor.project_near(circ[..., 0], circ[..., 1], hint)
-        r = self._radius
-        lo = cd.min(axis=-1) - r  # (G, n-1)
-        hi = cd.max(axis=-1) + r
-        road = (lo.min(axis=1) >= cor.d_min + cfg.road_margin) & (hi.max(axis=1) <= cor.d_max - cfg.road_margin)
-        if not cor.closed:
-            road &= (cs.min(axis=(1, 2)) >= 0.0) & (cs.max(axis=(1, 2)) <= cor.length)
-        if not road.any():
-            return None
-        if not road.all():
-            gj = np.nonzero(road)[0]
-            Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi = (
-                a[gj] for a in (Ls, pts_x, pts_y, dl, kap, sq, dq, heading, circ, cs, lo, hi))
-        arc = np.concatenate([np.zeros((len(Ls), 1)), np.cumsum(dl, axis=1)], axis=1)  # (G, n)
+        arc = np.concatenate([np.zeros((G, 1)), np.cumsum(dl, axis=1)], axis=1)  # (G, n)
         # speed profiles: cruise toward the desired speed, keep, slow to the follow speed (and re-accelerate half
         # way), slow further; with a delay also "wait slowly in the lane, then accelerate while changing"
         inf = math.inf
@@ -1094,28 +1401,63 @@ class HybridAStar:
             profiles += [(dec, vf, delay, 0.0, acc, v_des), (dec, cfg.min_speed, delay, 0.0, acc, v_des)]
         uniq: list[tuple[float, ...]] = []
         for q in profiles:
-            if all(any((math.isfinite(x) != math.isfinite(y)) or (math.isfinite(x) and abs(x - y) > 1e-3)
-                       for x, y in zip(q, e)) for e in uniq):
+            if not any(_same_profile(q, e) for e in uniq):
                 uniq.append(q)
         V, T = self._profiles(v0, uniq, arc)  # (G, P, n)
         T = T + t
-        # selection cost (known before the time-dependent check): length off nominal + relative time lost
-        # against driving the same distance at the desired speed
+        # selection cost (known before the checks): length off nominal + relative time lost against driving the
+        # same distance at the desired speed
         t_ref = arc[:, -1:] / S.v_des  # (G, 1)
         loss = np.maximum(T[..., -1] - t, 0.0) / t_ref - 1.0
         cost = cfg.w_shot_length * np.abs(np.log(Ls / L_nom))[:, None] + cfg.w_shot_speed * loss
-        cost = np.where(T[..., -1] <= S.t_max, cost, np.inf)
-        if not np.isfinite(cost).any():
+        cost = np.where(T[..., -1] <= S.t_max, cost, np.inf).ravel()
+        # the result is the cheapest candidate (length, profile) that stays on the road and passes the
+        # time-dependent checks (first in row-major order among equal costs). Candidates are checked in that order
+        # in growing chunks, so a cheap acceptable one ends the shot early; a candidate's verdict does not depend
+        # on the others checked with it, so the winner is the one checking all of them at once would pick.
+        n_fin = int(np.count_nonzero(np.isfinite(cost)))
+        if n_fin == 0:
             return None
-        ok = self._dynamic_ok(S, circ[:, None], cs[:, None, :, self._mid], lo[:, None], hi[:, None],
-                              T[..., 1:], V[..., 1:])
-        cost = np.where(ok, cost, np.inf)
-        if not np.isfinite(cost).any():
-            return None
-        a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
-        kap_pts = np.concatenate([[kn], kap[a], [0.0]])
-        return {"x": pts_x[a], "y": pts_y[a], "psi": heading[a], "v": V[a, b], "t": T[a, b],
-                "kappa": kap_pts, "s": cor.wrap(sq[a]), "d": dq[a]}
+        order = np.argsort(cost, kind="stable")[:n_fin]
+        P = V.shape[1]
+        road = np.zeros(G, dtype=np.int8)  # per length: 0 not projected yet, 1 on the road, -1 off it
+        cs = np.empty(circ.shape[:-1])
+        lo = np.empty((G, n - 1))
+        hi = np.empty((G, n - 1))
+        r = self._radius
+        pos = 0
+        for size in self._SHOT_CHUNKS:
+            cand = order[pos:pos + size]
+            pos += len(cand)
+            if not len(cand):
+                break
+            rows = cand // P
+            new = np.unique(rows[road[rows] == 0])
+            if len(new):
+                cs_n, cd_n = cor.project_near(circ[new, ..., 0], circ[new, ..., 1], hint[new])
+                lo_n = cd_n.min(axis=-1) - r  # (g, n-1)
+                hi_n = cd_n.max(axis=-1) + r
+                on = ((lo_n.min(axis=1) >= cor.d_min + cfg.road_margin)
+                      & (hi_n.max(axis=1) <= cor.d_max - cfg.road_margin))
+                if not cor.closed:
+                    on &= (cs_n.min(axis=(1, 2)) >= 0.0) & (cs_n.max(axis=(1, 2)) <= cor.length)
+                road[new] = np.where(on, 1, -1)
+                cs[new], lo[new], hi[new] = cs_n, lo_n, hi_n
+            keep = road[rows] == 1
+            if not keep.all():
+                cand, rows = cand[keep], rows[keep]
+                if not len(cand):
+                    continue
+            prof = cand % P
+            ok = self._dynamic_ok(S, circ[rows], cs[rows, :, self._mid], lo[rows], hi[rows], T[rows, prof, 1:],
+                                  V[rows, prof, 1:])
+            hit = np.flatnonzero(ok)
+            if len(hit):
+                a, b = int(rows[hit[0]]), int(prof[hit[0]])
+                kap_pts = np.concatenate([[kn], kap[a], [0.0]])
+                return {"x": pts_x[a], "y": pts_y[a], "psi": heading[a], "v": V[a, b], "t": T[a, b],
+                        "kappa": kap_pts, "s": cor.wrap(sq[a]), "d": dq[a]}
+        return None
 
     # ------------------------------------------------------------------------------------------ output
     def _reconstruct(self, S: _Search, i: int, shot: dict | None) -> Trajectory:
@@ -1159,12 +1501,13 @@ class HybridAStar:
         arr = {k: np.concatenate(v) for k, v in cols.items()}
         t_raw = arr["t"]
         keep = np.concatenate([[True], np.diff(t_raw) > 1e-9])
-        arr = {k: v[keep] for k, v in arr.items()}
-        t_raw = arr["t"]
+        if not keep.all():
+            arr = {k: v[keep] for k, v in arr.items()}
+            t_raw = arr["t"]
         t_out = np.arange(t_raw[0], t_raw[-1], cfg.output_dt)
         if t_raw[-1] - t_out[-1] > 1e-6:
             t_out = np.append(t_out, t_raw[-1])
-        s_un = np.unwrap(arr["s"], period=self.corridor.length) if self.corridor.closed else arr["s"]
+        s_un = _unwrap(arr["s"], self.corridor.length) if self.corridor.closed else arr["s"]
         out = {k: np.interp(t_out, t_raw, arr[k]) for k in ("x", "y", "psi", "v", "d")}
         kap_out = arr["kappa"][np.clip(np.searchsorted(t_raw, t_out, side="left"), 0, len(t_raw) - 1)]
         return Trajectory(t=t_out, x=out["x"], y=out["y"], psi=out["psi"], v=out["v"], kappa=kap_out,

@@ -26,8 +26,9 @@ which shares none of the planner's search or collision code (only its configurat
     nothing (the family is small), which is why success rates are taken over the witness-feasible cases only.
 
 Together: every ok plan passes `validate_trajectory` (no unsafe plan is accepted), the planner succeeds where the
-witness found a path (it does not miss easy changes), and blocked cases are refused. This is an empirical,
-seeded check over sampled situations, not a proof for every input.
+witness found a path (it does not miss easy changes), blocked cases are refused, and no refusal the planner proves
+before its search (`PlanResult.refuted_by`) falls on a case the witness solves. This is an empirical, seeded check
+over sampled situations, not a proof for every input.
 """
 
 from __future__ import annotations
@@ -232,7 +233,9 @@ def witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerC
     eight speed profiles (constant acceleration +0.3 / 0 / -0.25 / -0.5 m/s^2, and braking for 1.5 or 3 s then
     accelerating again). Each is sampled every 0.1 s and must keep >= 0.12 m from every other vehicle's box
     (shapely), stay 3 cm inside the road, respect the curvature limit, the goal region, the horizon and the
-    same gap rules as the planner (with its lateral band widened by 3 cm). True if any candidate passes.
+    same gap rules as the planner (with its lateral band widened by 3 cm). True if any candidate passes. (Per
+    candidate the gap rules are checked against all vehicles at once before the costlier polygon clearances; the
+    verdict does not depend on that order.)
     """
     import shapely
 
@@ -266,15 +269,25 @@ def witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerC
             vk = min(max(vk + a * dt, min(cfg.min_speed, v0)), v_top)
         speeds.append(v)
     arcs = [np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)]) for v in speeds]
-    obs_pre = []
-    for ob in obs:
+    # every vehicle, as arrays over (vehicle, time): centre, route s; per vehicle its route speed, lane band,
+    # other-lane flag, half length sum and box polygons
+    n_obs = len(obs)
+    o_c = np.zeros((n_obs, len(t), 2))
+    o_s = np.zeros((n_obs, len(t)))
+    o_v, o_blo, o_other, o_half = (np.zeros((n_obs, 1)) for _ in range(4))
+    polys = []
+    for j, ob in enumerate(obs):
         oc, opsi = ob.pose_at(t)
-        o_s = np.interp(t, ob.times, ob.s) + (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]) * np.maximum(
+        o_c[j] = oc
+        o_s[j] = np.interp(t, ob.times, ob.s) + (ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]) * np.maximum(
             t - ob.times[-1], 0.0)
-        o_v = float((ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]))
-        o_d = float(ob.d[0])
-        poly = shapely.polygons(box_corners_array(oc[:, 0], oc[:, 1], opsi, ob.length, ob.width))
-        obs_pre.append((oc, o_s, o_v, o_d, poly, ob.length))
+        o_v[j] = float((ob.s[-1] - ob.s[-2]) / (ob.times[-1] - ob.times[-2]))
+        lane = corridor.lane_index(float(ob.d[0]))
+        o_blo[j] = lane * w - 0.5 * w
+        o_other[j] = lane != start_lane
+        o_half[j] = 0.5 * (params.length + ob.length)
+        polys.append(shapely.polygons(box_corners_array(oc[:, 0], oc[:, 1], opsi, ob.length, ob.width)))
+    o_other_b = o_other.astype(bool)
     for D in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0):
         for Lc in (3.0, 2.25, 4.0, 1.65, 5.0, 1.2):
             s_end = D + Lc
@@ -312,7 +325,6 @@ def witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerC
                 px = np.interp(lt, path_l, pts[:, 0])
                 py = np.interp(lt, path_l, pts[:, 1])
                 psi = np.interp(lt, path_l, psi_g)
-                corners = footprint_corners(np.stack([px, py, psi, vt], axis=1), params)
                 dd = np.interp(sr, sg, dg)
                 dpsi = psi - np.asarray(corridor.ref_heading(s0 + sr))
                 dpsi = np.remainder(dpsi + np.pi, 2 * np.pi) - np.pi
@@ -322,29 +334,23 @@ def witness(case: dict, corridor: Corridor, params: VehicleParams, cfg: PlannerC
                 cx = px + back * np.cos(psi)
                 cy = py + back * np.sin(psi)
                 ces = s0 + sr + back * np.cos(dpsi)
-                ego = None
-                good = True
-                for oc, o_s, o_v, o_d, poly, o_len in obs_pre:
-                    near = np.hypot(oc[:n_t, 0] - cx, oc[:n_t, 1] - cy) < 1.2
+                if n_obs:
+                    # the gap rules against every vehicle whose lane band the ego's overlaps (all at once)
+                    over = (lo < o_blo + w) & (hi > o_blo)  # (vehicles, n_t)
+                    if over.any():
+                        ds = np.asarray(corridor.gap(ces, o_s[:, :n_t]))
+                        req_f = cfg.front_min_gap + cfg.front_time_gap * vt + np.maximum(vt - o_v, 0) ** 2 / (2 * decel)
+                        req_r = cfg.rear_min_gap + cfg.rear_time_gap * o_v + np.maximum(o_v - vt, 0) ** 2 / (2 * decel)
+                        viol = over & np.where(ds >= 0, ds - o_half < req_f + 0.01,
+                                               o_other_b & (-ds - o_half < req_r + 0.01))
+                        if viol.any():
+                            continue
+                    # the clearance to every vehicle within 1.2 m (exact polygons)
+                    near = np.hypot(o_c[:, :n_t, 0] - cx, o_c[:, :n_t, 1] - cy) < 1.2
                     if near.any():
-                        if ego is None:
-                            ego = shapely.polygons(corners)
-                        if np.any(shapely.distance(ego[near], poly[:n_t][near]) < 0.12):
-                            good = False
-                            break
-                    blo = corridor.lane_index(o_d) * w - 0.5 * w
-                    over = (lo < blo + w) & (hi > blo)
-                    if not over.any():
-                        continue
-                    ds = np.asarray(corridor.gap(ces, o_s[:n_t]))
-                    half = 0.5 * (params.length + o_len)
-                    req_f = cfg.front_min_gap + cfg.front_time_gap * vt + np.maximum(vt - o_v, 0) ** 2 / (2 * decel)
-                    req_r = cfg.rear_min_gap + cfg.rear_time_gap * o_v + np.maximum(o_v - vt, 0) ** 2 / (2 * decel)
-                    other = corridor.lane_index(o_d) != start_lane
-                    viol = over & np.where(ds >= 0, ds - half < req_f + 0.01, other & (-ds - half < req_r + 0.01))
-                    if viol.any():
-                        good = False
-                        break
-                if good:
-                    return True
+                        ego = shapely.polygons(footprint_corners(np.stack([px, py, psi, vt], axis=1), params))
+                        if any(np.any(shapely.distance(ego[near[j]], polys[j][:n_t][near[j]]) < 0.12)
+                               for j in np.flatnonzero(near.any(axis=1))):
+                            continue
+                return True
     return False

@@ -81,6 +81,8 @@ class Corridor:
         self._ax, self._ay = a[:, 0].copy(), a[:, 1].copy()
         self._ux, self._uy = self._u[:, 0].copy(), self._u[:, 1].copy()
         self._inv_len = 1.0 / seg_len
+        # the same per segment in one (5, n) array: one `take` gathers a point window's ux, uy, ax, ay, length
+        self._seg_rows = np.ascontiguousarray(np.stack([self._ux, self._uy, self._ax, self._ay, seg_len]))
         # ---- smoothed reference for path generation
         sigma = max(self.smooth_sigma / self.ds, 1e-6)
         mode = "wrap" if self.closed else "nearest"
@@ -180,26 +182,28 @@ class Corridor:
         h = h.ravel() if h.shape == shape else np.broadcast_to(h, shape).ravel()
         nb = int(math.ceil(back / self.ds)) + 1
         nw = nb + int(math.ceil(ahead / self.ds)) + 2
-        idx = (np.floor(h * (1.0 / self.ds)).astype(np.int64) - nb)[:, None] + np.arange(nw)
-        if self.closed:
-            idx %= self._n_seg
-        else:
-            np.maximum(idx, 0, out=idx)
-            np.minimum(idx, self._n_seg - 1, out=idx)
-        ux = self._ux.take(idx)
-        uy = self._uy.take(idx)
-        rx = px[:, None] - self._ax.take(idx)
-        ry = py[:, None] - self._ay.take(idx)
+        first = np.floor(h * (1.0 / self.ds)).astype(np.int64) - nb
+        idx = first[:, None] + np.arange(nw)
+        if len(first) and (first.min() < 0 or first.max() > self._n_seg - nw):  # some window leaves [0, n_seg)
+            if self.closed:
+                idx %= self._n_seg
+            else:
+                np.maximum(idx, 0, out=idx)
+                np.minimum(idx, self._n_seg - 1, out=idx)
+        g = self._seg_rows.take(idx, axis=1)  # (5, points, window)
+        ux, uy = g[0], g[1]
+        rx = px[:, None] - g[2]
+        ry = py[:, None] - g[3]
         t = rx * ux + ry * uy
         np.maximum(t, 0.0, out=t)
-        np.minimum(t, self._seg_len.take(idx), out=t)
+        np.minimum(t, g[4], out=t)
         ex = rx - t * ux
         ey = ry - t * uy
         flat = np.argmin(ex * ex + ey * ey, axis=1) + np.arange(len(px)) * nw
         seg = idx.ravel().take(flat)
         s = (seg + t.ravel().take(flat) * self._inv_len.take(seg)) * self.ds
         d = ux.ravel().take(flat) * ry.ravel().take(flat) - uy.ravel().take(flat) * rx.ravel().take(flat)
-        if self.closed:
+        if self.closed and len(s) and s.max() >= self.length:  # np.mod leaves [0, length) unchanged
             s = np.mod(s, self.length)
         return s.reshape(shape), d.reshape(shape)
 

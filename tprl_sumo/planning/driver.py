@@ -23,8 +23,8 @@ from tprl_sumo.planning.commands import Command, Outcome, Refusal
 from tprl_sumo.planning.hybrid_astar import HybridAStar, PlannerConfig, PlanResult, Trajectory
 from tprl_sumo.planning.mpc import MPCConfig, MPCSolution, MPCTracker
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
-from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig, Neighbour
-from tprl_sumo.planning.vehicle import VehicleParams, footprint_circles, step_scalar
+from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig
+from tprl_sumo.planning.vehicle import VehicleParams, step_scalar
 from tprl_sumo.scenario import VehicleSpec
 from tprl_sumo.sim.drivers import idm_accel, take_control
 from tprl_sumo.sim.observation import relative_to
@@ -125,6 +125,9 @@ class PlannerDriver:
         self.mpc_ms: list[float] = []
         self.last_refusal_time: float | None = None
         self.plans: list[tuple[float, Trajectory]] = []  # (time, trajectory) of every accepted lane change
+        self._times_key: tuple[float, float] | None = None
+        self._state: np.ndarray | None = None
+        self._times: np.ndarray = np.empty(0)
 
     # ----------------------------------------------------------------------------------------------- setup
     def attach(self, world: World, vid: str) -> None:
@@ -145,8 +148,6 @@ class PlannerDriver:
         self.state = np.array(
             [st.x - rear_back * math.cos(st.psi), st.y - rear_back * math.sin(st.psi), st.psi, st.speed], dtype=float
         )
-        x0, y0, psi0, v0 = (float(v) for v in self.state)
-        self._xyzv = (x0, y0, psi0, v0)
         self.steer = 0.0
         self.accel = 0.0
         self.lane = self.target_lane = st.lane
@@ -157,6 +158,21 @@ class PlannerDriver:
         self._s_rear = self.frame.project_point(self.state[0], self.state[1], st.s)[0]
 
     # ------------------------------------------------------------------------------------------ interface
+    @property
+    def state(self) -> np.ndarray:
+        """Our own state [x, y, psi, v] (rear axle; see planning.vehicle). The step integrates plain floats; the
+        array is made when asked (the MPC every `mpc_every` steps, the planner on a command)."""
+        arr = self._state
+        if arr is None:
+            arr = self._state = np.array(self._xyzv)
+        return arr
+
+    @state.setter
+    def state(self, value: np.ndarray) -> None:
+        self._state = value
+        x0, y0, psi0, v0 = (float(v) for v in value)
+        self._xyzv = (x0, y0, psi0, v0)
+
     @property
     def executing(self) -> bool:
         """A lane-change trajectory is executing (new commands are refused)."""
@@ -230,7 +246,7 @@ class PlannerDriver:
         self._s_rear = s_rear
         if self.trajectory is not None:
             d_goal = self.geometry.lane_centre_d(self.target_lane)
-            aligned = abs(_wrap(self.state[2] - self.frame.pose_at(s_rear)[2])) < cfg.completion_heading_tol
+            aligned = abs(_wrap(self._xyzv[2] - self.frame.pose_at(s_rear)[2])) < cfg.completion_heading_tol
             if now >= self.trajectory.t[-1] - 1e-9 or (
                 abs(st.d - d_goal) < cfg.completion_d_tol and aligned and now >= self.trajectory.t[-1] - 1.0
             ):
@@ -253,9 +269,10 @@ class PlannerDriver:
             seg = self.trajectory.d[k[0] : max(k[1], k[0] + 1)]
             if len(seg):
                 d_lo, d_hi = min(d_lo, float(seg.min())), max(d_hi, float(seg.max()))
-        neigh = [Neighbour(o.id, r_s, o.d, o.speed, o.spec.length, o.spec.width) for o, r_s, _ in others]
-        reason = self.brake.threat(st.speed, self.params.emergency_decel, self.params.length, self.params.width,
-                                   d_lo, d_hi, neigh, self.dt) or self._crossing_threat(now, s_rear)
+        p = self.params
+        neigh = [(o.id, r_s, o.d, o.speed, o.spec.length, o.spec.width) for o, r_s, _ in others]  # Neighbour rows
+        reason = (self.brake.threat_rows(st.speed, p.emergency_decel, p.length, p.width, d_lo, d_hi, neigh, self.dt)
+                  or self._crossing_threat(now, s_rear))
         was = self.brake.active
         if self.brake.update(now, reason):
             a = -self.params.emergency_decel
@@ -264,11 +281,13 @@ class PlannerDriver:
                 self.events.append(DriverEvent(now, "emergency_brake", reason))
         # steering rate limit, then integrate our own state
         max_d = self.params.max_steer_rate * self.dt
-        delta = min(max(delta, self.steer - max_d), self.steer + max_d)
+        lo, hi = self.steer - max_d, self.steer + max_d
+        delta = lo if lo > delta else delta  # min(max(delta, lo), hi)
+        delta = hi if delta > hi else delta
         self.steer, self.accel = delta, a
         x, y, psi, v = step_scalar(*self._xyzv, a, delta, self.dt, self.params)
         self._xyzv = (x, y, psi, v)
-        self.state = np.array(self._xyzv)
+        self._state = None  # `state` builds the array from _xyzv when asked
         self._steps += 1
         front = self._front
         return BumperPose(x + front * math.cos(psi), y + front * math.sin(psi), psi, v)
@@ -279,33 +298,70 @@ class PlannerDriver:
         assert self.world is not None
         bc = self.config.brake
         me = self.world.states[self.vid]
-        near = [o for o in self.world.others(self.vid)
-                if (o.x - me.x) ** 2 + (o.y - me.y) ** 2 < bc.predict_range * bc.predict_range]
+        r2 = bc.predict_range * bc.predict_range
+        x, y = me.x, me.y
+        near = [o for o in self.world.states.values()
+                if o.present and o is not me and (o.x - x) ** 2 + (o.y - y) ** 2 < r2]  # World.others, near
         if not near:
             return ""
-        times = bc.predict_dt * np.arange(1, int(bc.predict_horizon / bc.predict_dt) + 1)
+        times = self._predict_times(bc.predict_dt, bc.predict_horizon)
         v = max(float(self._xyzv[3]), 0.0)
+        decel = self.params.emergency_decel
+        # `overlap_threat` reports the first predicted overlap only when it is due within the stopping time plus
+        # the slack: the prediction stops there (the same first hit, or none, as over the whole horizon)
+        m = int(np.searchsorted(times, v / decel + self.brake.config.predict_slack, side="right"))
+        if m == 0:
+            return ""
+        times = times[:m]
+        t_list = times.tolist()
         if self.trajectory is not None:
-            traj = self.trajectory.sample(now + times)  # rear axle [x, y, psi, v]
-            s_path = None
+            ego_pose = self.trajectory.sample(now + times).tolist()  # rear axle [x, y, psi, v]
         else:
-            d = self.geometry.lane_centre_d(self.lane)
-            s_path = s_rear + v * times
-            xy = self.frame.xy(s_path, np.full(len(times), d))
-            psi = np.asarray(self.frame.heading(s_path + 0.05), dtype=float)
-            traj = np.column_stack([xy, psi, np.full(len(times), v)])
-        ego_c, r_e = footprint_circles(traj, self.params)
+            ego_pose = self.frame.path_points([s_rear + v * t for t in t_list],
+                                              self.geometry.lane_centre_d(self.lane), 0.05)
+        # covering circles of the footprints (as `footprint_circles`: n slices, one circle each), plain floats
+        p = self.params
+        n_c = 3
+        seg = p.length / n_c
+        lon_e = [-float(p.rear_overhang) + seg * (i + 0.5) for i in range(n_c)]  # type: ignore[arg-type]
+        r_e = math.hypot(seg / 2.0, p.width / 2.0)
+        ego_c: list[list[tuple[float, float]] | None] = [None] * m  # made when needed
+        ext_e = max(abs(a) for a in lon_e)
+        margin = self.brake.config.predict_margin
         for o in near:
-            g = o.geometry
-            s_o = o.s + o.speed * times
-            xy_o = g.frame.xy(s_o, np.full(len(times), o.d))
-            psi_o = np.asarray(g.frame.heading(s_o), dtype=float)
-            centre_o = np.column_stack([xy_o, psi_o])
-            other_c, r_o = _box_circles(centre_o, o.spec.length, o.spec.width)
-            why = self.brake.overlap_threat(ego_c, other_c, r_e, r_o, times, v, self.params.emergency_decel, o.id)
-            if why:
-                return why
+            seg_o = o.spec.length / n_c
+            lon_o = [-0.5 * o.spec.length + seg_o * (i + 0.5) for i in range(n_c)]
+            reach = r_e + math.hypot(seg_o / 2.0, o.spec.width / 2.0) + margin
+            reach2 = reach * reach
+            # no two circles come within reach while the poses' reference points are farther apart than the
+            # circles' offsets plus reach (triangle inequality; 1 nm keeps rounding on the safe side): skip those
+            far = ext_e + max(abs(a) for a in lon_o) + reach + 1e-9
+            far2 = far * far
+            s_o, v_o = o.s, o.speed
+            path = o.geometry.frame.path_points([s_o + v_o * t for t in t_list], o.d)
+            for k, (x, y, psi) in enumerate(path):
+                pose = ego_pose[k]
+                if (x - pose[0]) * (x - pose[0]) + (y - pose[1]) * (y - pose[1]) > far2:
+                    continue
+                circles = ego_c[k]
+                if circles is None:
+                    circles = ego_c[k] = _circles(pose[0], pose[1], pose[2], lon_e)
+                c, s = math.cos(psi), math.sin(psi)
+                for a in lon_o:
+                    ox, oy = x + c * a, y + s * a
+                    for ex, ey in circles:
+                        if (ex - ox) * (ex - ox) + (ey - oy) * (ey - oy) < reach2:
+                            # the first overlap, due within the stopping time plus the slack (as overlap_threat)
+                            return f"predicted overlap with {o.id} in {t_list[k]:.1f} s"
         return ""
+
+    def _predict_times(self, dt: float, horizon: float) -> np.ndarray:
+        """The emergency brake's prediction times dt, 2 dt, ... up to `horizon` [s] (computed once per setting)."""
+        key = (dt, horizon)
+        if self._times_key != key:
+            self._times = dt * np.arange(1, int(horizon / dt) + 1)
+            self._times_key = key
+        return self._times
 
     def _others(self) -> list[tuple]:
         """(state, r_s, r_d) of the other present vehicles within sensing range on the ego's road."""
@@ -370,35 +426,51 @@ class PlannerDriver:
         v = float(self.state[3])
         lead = self._leader(others, self.lane)
         gap = None
+        v_lead = 0.0
         if lead is not None:
             o, r_s = lead
             gap, v_lead = r_s - 0.5 * (self.params.length + o.spec.length), o.speed
         p = self.params
         d = self.geometry.lane_centre_d(self.lane)
-        frame = self.frame
-        v_ref = np.empty(H + 1)
-        s_rel = np.empty(H + 1)
-        v_ref[0], s_rel[0] = v, 0.0
-        for k in range(H):
-            if gap is None:
-                acc = idm_accel(v, self.spec.desired_speed, None, 0.0, p.max_accel, p.max_decel,
-                                t_headway=self.config.follow_headway, s0=self.config.follow_min_gap)
-            else:
-                acc = idm_accel(v, self.spec.desired_speed, gap, v - v_lead, p.max_accel, p.max_decel,
-                                t_headway=self.config.follow_headway, s0=self.config.follow_min_gap)
-            acc = min(max(acc, -p.max_decel), p.max_accel)
-            v_new = min(max(v + acc * dt, 0.0), self.spec.desired_speed)
+        curvature_at = self.frame.curvature_at
+        v0, a_max, b = self.spec.desired_speed, p.max_accel, p.max_decel
+        t_headway, s0 = self.config.follow_headway, self.config.follow_min_gap
+        # plain floats (the same arithmetic as on array elements): s_ref[k] = s_rear + s_rel[k]
+        s_rel = 0.0
+        s_ref = [s_rear + s_rel]
+        v_ref = [v]
+        # (min(max(x, lo), hi) as conditional expressions: the same value, without the builtin calls)
+        for _ in range(H):
+            acc = idm_accel(v, v0, gap, v - v_lead if gap is not None else 0.0, a_max, b, t_headway, s0)
+            acc = -b if -b > acc else acc
+            acc = a_max if acc > a_max else acc
+            v_new = v + acc * dt
+            v_new = 0.0 if 0.0 > v_new else v_new
+            v_new = v0 if v_new > v0 else v_new
             ds = 0.5 * (v + v_new) * dt
             if gap is not None:
                 gap += v_lead * dt - ds
             v = v_new
             # metres driven at offset d advance the reference line by ds / (1 - kappa d)
-            stretch = max(1.0 - frame.curvature_at(s_rear + s_rel[k]) * d, 0.2)
-            v_ref[k + 1], s_rel[k + 1] = v, s_rel[k] + ds / stretch
-        s_ref = s_rear + s_rel
-        xy = self.frame.xy(s_ref, np.full(H + 1, d))
-        psi = np.unwrap(np.asarray(self.frame.heading(s_ref + 0.05), dtype=float))
-        return np.column_stack([xy, psi, v_ref])
+            stretch = 1.0 - curvature_at(s_rear + s_rel) * d
+            stretch = 0.2 if 0.2 > stretch else stretch
+            s_rel = s_rel + ds / stretch
+            s_ref.append(s_rear + s_rel)
+            v_ref.append(v)
+        pts = self.frame.path_points(s_ref, d, 0.05)  # [(x, y, tangent heading 5 cm ahead)]
+        flat: list[float] = []
+        psi_prev = pts[0][2]
+        smooth = True
+        for (x, y, psi), vk in zip(pts, v_ref):
+            smooth = smooth and abs(psi - psi_prev) < math.pi
+            psi_prev = psi
+            flat += (x, y, psi, vk)
+        out = np.array(flat).reshape(H + 1, 4)
+        if smooth:  # np.unwrap's zero corrections: psi[1:] + 0.0 (turns -0.0 into 0.0, nothing else)
+            out[1:, 2] += 0.0
+        else:
+            out[:, 2] = np.unwrap(out[:, 2])
+        return out
 
     def _lane_ref(self, s0: float, lane: int, v: float, n: int, dt: float, offset: float = 1.0) -> np.ndarray:
         d = self.geometry.lane_centre_d(lane)
@@ -409,15 +481,11 @@ class PlannerDriver:
         return np.column_stack([xy, psi, np.full(n, v)])
 
 
-def _box_circles(centre_psi: np.ndarray, length: float, width: float, n: int = 3) -> tuple[np.ndarray, float]:
-    """Covering circles of boxes given by their centre and heading (K, 3) -> ((K, n, 2), radius)."""
-    seg = length / n
-    lon = -0.5 * length + seg * (np.arange(n) + 0.5)
-    c, s = np.cos(centre_psi[:, 2]), np.sin(centre_psi[:, 2])
-    out = np.empty((len(centre_psi), n, 2))
-    out[..., 0] = centre_psi[:, 0, None] + c[:, None] * lon
-    out[..., 1] = centre_psi[:, 1, None] + s[:, None] * lon
-    return out, math.hypot(seg / 2.0, width / 2.0)
+def _circles(x: float, y: float, psi: float, lon: list[float]) -> list[tuple[float, float]]:
+    """Circle centres at offsets `lon` [m] along the heading psi from (x, y): one pose of
+    `planning.vehicle.footprint_circles` (same arithmetic; math.cos/sin are numpy's on float64)."""
+    c, s = math.cos(psi), math.sin(psi)
+    return [(x + c * a, y + s * a) for a in lon]
 
 
 def _wrap(a: float) -> float:

@@ -74,22 +74,28 @@ class EmergencyBrake:
     def threat(self, speed: float, decel: float, length: float, width: float, d_lo: float, d_hi: float,
                neighbours: list[Neighbour], dt: float) -> str:
         """Why braking is needed now ('' if it is not). d_lo..d_hi is the ego centre's lateral corridor [m]."""
+        return self.threat_rows(speed, decel, length, width, d_lo, d_hi,
+                                [(o.vid, o.r_s, o.d, o.speed, o.length, o.width) for o in neighbours], dt)
+
+    def threat_rows(self, speed: float, decel: float, length: float, width: float, d_lo: float, d_hi: float,
+                    rows: list[tuple[str, float, float, float, float, float]], dt: float) -> str:
+        """`threat` with each neighbour as a plain tuple (vid, r_s, d, speed, length, width) (the per-step path)."""
         c = self.config
-        for o in neighbours:
-            if o.r_s <= 0.0:
+        for vid, r_s, d, v_o, len_o, width_o in rows:
+            if r_s <= 0.0:
                 continue
-            half_w = 0.5 * (width + o.width) + c.lateral_margin
-            if o.d + half_w < d_lo or o.d - half_w > d_hi:
+            half_w = 0.5 * (width + width_o) + c.lateral_margin
+            if d + half_w < d_lo or d - half_w > d_hi:
                 continue
-            gap = o.r_s - 0.5 * (length + o.length)
+            gap = r_s - 0.5 * (length + len_o)
             if gap < c.min_gap:
-                return f"gap {gap:.3f} m to {o.vid}"
-            closing = speed - o.speed
+                return f"gap {gap:.3f} m to {vid}"
+            closing = speed - v_o
             if closing > 1e-6 and gap / closing < c.ttc:
-                return f"ttc {gap / closing:.2f} s to {o.vid}"
+                return f"ttc {gap / closing:.2f} s to {vid}"
             # the ego reacts after one step, then brakes at `decel`; the leader brakes at once at other_decel
-            if gap < safe_distance(speed, o.speed, dt, decel, c.other_decel, c.min_gap):
-                return f"cannot stop behind {o.vid} (gap {gap:.3f} m)"
+            if gap < safe_distance(speed, v_o, dt, decel, c.other_decel, c.min_gap):
+                return f"cannot stop behind {vid} (gap {gap:.3f} m)"
         return ""
 
     def overlap_threat(self, ego_xy, other_xy, radius_ego: float, radius_other: float, times, speed: float,

@@ -176,8 +176,13 @@ def step(
 def step_scalar(x: float, y: float, psi: float, v: float, accel: float, steer: float, dt: float,
                 params: VehicleParams) -> tuple[float, float, float, float]:
     """`step` for one vehicle in plain Python floats (the per-step hot path: ~1 us instead of ~100 us)."""
-    a = min(max(accel, -params.emergency_decel), params.max_accel)
-    d = min(max(steer, -params.max_steer), params.max_steer)
+    lo, hi = -params.emergency_decel, params.max_accel
+    a = lo if lo > accel else accel  # min(max(accel, lo), hi) without the builtin calls
+    a = hi if a > hi else a
+    hi = params.max_steer
+    lo = -hi
+    d = lo if lo > steer else steer
+    d = hi if d > hi else d
     v0 = v if v > 0.0 else 0.0
     v1 = v0 + a * dt
     if v1 < 0.0:

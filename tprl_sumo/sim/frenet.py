@@ -16,6 +16,8 @@ from numpy.typing import ArrayLike
 
 __all__ = ["FrenetFrame"]
 
+_PAD = 3  # segments of padding at both ends of a loop's segment list (the search window is centre +- 3)
+
 
 class FrenetFrame:
     """Arc-length parametrisation of a polyline, with projection and its inverse.
@@ -58,6 +60,16 @@ class FrenetFrame:
         )
         self._kappa_py = self._kappa_seg.tolist()
         self._hseg = self._heading_seg.tolist()
+        # per-segment (ax, ay, ux, uy, length) tuples for `project_point` (one index instead of five); on a loop
+        # the list is extended by _PAD segments at both ends (index k + _PAD = segment k mod n) so the search
+        # window needs no modulo
+        n = len(self._a)
+        segs = list(zip(*self._py[:5]))
+        self._n_seg = n
+        self._segs = [segs[k % n] for k in range(-_PAD, n + _PAD)] if closed else segs
+        # components of the arrays for `xy` (contiguous, so one fancy index each)
+        self._ax, self._ay = self._a[:, 0].copy(), self._a[:, 1].copy()
+        self._ux, self._uy = self._dir[:, 0].copy(), self._dir[:, 1].copy()
 
     # ------------------------------------------------------------------ queries
     @overload
@@ -68,6 +80,8 @@ class FrenetFrame:
     def wrap(self, s: np.ndarray | float) -> np.ndarray | float:
         """Map s into [0, length) on a loop; clip to [0, length] otherwise [m]."""
         if self.closed:
+            if type(s) is float:  # the per-step scalar path: Python's float % is np.mod's (fmod, sign fix-up)
+                return np.float64(s % self.length)
             return np.mod(s, self.length)
         return np.clip(s, 0.0, self.length)
 
@@ -94,35 +108,46 @@ class FrenetFrame:
         About 20x cheaper than `project` for one point; used to track vehicles step by step. The search
         re-centres until the closest segment is inside its window, so any hint on the right branch works.
         """
-        ax, ay, ux, uy, ln, s0 = self._py
-        n = len(ax)
-        centre = bisect.bisect_right(s0, s_hint % self.length if self.closed else s_hint) - 1
+        s0 = self._py[5]
+        n = self._n_seg
+        segs = self._segs
+        closed = self.closed
+        centre = bisect.bisect_right(s0, s_hint % self.length if closed else s_hint) - 1
         centre = min(max(centre, 0), n - 1)
+        # the window centre-3 .. centre+3, in that order; the first strictly closer segment wins (by 1e-15).
+        # On a loop, segment k is k mod n and the centre is kept in [0, n) (shifting a window by n visits the
+        # same segments in the same order), so k + _PAD indexes the padded list directly.
         for _ in range(64):
-            best = (math.inf, 0, 0.0, 0.0)
-            for k in range(centre - 3, centre + 4):
-                if self.closed:
-                    j = k % n
-                elif 0 <= k < n:
-                    j = k
-                else:
-                    continue
-                rx, ry = x - ax[j], y - ay[j]
-                t = rx * ux[j] + ry * uy[j]
-                t = 0.0 if t < 0.0 else (ln[j] if t > ln[j] else t)
-                ex, ey = rx - t * ux[j], ry - t * uy[j]
+            best_d2 = math.inf
+            best_k = 0
+            best_t = best_d = 0.0
+            if closed:
+                lo, hi = centre - 3, centre + 4
+            else:
+                lo, hi = max(centre - 3, 0), min(centre + 4, n)
+            off = _PAD if closed else 0
+            for k in range(lo, hi):
+                ax, ay, ux, uy, ln = segs[k + off]
+                rx = x - ax
+                ry = y - ay
+                t = rx * ux + ry * uy
+                if t < 0.0:
+                    t = 0.0
+                elif t > ln:
+                    t = ln
+                ex = rx - t * ux
+                ey = ry - t * uy
                 dist2 = ex * ex + ey * ey
-                if dist2 < best[0] - 1e-15:
-                    best = (dist2, k, t, ux[j] * ry - uy[j] * rx)
-            if abs(best[1] - centre) < 3 or (not self.closed and best[1] in (0, n - 1)):
+                if dist2 < best_d2 - 1e-15:
+                    best_d2, best_k, best_t, best_d = dist2, k, t, ux * ry - uy * rx
+            if abs(best_k - centre) < 3 or (not closed and (best_k == 0 or best_k == n - 1)):
                 break
-            centre = best[1]
-        _, k, t, d = best
-        j = k % n if self.closed else k
-        s = s0[j] + t
-        if self.closed and s >= self.length:
+            centre = best_k % n if closed else best_k
+        j = best_k % n if closed else best_k
+        s = s0[j] + best_t
+        if closed and s >= self.length:
             s -= self.length
-        return s, d
+        return s, best_d
 
     def pose_at(self, s: float, d: float = 0.0) -> tuple[float, float, float]:
         """Scalar (x, y, heading) at (s, d) [m, m, rad]: the fast path of `xy` + `heading` for one point.
@@ -151,6 +176,56 @@ class FrenetFrame:
             h += dh * w
         return ax[j] + cx * t - cy * d, ay[j] + cy * t + cx * d, h
 
+    def heading_at(self, s: float) -> float:
+        """Scalar smooth heading at s [rad]: `pose_at(s)[2]` without computing the position."""
+        ln, s0 = self._py[4], self._py[5]
+        if self.closed:
+            s = s % self.length
+        else:
+            s = 0.0 if s < 0.0 else (self.length if s > self.length else s)
+        n = len(ln)
+        j = bisect.bisect_right(s0, s) - 1
+        j = 0 if j < 0 else (n - 1 if j >= n else j)
+        t = s - s0[j]
+        hseg = self._hseg
+        h = hseg[j]
+        half = 0.5 * ln[j]
+        k = j - 1 if t < half else j + 1
+        if self.closed:
+            k %= n
+        if 0 <= k < n:
+            dh = (hseg[k] - h + math.pi) % (2.0 * math.pi) - math.pi
+            w = (half - t) / (half + 0.5 * ln[k]) if k == (j - 1) % n else (t - half) / (half + 0.5 * ln[k])
+            h += dh * w
+        return h
+
+    def path_points(self, s: list[float], d: float, lookahead: float = 0.0) -> list[tuple[float, float, float]]:
+        """Plain-float `xy(s, d)` with the segment tangent `heading(s + lookahead)`, per point: [(x, y, psi)].
+
+        The same arithmetic as the vectorised forms, without numpy's per-call overhead (a few dozen points per
+        call: predictions and references every step).
+        """
+        ax, ay, ux, uy, ln, s0 = self._py
+        hseg = self._hseg
+        length, closed = self.length, self.closed
+        last = len(ax) - 1
+        bisect_right = bisect.bisect_right
+        out = []
+        for sk in s:
+            w = sk % length if closed else (0.0 if sk < 0.0 else (length if sk > length else sk))
+            j = bisect_right(s0, w) - 1
+            j = 0 if j < 0 else (last if j > last else j)
+            t = w - s0[j]
+            if lookahead:
+                sh = sk + lookahead
+                w = sh % length if closed else (0.0 if sh < 0.0 else (length if sh > length else sh))
+                i = bisect_right(s0, w) - 1
+                psi = hseg[0 if i < 0 else (last if i > last else i)]
+            else:
+                psi = hseg[j]
+            out.append((ax[j] + ux[j] * t - uy[j] * d, ay[j] + uy[j] * t + ux[j] * d, psi))
+        return out
+
     def curvature_at(self, s: float) -> float:
         """Scalar signed curvature at s [1/m] (precomputed per segment; left turn > 0)."""
         s0 = self._py[5]
@@ -166,10 +241,13 @@ class FrenetFrame:
         s = self.wrap(np.asarray(s, dtype=float))
         d = np.asarray(d, dtype=float)
         i = self._segment(s)
-        u = self._dir[i]
-        base = self._a[i] + u * (s - self.s_nodes[i])[..., None]
-        normal = np.stack([-u[..., 1], u[..., 0]], axis=-1)
-        return base + normal * d[..., None]
+        t = s - self.s_nodes[i]
+        ux, uy = self._ux[i], self._uy[i]
+        # base + normal * d with normal = (-uy, ux): a + u t + (-uy) d == a + u t - uy d exactly
+        out = np.empty(np.broadcast_shapes(s.shape, d.shape) + (2,))
+        out[..., 0] = self._ax[i] + ux * t - uy * d
+        out[..., 1] = self._ay[i] + uy * t + ux * d
+        return out
 
     def heading(self, s: np.ndarray | float) -> np.ndarray | float:
         """Tangent heading at s [rad, CCW from +x], piecewise constant per segment."""

@@ -30,7 +30,21 @@ def relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] |
     difference of route positions is not always the physical one. The other vehicle is therefore also
     projected onto the ego's route near the ego; when that puts it on the ego's road closer than its route
     position does, the local relation wins (it is physically there).
+
+    The result is remembered on the ego's state for the values it depends on (the policy, the driver and the
+    observation each ask for the same pair in a step).
     """
+    key = (ego.x, ego.y, ego.s, ego.d, other.x, other.y, other.s, other.d, ego.geometry, other.geometry)
+    memo = ego._relative
+    hit = memo.get(other.id)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    rel = _relative_to(ego, other)
+    memo[other.id] = (key, rel)
+    return rel
+
+
+def _relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] | None:
     g = ego.geometry
     lo, hi = g.road_bounds()
     margin = 0.5 * g.lane_width

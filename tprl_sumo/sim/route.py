@@ -103,6 +103,9 @@ class RouteGeometry:
         self.length = self.frame.length
         #: start of each route edge (by position in `edges`) along the reference line [m]
         self.edge_start = np.asarray(edge_start)
+        # lane_bounds / road_bounds of the route's lanes, computed once (asked per vehicle and step)
+        self._lane_bounds = [self._bounds(k) for k in range(self.n_lanes)]
+        self._road_bounds = (-0.5 * self.lane_width, (self.n_lanes - 0.5) * self.lane_width)
 
     # --------------------------------------------------------------------------------------------- mapping
     def lane_centre_d(self, k: int) -> float:
@@ -127,12 +130,17 @@ class RouteGeometry:
 
     def lane_bounds(self, k: int) -> tuple[float, float]:
         """(right, left) boundary offsets of lane k [m]."""
+        if type(k) is int and 0 <= k < self.n_lanes:
+            return self._lane_bounds[k]
+        return self._bounds(k)
+
+    def _bounds(self, k: int) -> tuple[float, float]:
         c = self.lane_centre_d(k)
         return c - 0.5 * self.lane_width, c + 0.5 * self.lane_width
 
     def road_bounds(self) -> tuple[float, float]:
         """(right, left) boundary offsets of the whole road [m]."""
-        return -0.5 * self.lane_width, (self.n_lanes - 0.5) * self.lane_width
+        return self._road_bounds
 
 
 @lru_cache(maxsize=32)

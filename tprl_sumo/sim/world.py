@@ -9,12 +9,12 @@ counted from route progress, and collisions are checked by SUMO and by our own f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from tprl_sumo.geometry import box_corners, centre_from_bumper, front_bumper, sumo_angle
+from tprl_sumo.geometry import box_corners, front_bumper, sumo_angle
 from tprl_sumo.scenario import Scenario, VehicleSpec
 from tprl_sumo.sim.route import RouteGeometry, route_geometry
 from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
@@ -85,6 +85,8 @@ class VehicleState:
     overridden: bool = False
     window_index: int = -1  # SUMO route index at which the route window was last slid
     lap_pos: int = 0  # position of the current edge in the scenario route (one lap for loops)
+    # `sim.observation.relative_to`'s last result per other vehicle, with the values it was computed from
+    _relative: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def role(self) -> str:
@@ -94,6 +96,28 @@ class VehicleState:
     def front_xy(self) -> tuple[float, float]:
         """Front-bumper centre [m] (SUMO's position of the vehicle)."""
         return front_bumper(self.x, self.y, self.psi, self.spec.length)
+
+
+class _Track:
+    """Per-vehicle constants of the step loop (the vehicle's spec and route geometry do not change in an episode)."""
+
+    __slots__ = ("h", "radius", "closed", "lap", "half_lap", "lane_width", "n_lanes", "loop", "n_route", "project",
+                 "heading_at", "wrap")
+
+    def __init__(self, st: VehicleState) -> None:
+        g = st.geometry
+        self.h = 0.5 * st.spec.length  # centre -> front bumper [m]
+        self.radius = 0.5 * math.hypot(st.spec.length, st.spec.width)  # circumscribed circle [m]
+        self.closed = g.closed
+        self.lap = g.length
+        self.half_lap = 0.5 * g.frame.length
+        self.lane_width = g.lane_width
+        self.n_lanes = g.n_lanes
+        self.loop = st.spec.loop
+        self.n_route = len(st.spec.route)
+        self.project = g.frame.project_point
+        self.heading_at = g.frame.heading_at
+        self.wrap = g.frame.wrap
 
 
 @dataclass(frozen=True)
@@ -160,6 +184,9 @@ class World:
         self._unconfirmed_pairs: set[tuple[str, str]] = set()  # unconfirmed last step (rising edges only)
         self._unconfirmed_now: set[tuple[str, str]] = set()
         self._pending: dict[str, BumperPose] = {}
+        self._tracks: dict[str, _Track] = {}
+        self._ego_ids: list[str] | None = None  # `egos`, for `_ego_scenario`
+        self._ego_scenario: Scenario | None = None
         self.listeners: list = []  # callables(world) after every step (recorders, monitors)
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -174,6 +201,7 @@ class World:
             v.id: VehicleState(id=v.id, spec=v, geometry=route_geometry(str(sc.net_file), v.route, v.loop))
             for v in sc.vehicles
         }
+        self._tracks = {vid: _Track(st) for vid, st in self.states.items()}
         self.collisions = []
         self.unconfirmed = []
         self.teleports = 0
@@ -247,43 +275,48 @@ class World:
         for vid in sim.getArrivedIDList():
             if vid in self.states:
                 self.states[vid].present = False
+        read = self._read
         for st in self.states.values():
             if st.present and st.departed_at != now:
-                self._read(st, first=False)
+                read(st, False)
         self.teleports += sim.getStartingTeleportNumber()
         return self._collisions(now)
 
     def _read(self, st: VehicleState, first: bool) -> None:
+        # once per vehicle and step: plain floats, the vehicle's constants from its _Track (same arithmetic as
+        # geometry.centre_from_bumper, FrenetFrame.signed_gap and RouteGeometry.lane_index, inlined)
         tv = self.traci.vehicle
         vid = st.id
+        c = self._tracks[vid]
         fx, fy = tv.getPosition(vid)
-        h = 0.5 * st.spec.length
-        g = st.geometry
+        h = c.h
         pose = self._pending.pop(vid, None)
-        st.lane_id = tv.getLaneID(vid)
-        sumo_sd = None
+        lane_id = st.lane_id = tv.getLaneID(vid)
         if pose is not None:  # overridden: heading and speed are ours (SUMO's speed is implied, in lane units)
-            st.psi = pose.psi
+            psi = st.psi = pose.psi
             st.accel = (pose.speed - st.speed) / self.scenario.step_length
             st.speed = pose.speed
+            x = st.x = fx - h * math.cos(psi)
+            y = st.y = fy - h * math.sin(psi)
+            s_sumo = None
         else:
             # SUMO-driven: the body lies along its lane, so locate the front bumper on the route and take the
             # lane's tangent half a length behind it (the chord's direction) as the heading; the centre is half
             # a length back along the route. SUMO's own angle spans front to back along the lanes driven, which
             # right after a lane change near a junction points ~35 deg off the road.
-            hint = st.s + h if not first else g.edge_hint(st.lap_pos, tv.getLanePosition(vid))
-            s_front, d_front = g.to_frenet(fx, fy, s_hint=hint)
-            st.psi = g.frame.pose_at(s_front - h)[2]
+            hint = st.s + h if not first else st.geometry.edge_hint(st.lap_pos, tv.getLanePosition(vid))
+            s_front, d_sumo = c.project(fx, fy, hint)
+            psi = st.psi = c.heading_at(s_front - h)
             st.speed = tv.getSpeed(vid)
             st.accel = tv.getAcceleration(vid)
-            sumo_sd = (g.frame.wrap(s_front - h) if g.closed else s_front - h, d_front)
-        st.x, st.y = centre_from_bumper(fx, fy, st.psi, st.spec.length)
+            s_sumo = c.wrap(s_front - h) if c.closed else s_front - h
+            x = st.x = fx - h * math.cos(psi)
+            y = st.y = fy - h * math.sin(psi)
         index = tv.getRouteIndex(vid)
         if index != st.route_index:
-            n_lap = len(st.spec.route)
-            st.lap_pos = (st.lap_pos + index - st.route_index) % n_lap if st.spec.loop else index
+            st.lap_pos = (st.lap_pos + index - st.route_index) % c.n_route if c.loop else index
             st.route_index = index
-        if st.spec.loop and index != st.window_index and st.lane_id and not st.lane_id.startswith(":"):
+        if c.loop and index != st.window_index and lane_id and not lane_id.startswith(":"):
             # a loop's SUMO route is a short window of the edges ahead, slid at every new edge: moveToXY is
             # restricted to the route, and on routes that pass an edge or junction more than once a longer
             # route lets it snap to the wrong occurrence (and costs ~5 us per edge). SUMO keeps the passed
@@ -293,20 +326,24 @@ class World:
                 st.window_index = index
             except TRACI_ERRORS:
                 pass  # mapped onto a junction-internal lane this step: slide at the next one
-        if sumo_sd is not None:
-            s, d = sumo_sd
+        if s_sumo is not None:
+            s, d = s_sumo, d_sumo
         elif first:
-            s, d = g.to_frenet(st.x, st.y, s_hint=g.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h))
+            s, d = c.project(x, y, st.geometry.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h))
         else:
-            s, d = g.to_frenet(st.x, st.y, s_hint=st.s)
+            s, d = c.project(x, y, st.s)
         if first:
             st.progress = 0.0
+        elif c.closed:
+            half = c.half_lap
+            st.progress += (s - st.s + half) % c.lap - half  # FrenetFrame.signed_gap
         else:
-            st.progress += g.frame.signed_gap(st.s, s) if g.closed else s - st.s
+            st.progress += s - st.s
         st.s, st.d = s, d
-        st.lane = g.lane_index(d)
-        if g.closed:
-            st.laps = int(math.floor(st.progress / g.length + 1e-9))
+        k = math.floor(d / c.lane_width + 0.5)  # RouteGeometry.lane_index
+        st.lane = 0 if k < 0 else (c.n_lanes - 1 if k >= c.n_lanes else k)
+        if c.closed:
+            st.laps = int(math.floor(st.progress / c.lap + 1e-9))
 
     def _collisions(self, now: float) -> list[CollisionEvent]:
         new: list[CollisionEvent] = []
@@ -327,11 +364,12 @@ class World:
             touching.add(pair)
             if pair not in self._touching:
                 new.append(CollisionEvent(now, pair[0], pair[1], "sumo"))
+        tracks = self._tracks
         for i, a in enumerate(present):
             ca = None
-            ra = 0.5 * math.hypot(a.spec.length, a.spec.width)
+            ra = tracks[a.id].radius
             for b in present[i + 1 :]:
-                reach = ra + 0.5 * math.hypot(b.spec.length, b.spec.width)  # circumscribed circles
+                reach = ra + tracks[b.id].radius  # circumscribed circles
                 if (a.x - b.x) ** 2 + (a.y - b.y) ** 2 > reach * reach:
                     continue
                 ca = box_corners(a.x, a.y, a.psi, a.spec.length, a.spec.width) if ca is None else ca
@@ -354,7 +392,11 @@ class World:
     # ----------------------------------------------------------------------------------------------- queries
     @property
     def egos(self) -> list[VehicleState]:
-        return [self.states[v.id] for v in self.scenario.egos]
+        if self._ego_ids is None or self._ego_scenario is not self.scenario:
+            self._ego_ids = [v.id for v in self.scenario.egos]  # (Scenario.egos filters the vehicles per call)
+            self._ego_scenario = self.scenario
+        states = self.states
+        return [states[vid] for vid in self._ego_ids]
 
     def others(self, vid: str) -> list[VehicleState]:
         """Present vehicles other than `vid`."""
@@ -365,7 +407,10 @@ class World:
         laps = self.scenario.episode.ego_laps
         if laps is None:
             return False
-        return all(st.departed_at is not None and (st.laps >= laps or not st.present) for st in self.egos)
+        for st in self.egos:
+            if st.departed_at is None or (st.laps < laps and st.present):
+                return False
+        return True
 
     def episode_over(self) -> bool:
         """Laps done for every ego, or max_time reached."""

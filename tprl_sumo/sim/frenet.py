@@ -149,45 +149,24 @@ class FrenetFrame:
             s -= self.length
         return s, best_d
 
-    def pose_at(self, s: float, d: float = 0.0) -> tuple[float, float, float]:
-        """Scalar (x, y, heading) at (s, d) [m, m, rad]: the fast path of `xy` + `heading` for one point.
-
-        The heading is interpolated linearly between the tangents of neighbouring segments (midpoint to
-        midpoint), so it turns smoothly along arcs instead of in steps of the polyline's angle.
-        """
-        ax, ay, ux, uy, ln, s0 = self._py
+    def _segment_at(self, s: float) -> tuple[int, float]:
+        """The polyline segment holding arc length s (wrapped on loops, clamped on open paths) and the distance
+        along it [m]."""
+        s0 = self._py[5]
         if self.closed:
             s = s % self.length
         else:
             s = 0.0 if s < 0.0 else (self.length if s > self.length else s)
-        n = len(ax)
+        n = len(self._py[0])  # segments (s0 may hold the end point too)
         j = bisect.bisect_right(s0, s) - 1
         j = 0 if j < 0 else (n - 1 if j >= n else j)
-        t = s - s0[j]
-        cx, cy = ux[j], uy[j]
-        h = self._hseg[j]
-        half = 0.5 * ln[j]
-        k = j - 1 if t < half else j + 1
-        if self.closed:
-            k %= n
-        if 0 <= k < n:
-            dh = (self._hseg[k] - h + math.pi) % (2.0 * math.pi) - math.pi
-            w = (half - t) / (half + 0.5 * ln[k]) if k == (j - 1) % n else (t - half) / (half + 0.5 * ln[k])
-            h += dh * w
-        return ax[j] + cx * t - cy * d, ay[j] + cy * t + cx * d, h
+        return j, s - s0[j]
 
-    def heading_at(self, s: float) -> float:
-        """Scalar smooth heading at s [rad]: `pose_at(s)[2]` without computing the position."""
-        ln, s0 = self._py[4], self._py[5]
-        if self.closed:
-            s = s % self.length
-        else:
-            s = 0.0 if s < 0.0 else (self.length if s > self.length else s)
+    def _smooth_heading(self, j: int, t: float) -> float:
+        """Heading at distance t along segment j, interpolated between the tangents of neighbouring segments
+        (midpoint to midpoint) [rad]."""
+        ln, hseg = self._py[4], self._hseg
         n = len(ln)
-        j = bisect.bisect_right(s0, s) - 1
-        j = 0 if j < 0 else (n - 1 if j >= n else j)
-        t = s - s0[j]
-        hseg = self._hseg
         h = hseg[j]
         half = 0.5 * ln[j]
         k = j - 1 if t < half else j + 1
@@ -198,6 +177,21 @@ class FrenetFrame:
             w = (half - t) / (half + 0.5 * ln[k]) if k == (j - 1) % n else (t - half) / (half + 0.5 * ln[k])
             h += dh * w
         return h
+
+    def pose_at(self, s: float, d: float = 0.0) -> tuple[float, float, float]:
+        """Scalar (x, y, heading) at (s, d) [m, m, rad]: the fast path of `xy` + `heading` for one point.
+
+        The heading is interpolated linearly between the tangents of neighbouring segments (midpoint to
+        midpoint), so it turns smoothly along arcs instead of in steps of the polyline's angle.
+        """
+        ax, ay, ux, uy = self._py[:4]
+        j, t = self._segment_at(s)
+        cx, cy = ux[j], uy[j]
+        return ax[j] + cx * t - cy * d, ay[j] + cy * t + cx * d, self._smooth_heading(j, t)
+
+    def heading_at(self, s: float) -> float:
+        """Scalar smooth heading at s [rad]: `pose_at(s)[2]` without computing the position."""
+        return self._smooth_heading(*self._segment_at(s))
 
     def path_points(self, s: list[float], d: float, lookahead: float = 0.0) -> list[tuple[float, float, float]]:
         """Plain-float `xy(s, d)` with the segment tangent `heading(s + lookahead)`, per point: [(x, y, psi)].

@@ -257,7 +257,7 @@ def test_a_failed_start_leaves_no_run_dir_and_no_open_simulation(tmp_path, monke
             raise RuntimeError("collector exploded")
 
     with monkeypatch.context() as m:
-        m.setattr(ppo, "Collector", Broken)
+        m.setattr(ppo, "make_collector", Broken)
         with pytest.raises(RuntimeError, match="exploded"):
             train(tiny_config(), tmp_path / "run")
     assert not (tmp_path / "run").exists()  # nothing half-made to refuse or resume

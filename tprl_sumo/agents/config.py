@@ -46,6 +46,7 @@ __all__ = [
 
 ALGOS = ("ppo", "ddqn")
 OBSERVATIONS = ("paper", "extended")
+COLLECTORS = ("direct", "torchrl")
 ACTIVATIONS = ("tanh", "relu", "elu")
 TARGET_UPDATES = ("soft", "hard")
 DQN_LOSSES = ("l2", "smooth_l1")
@@ -74,6 +75,10 @@ class RunSection:
     """factor on the reward the learner sees (metrics stay unscaled); 1 = the paper"""
     torch_threads: int = 1
     """torch intra-op threads in the trainer process (the nets are tiny; 1 is fastest and reproducible)"""
+    collector: str = "direct"
+    """rollout collector for one ego in one process: direct (plain arrays per step, the batch built once) |
+    torchrl (TorchRL's Collector); both give the same batch, direct in less time; several workers or egos
+    always use TorchRL's"""
     progress: bool = True
     """show a tqdm progress bar over simulation steps"""
     tensorboard: bool = True
@@ -90,6 +95,7 @@ class RunSection:
         _int_range("run.steps_per_epoch", self.steps_per_epoch, 1)
         _positive("run.reward_scale", self.reward_scale)
         _int_range("run.torch_threads", self.torch_threads, 1)
+        _choice("run.collector", self.collector, COLLECTORS)
 
 
 @dataclass(frozen=True)

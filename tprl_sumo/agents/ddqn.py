@@ -26,13 +26,13 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import EGreedyModule, QValueActor, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from tprl_sumo.agents.batch import episode_metrics, flat_samples
 from tprl_sumo.agents.config import TrainConfig
+from tprl_sumo.agents.direct_collector import make_collector
 from tprl_sumo.agents.env_handle import EnvHandle, build_env
 from tprl_sumo.agents.policy import build_mlp, policy_record
 from tprl_sumo.agents.seeding import epoch_seed, seed_everything
@@ -77,8 +77,7 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     q_actor = QValueActor(q_net, in_keys=["observation"], spec=envh.action_spec)
 
     # ---- collector: one batch = one chunk
-    collector = Collector(envh.env, policy, frames_per_batch=chunk, total_frames=-1, track_traj_ids=False,
-                          auto_register_policy_transforms=False)
+    collector = make_collector(envh, policy, chunk, r.collector)
     cleanup.callback(collector.shutdown)
     batches = iter(collector)
 

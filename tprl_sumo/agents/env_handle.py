@@ -18,6 +18,7 @@ from torchrl.envs import EnvBase, ParallelEnv, Transform, TransformedEnv
 from tprl_sumo import scenario as scenario_mod
 from tprl_sumo.agents.config import TrainConfig
 from tprl_sumo.agents.signals import workers_ignore_sigint
+from tprl_sumo.envs.torchrl_env import StepRow
 from tprl_sumo.envs.variants import sim_steps_per_env_step
 from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import N_COMMANDS
@@ -28,13 +29,15 @@ __all__ = ["StepMeter", "EnvHandle", "build_env", "load_trainable_scenario"]
 
 class StepMeter(Transform):
     """Pass-through transform in the trainer process: times env steps and resets [s], counts simulation
-    steps and feeds the progress bar (`on_step(next_td)`)."""
+    steps and feeds the progress bar (`on_step(td, next_td)`; `agents.direct_collector`, which steps the env
+    without TensorDicts, adds to `env_s` itself and calls `on_row(row)`)."""
 
     def __init__(self) -> None:
         super().__init__(in_keys=[], out_keys=[])
         self.env_s = 0.0
         self._t0 = 0.0
         self.on_step: Callable[[TensorDictBase, TensorDictBase], None] | None = None
+        self.on_row: Callable[[StepRow], None] | None = None
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._t0 = time.perf_counter()

@@ -25,8 +25,8 @@ from tprl_sumo.layout import RunDir
 from tprl_sumo.planning.commands import N_COMMANDS
 from tprl_sumo.scenario import Scenario
 
-__all__ = ["build_mlp", "policy_record", "LoadedPolicy", "load_policy", "PolicyController", "POLICY_FORMAT",
-           "ACTIONS"]
+__all__ = ["build_mlp", "mlp_inference", "policy_record", "LoadedPolicy", "load_policy", "PolicyController",
+           "POLICY_FORMAT", "ACTIONS"]
 
 POLICY_FORMAT = "tprl-policy"
 POLICY_VERSION = 1
@@ -41,6 +41,37 @@ def build_mlp(in_size: int, out_size: int, hidden: list[int] | tuple[int, ...], 
     """The MLP of both trainers and of `load_policy` (one builder, so saved weights always fit)."""
     return MLP(in_features=in_size, out_features=out_size, num_cells=list(hidden),
                activation_class=_ACTIVATIONS[activation])
+
+
+def mlp_inference(net: nn.Module):
+    """`net`'s forward as one function of a tensor, without the per-layer module calls [same arithmetic].
+
+    For one observation a step (no-skip acts 20000 times an epoch) the module machinery of five layers costs
+    about as much as their arithmetic. The function reads the live parameters, so it follows training and
+    `load_state_dict`. Layers other than Linear / Tanh / ReLU / ELU fall back to `net` itself.
+    """
+    layers = list(net.children()) if isinstance(net, nn.Sequential) else None
+    ops: list = []
+    for layer in layers or []:
+        if type(layer) is nn.Linear:
+            ops.append(lambda x, m=layer: torch.nn.functional.linear(x, m.weight, m.bias))
+        elif type(layer) is nn.Tanh:
+            ops.append(torch.tanh)
+        elif type(layer) is nn.ReLU and not layer.inplace:
+            ops.append(torch.relu)
+        elif type(layer) is nn.ELU and not layer.inplace:
+            ops.append(lambda x, a=layer.alpha: torch.nn.functional.elu(x, a))
+        else:
+            return net
+    if not ops:
+        return net
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        for op in ops:
+            x = op(x)
+        return x
+
+    return forward
 
 
 def policy_record(net: nn.Module, *, algo: str, variant: str, scenario: str, obs_size: int,

@@ -28,7 +28,6 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.modules import ProbabilisticActor, ValueOperator
@@ -37,8 +36,9 @@ from torchrl.objectives.value import GAE
 
 from tprl_sumo.agents.batch import episode_metrics, flat_samples
 from tprl_sumo.agents.config import TrainConfig
+from tprl_sumo.agents.direct_collector import make_collector
 from tprl_sumo.agents.env_handle import EnvHandle, build_env
-from tprl_sumo.agents.policy import build_mlp, policy_record
+from tprl_sumo.agents.policy import build_mlp, mlp_inference, policy_record
 from tprl_sumo.agents.seeding import epoch_seed, seed_everything
 from tprl_sumo.agents.training_run import TrainingRun
 from tprl_sumo.layout import RunDir
@@ -73,13 +73,14 @@ class SampleCategorical(TensorDictModuleBase):
     def __init__(self, net: torch.nn.Module, group: str | None = None) -> None:
         super().__init__()
         self.net = net
+        self._forward = mlp_inference(net)  # the same logits without the per-layer module calls
         k = (lambda n: n) if group is None else (lambda n: (group, n))
         self.in_keys = [k("observation")]
         self.out_keys = [k("logits"), k("action"), k("action_log_prob")]
 
     def forward(self, tensordict):
         with torch.no_grad():
-            logits = self.net(tensordict.get(self.in_keys[0]))
+            logits = self._forward(tensordict.get(self.in_keys[0]))
             logp = torch.log_softmax(logits, dim=-1)
             action = torch.multinomial(logp.reshape(-1, logp.shape[-1]).exp(), 1).reshape(logp.shape[:-1])
             tensordict.set(self.out_keys[0], logits)
@@ -122,8 +123,7 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     loss_critic = ValueOperator(value_net, in_keys=["observation"])
 
     # ---- collector: one batch = one epoch of env steps
-    collector = Collector(envh.env, actor, frames_per_batch=frames, total_frames=-1, track_traj_ids=False,
-                          auto_register_policy_transforms=False)
+    collector = make_collector(envh, actor, frames, r.collector)
     cleanup.callback(collector.shutdown)
     batches = iter(collector)
 

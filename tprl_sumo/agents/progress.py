@@ -9,6 +9,7 @@ import numpy as np
 from tensordict import TensorDictBase
 
 from tprl_sumo.agents.env_handle import EnvHandle
+from tprl_sumo.envs.torchrl_env import StepRow
 
 __all__ = ["Progress", "summary_line"]
 
@@ -28,6 +29,7 @@ class Progress:
             self.bar = tqdm(total=total, initial=initial, unit="sim step", unit_scale=True, dynamic_ncols=True,
                             smoothing=0.05)
             envh.meter.on_step = self._on_step
+            envh.meter.on_row = self._on_row
 
     def _on_step(self, td: TensorDictBase, nxt: TensorDictBase) -> None:
         e = self.envh
@@ -37,13 +39,19 @@ class Progress:
         else:
             sim = nxt.get((e.group, "info", "sim_steps")).reshape(max(e.workers, 1), -1).max(-1).values
             rew = nxt.get((e.group, "reward")).reshape(max(e.workers, 1), -1).mean(-1)
-        done = nxt.get("done").reshape(-1)
-        self._ret += rew.numpy()
-        for i in np.flatnonzero(done.numpy()):
+        self._advance(rew.numpy(), nxt.get("done").reshape(-1).numpy(), int(sim.sum().item()))
+
+    def _on_row(self, row: StepRow) -> None:
+        self._advance(np.array([row.reward]), np.array([row.done]), int(row.sim_steps))
+
+    def _advance(self, rewards: np.ndarray, done: np.ndarray, sim_steps: int) -> None:
+        """One env step: per-worker rewards and dones, simulation steps over all workers."""
+        self._ret += rewards
+        for i in np.flatnonzero(done):
             self.last_return = float(self._ret[i])
             self._ret[i] = 0.0
         self.bar.set_postfix(epoch=self.epoch, ep_return=f"{self.last_return:.1f}", refresh=False)
-        self.bar.update(int(sim.sum().item()))
+        self.bar.update(sim_steps)
 
     def new_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -53,6 +61,7 @@ class Progress:
         if self.bar is not None:
             self.bar.close()
             self.envh.meter.on_step = None
+            self.envh.meter.on_row = None
 
 
 def summary_line(row: dict[str, Any], rules: list[str]) -> str:

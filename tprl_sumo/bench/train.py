@@ -5,7 +5,8 @@ temporary run dir and reads its per-epoch timings: env steps (the whole TPRL env
 A* and MPC, rule monitors, observation), the acting policy's forward, the rest of collection (TorchRL collector
 and tensordict work) and the update (GAE + 80 gradient steps). A short direct run of the env then splits an env
 step into the world step (SUMO + drivers), the rule book (labels + LTL monitors) and the rest.
-Target (issue): one 20000-sim-step epoch <= 20 s on one core.
+Targets (issue 12), one 20000-sim-step epoch on one core: tprl <= 4 s, no-skip <= 12 s (TARGET_EPOCH_S; the
+other variants share no-skip's per-step path and target).
 """
 
 from __future__ import annotations
@@ -21,11 +22,13 @@ from tprl_sumo.scenario import TRAIN_SCENARIO
 
 __all__ = ["TARGET_EPOCH_S", "bench_train", "format_bench"]
 
-TARGET_EPOCH_S = 20.0
+#: [s] per 20000-sim-step epoch, by variant
+TARGET_EPOCH_S = {"tprl": 4.0, "tprl-mean": 4.0, "no-skip": 12.0, "period-skip": 12.0}
 
 
 def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per_epoch: int = 20000,
-                epochs: int = 2, workers: int = 1, seed: int = 0, env_split_steps: int = 20) -> dict[str, Any]:
+                epochs: int = 2, workers: int = 1, seed: int = 0, env_split_steps: int = 20,
+                collector: str = "direct") -> dict[str, Any]:
     """Time `epochs` PPO epochs (numbers are means per epoch) plus an env-internal split over
     `env_split_steps` env steps. Returns `collect_sim_steps_per_s`, `update_s_per_epoch`, `epoch_s` and a
     `breakdown` (seconds per epoch) — see the module docstring."""
@@ -38,7 +41,7 @@ def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per
     cfg = TrainConfig().with_overrides({
         "env.scenario": str(path), "env.variant": variant, "env.workers": workers, "run.seed": seed,
         "run.epochs": epochs, "run.steps_per_epoch": steps_per_epoch, "run.progress": False,
-        "run.tensorboard": False,
+        "run.tensorboard": False, "run.collector": collector,
     })
     with tempfile.TemporaryDirectory(prefix="tprl-bench-") as tmp:
         out = Path(tmp) / "run"
@@ -59,16 +62,18 @@ def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per
     collect = mean("time_collect_s")
     env_s, policy_s, update_s = mean("time_env_s"), mean("time_policy_s"), mean("time_update_s")
     epoch_s = mean("time_epoch_s")
+    target = TARGET_EPOCH_S[variant] * steps_per_epoch / 20000
     res: dict[str, Any] = {
         "scenario": path.stem, "variant": variant, "algo": "ppo", "workers": workers, "epochs": epochs,
+        "collector": collector,
         "steps_per_epoch": steps_per_epoch,
         "sim_steps_per_epoch": statistics.fmean(sim_steps),
         "env_steps_per_epoch": statistics.fmean(env_steps),
         "collect_sim_steps_per_s": sum(sim_steps) / sum(float(r["time_collect_s"]) for r in rows),
         "update_s_per_epoch": update_s,
         "epoch_s": epoch_s,
-        "target_epoch_s": TARGET_EPOCH_S,
-        "meets_target": epoch_s <= TARGET_EPOCH_S,
+        "target_epoch_s": target,
+        "meets_target": epoch_s <= target,
         "setup_s": total - sum(float(r["time_epoch_s"]) for r in rows),
         "breakdown": {
             "env_s": env_s,

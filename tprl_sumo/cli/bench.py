@@ -67,7 +67,7 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
     from tprl_sumo.bench.train import bench_train, format_bench
 
     res = bench_train(scenario=args.scenario, variant=args.variant, steps_per_epoch=args.steps_per_epoch,
-                      epochs=args.epochs, workers=args.workers, seed=args.seed)
+                      epochs=args.epochs, workers=args.workers, seed=args.seed, collector=args.collector)
     print(json.dumps(res) if args.json else format_bench(res))
     return 0
 
@@ -109,6 +109,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     bt.add_argument("--epochs", type=int, default=2, help="epochs timed (numbers are per epoch, mean)")
     bt.add_argument("--workers", type=int, default=1)
     bt.add_argument("--seed", type=int, default=0)
+    bt.add_argument("--collector", default="direct", choices=("direct", "torchrl"),
+                    help="run.collector: direct (default) or TorchRL's Collector, for a side-by-side figure")
     bt.add_argument("--json", action="store_true", help="print one JSON object")
     bt.set_defaults(func=cmd_bench_train)
     br = bench_sub.add_parser("rules", help="labels + LTL monitors per simulation step")

@@ -10,6 +10,7 @@ SUMO per worker process (libsumo allows one simulation per process).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,61 @@ from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import N_COMMANDS
 from tprl_sumo.scenario import Scenario
 
-__all__ = ["TPRLSingleAgentEnv", "make_torchrl_env", "make_multiagent_env"]
+__all__ = ["StepRow", "TPRLSingleAgentEnv", "make_torchrl_env", "make_multiagent_env"]
+
+
+@dataclass(frozen=True)
+class StepRow:
+    """One env step's values for the single-agent keys, as NumPy arrays and Python numbers.
+
+    The single source of the TorchRL env's per-step fields: `tensors()` for its TensorDicts, `stack` for a
+    whole rollout at once (`agents.direct_collector`). `reward` is 0 for a reset row (which has none).
+    """
+
+    observation: np.ndarray  # float32 (n_obs,), scaled
+    rule_reward: np.ndarray  # float32 (max(n_rules, 1),), this step's sum per rule
+    progress: float  # [m]
+    emergency_brakes: float
+    refused: bool
+    sim_steps: float
+    reward: float = 0.0
+    terminated: bool = False
+    truncated: bool = False
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+    @classmethod
+    def of(cls, obs: np.ndarray, info: dict, reward: float = 0.0, terminated: bool = False,
+           truncated: bool = False) -> StepRow:
+        rule = np.asarray([float(x) for x in info["rule_reward"]] or [0.0], dtype=np.float32)
+        return cls(np.asarray(obs, dtype=np.float32), rule, float(info.get("progress", 0.0)),
+                   float(info.get("emergency_brakes", 0)), bool(info.get("refused", False)),
+                   float(info.get("sim_steps", 0)), reward, terminated, truncated)
+
+    _FLOAT1 = ("progress", "emergency_brakes", "sim_steps")
+    _BOOL1 = ("refused", "done", "terminated", "truncated")
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The fields as the env's tensors (no reward): float32 vectors and (1,) float32 / bool entries."""
+        out = {"observation": torch.from_numpy(self.observation), "rule_reward": torch.from_numpy(self.rule_reward)}
+        for k in self._FLOAT1:
+            out[k] = torch.tensor([getattr(self, k)], dtype=torch.float32)
+        for k in self._BOOL1:
+            out[k] = torch.tensor([getattr(self, k)], dtype=torch.bool)
+        return out
+
+    @classmethod
+    def stack(cls, rows: list[StepRow]) -> dict[str, torch.Tensor]:
+        """The fields of `rows` stacked along a new first axis [T, ...] (no reward), as `tensors()` would."""
+        out = {"observation": torch.from_numpy(np.stack([r.observation for r in rows])),
+               "rule_reward": torch.from_numpy(np.stack([r.rule_reward for r in rows]))}
+        for k in cls._FLOAT1:
+            out[k] = torch.from_numpy(np.array([[getattr(r, k)] for r in rows], dtype=np.float32))
+        for k in cls._BOOL1:
+            out[k] = torch.from_numpy(np.array([[getattr(r, k)] for r in rows], dtype=np.bool_))
+        return out
 
 
 class TPRLSingleAgentEnv(EnvBase):
@@ -62,38 +117,25 @@ class TPRLSingleAgentEnv(EnvBase):
         )
         self._seed: int | None = None
 
-    def _fields(self, obs: np.ndarray, info: dict) -> dict[str, torch.Tensor]:
-        rule = [float(x) for x in info["rule_reward"]] or [0.0]
-        return {
-            "observation": torch.as_tensor(obs, dtype=torch.float32, device=self.device),
-            "rule_reward": torch.tensor(rule, dtype=torch.float32, device=self.device),
-            "progress": torch.tensor([float(info.get("progress", 0.0))], dtype=torch.float32, device=self.device),
-            "emergency_brakes": torch.tensor([float(info.get("emergency_brakes", 0))], dtype=torch.float32,
-                                             device=self.device),
-            "refused": torch.tensor([bool(info.get("refused", False))], dtype=torch.bool, device=self.device),
-            "sim_steps": torch.tensor([float(info.get("sim_steps", 0))], dtype=torch.float32, device=self.device),
-        }
-
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+    def reset_row(self) -> StepRow:
+        """Reset (seeded by the last `set_seed`, then unseeded) and return the first step's values."""
         obs, infos = self.pz.reset(seed=self._seed)
         self._seed = None
-        out = self._fields(obs[self.agent], infos[self.agent])
-        false = torch.zeros(1, dtype=torch.bool, device=self.device)
-        out.update(done=false.clone(), terminated=false.clone(), truncated=false.clone())
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        return StepRow.of(obs[self.agent], infos[self.agent])
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = int(tensordict.get("action").reshape(-1)[0].item())
+    def step_row(self, action: int) -> StepRow:
+        """One env step of the core with `action`; its values as plain arrays (no tensors)."""
         obs, rew, term, trunc, infos = self.pz.step({self.agent: action})
         a = self.agent
-        out = self._fields(obs[a], infos[a])
-        t, u = bool(term[a]), bool(trunc[a])
-        out.update(
-            reward=torch.tensor([rew[a]], dtype=torch.float32, device=self.device),
-            done=torch.tensor([t or u], device=self.device),
-            terminated=torch.tensor([t], device=self.device),
-            truncated=torch.tensor([u], device=self.device),
-        )
+        return StepRow.of(obs[a], infos[a], float(rew[a]), bool(term[a]), bool(trunc[a]))
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        return TensorDict(self.reset_row().tensors(), batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        row = self.step_row(int(tensordict.get("action").reshape(-1)[0].item()))
+        out = row.tensors()
+        out["reward"] = torch.tensor([row.reward], dtype=torch.float32)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:

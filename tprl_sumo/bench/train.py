@@ -45,9 +45,9 @@ def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per
     })
     with tempfile.TemporaryDirectory(prefix="tprl-bench-") as tmp:
         out = Path(tmp) / "run"
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         train(cfg, out)
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
         rows = MetricsLog(RunDir(out), [], False).read()
 
     def mean(key: str) -> float:
@@ -75,6 +75,8 @@ def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per
         "target_epoch_s": target,
         "meets_target": epoch_s <= target,
         "setup_s": total - sum(float(r["time_epoch_s"]) for r in rows),
+        # CPU time of this process per epoch, setup included: on a shared machine much steadier than wall time
+        "cpu_s_per_epoch": cpu / len(rows),
         "breakdown": {
             "env_s": env_s,
             "policy_s": policy_s,

@@ -83,7 +83,9 @@ def built():
 
 
 def test_builtin_names_and_routes():
-    assert nets.builtin_names() == ["crossroad", "oval"]
+    assert nets.builtin_names() == ["crossroad", "highway", "oval"]
+    assert nets.named_routes("highway")["loop"] == ["south", "east", "north", "west"]
+    assert nets.options_scale("highway") == 7.0 and nets.options_scale("oval") == 1.0
     assert nets.named_routes("oval")["loop"] == ["south", "east", "north", "west"]
     assert set(nets.named_routes("crossroad")) >= {"test", "loop"}
     assert nets.netconvert_binary().is_file()
@@ -194,8 +196,10 @@ def test_internal_lanes_drivable_and_continuous(built, name):
 
 def test_scaled_build(tmp_path):
     out = nets.build(scale=7, out_dir=tmp_path)
-    assert {p.parent.name for p in out} == {"oval", "crossroad"}
+    assert {p.parent.name for p in out} == {"oval", "crossroad", "highway"}
     for p in out:
+        if p.parent.name == "highway":
+            continue  # drawn at full scale already (its own test below)
         net = _read(p)
         for e in _normal_edges(net):
             for ln in e.getLanes():
@@ -208,7 +212,7 @@ def test_scaled_build(tmp_path):
 
 
 def test_errors(tmp_path):
-    with pytest.raises(nets.NetBuildError, match="valid names: crossroad, oval"):
+    with pytest.raises(nets.NetBuildError, match="valid names: crossroad, highway, oval"):
         nets.net_path("nope")
     with pytest.raises(nets.NetBuildError, match="out_dir"):
         nets.build(scale=2)
@@ -223,3 +227,18 @@ def test_netconvert_failure_reports_stderr(tmp_path):
     (tmp_path / "bad.edg.xml").write_text('<edges><edge id="e" from="a" to="missing"/></edges>')
     with pytest.raises(nets.NetBuildError, match="(?s)netconvert failed for net 'bad'.*missing"):
         nets._run_netconvert("bad", tmp_path, 1.0)
+
+
+def test_highway_three_lanes_of_3_5_m_in_a_closed_loop(built):
+    net = built["highway"]
+    route = nets.named_routes("highway")["loop"]
+    for e in _normal_edges(net):
+        lanes = e.getLanes()
+        assert len(lanes) == 3, e.getID()
+        for ln in lanes:
+            assert ln.getWidth() == pytest.approx(3.5) and ln.allows("passenger")
+            assert ln.getSpeed() == pytest.approx(36.0)
+    for a, b in zip(route, route[1:] + route[:1]):
+        assert net.getEdge(b) in net.getEdge(a).getOutgoing(), (a, b)
+    _, geo = _route_lap(net, route, 0)
+    assert geo == pytest.approx(2 * 400.0 + 2 * math.pi * (150.0 + 3.5), rel=0.01)  # lane 0 = outer

@@ -44,6 +44,7 @@ __all__ = [
     "net_path",
     "source_paths",
     "named_routes",
+    "options_scale",
     "netconvert_binary",
     "netconvert_options",
     "build",
@@ -111,16 +112,28 @@ def source_paths(name: str) -> list[Path]:
     return [d / f"{name}.{k}.xml" for k in ("nod", "edg", "con") if (d / f"{name}.{k}.xml").is_file()]
 
 
-def named_routes(name: str) -> dict[str, list[str]]:
-    """The ``[routes]`` table of ``sumo_nets/<name>/routes.toml``: route name -> list of edge ids."""
-    d = _check_name(name)
-    p = d / "routes.toml"
+def _routes_toml(name: str, directory: Path | None = None) -> dict:
+    p = (_check_name(name) if directory is None else directory) / "routes.toml"
     if not p.is_file():
         return {}
     with open(p, "rb") as f:
-        data = tomllib.load(f)
-    routes = data.get("routes", {})
+        return tomllib.load(f)
+
+
+def named_routes(name: str) -> dict[str, list[str]]:
+    """The ``[routes]`` table of ``sumo_nets/<name>/routes.toml``: route name -> list of edge ids."""
+    routes = _routes_toml(name).get("routes", {})
     return {str(k): [str(e) for e in v] for k, v in routes.items()}
+
+
+def options_scale(name: str) -> float:
+    """The size of a built-in net's vehicles against the model car's, for its netconvert options (``[build]
+    options_scale`` of its routes.toml; 1 = the model-car maps, 7 = a full-scale net drawn in real metres)."""
+    return _options_scale(_routes_toml(name))
+
+
+def _options_scale(data: dict) -> float:
+    return float(data.get("build", {}).get("options_scale", 1.0))
 
 
 def netconvert_binary() -> Path:
@@ -190,7 +203,7 @@ def _run_netconvert(name: str, work: Path, scale: float) -> Path:
     if "con" in files:
         cmd += ["--connection-files", files["con"]]
     tmp_out = f".{name}.net.xml.tmp"
-    cmd += ["--output-file", tmp_out] + netconvert_options(scale)
+    cmd += ["--output-file", tmp_out] + netconvert_options(scale * _options_scale(_routes_toml(name, work)))
     env = dict(os.environ)
     home = _sumo_home(binary)
     if home:

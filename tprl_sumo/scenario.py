@@ -14,7 +14,7 @@ import sys
 from dataclasses import dataclass, field, fields, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -113,6 +113,13 @@ class LabelParams:
     min_safe_gap: float = 0.1  # [m] added to every safe distance (so it is never below this)
     relation_range: float = 5.0  # [m] route distance (centre to centre) of in_front / behind / left / right / sd_*
     lane_end_threshold: float = 1.0  # [m] a right lane closed to the car within this distance ahead counts as none
+
+    #: what a parameter absent from the scenario file follows (tprl_sumo.scaling): the defaults above are the
+    #: model-car values; ego_decel / other_decel come from the vehicles themselves (`label_defaults`)
+    SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {
+        "dense_radius": "travel", "min_safe_gap": "body", "relation_range": "travel", "lane_end_threshold": "travel",
+    }
+    UNSCALED: ClassVar[tuple[str, ...]] = ("dense_count", "reaction_time", "ego_decel", "other_decel")
 
 
 @dataclass(frozen=True)
@@ -456,8 +463,9 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         if None not in (rname, formula, weight):
             rules.append(RuleSpec(name=rname, formula=formula, weight=weight))
 
-    # labels
-    labels = LabelParams()
+    # labels: what the file leaves out follows the egos' size, speed and braking and the net's lanes
+    defaults = label_defaults(vehicles, net)
+    labels = defaults
     lt = ck.take(raw, "labels", "", "a table", default={})
     if lt:
         lt = dict(lt)
@@ -466,7 +474,7 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
             kind = "an integer" if f.type in ("int", int) else "a number"
             rng = ({"ge": 1} if kind == "an integer"
                    else {"ge": 0.0} if key in ("reaction_time", "min_safe_gap") else {"gt": 0.0})
-            vals[key] = ck.take(lt, key, "labels.", kind, default=f.default, **rng)
+            vals[key] = ck.take(lt, key, "labels.", kind, default=getattr(defaults, key), **rng)
         ck.unknown(lt, "labels.", list(_LABEL_FIELDS))
         if None not in vals.values():
             labels = LabelParams(**vals)
@@ -501,6 +509,33 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         rules=tuple(rules), labels=labels, reward=reward, routes=routes, description=description,
         sumo_args=sumo_args,
     )
+
+
+def route_lane_width(net: Any, route: tuple[str, ...]) -> float | None:
+    """Mean lane width of a route's edges [m] (None without a net or edges), as `sim.route` measures it."""
+    if net is None or not route:
+        return None
+    widths = [ln.getWidth() for e in route if net.hasEdge(e) for ln in net.getEdge(e).getLanes()]
+    return float(sum(widths) / len(widths)) if widths else None
+
+
+def label_defaults(vehicles: list[VehicleSpec] | tuple[VehicleSpec, ...], net: Any = None) -> LabelParams:
+    """The label parameters of a scenario that sets none: the model-car values scaled to its first ego (or first
+    vehicle) and its lanes (`LabelParams.SCALING`), the safe-distance decelerations from the vehicles: the
+    ego's comfortable `max_decel` for the follower, the hardest `emergency_decel` of the others for the leader.
+    On the model-car maps these are exactly the `LabelParams` defaults."""
+    from tprl_sumo.scaling import Scale, scaled
+
+    base = LabelParams()
+    if not vehicles:
+        return base
+    egos = [v for v in vehicles if v.is_ego]
+    ref = egos[0] if egos else vehicles[0]
+    others = [v for v in vehicles if v is not ref]
+    width = route_lane_width(net, ref.route) or 0.5
+    out = scaled(base, Scale.of(ref.length, width, ref.desired_speed if ref.desired_speed > 0 else 0.556))
+    return replace(out, ego_decel=ref.max_decel,
+                   other_decel=max((v.emergency_decel for v in others), default=ref.emergency_decel))
 
 
 def _formula_problem(text: str) -> str | None:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -32,12 +32,18 @@ from tprl_sumo.envs.variants import VARIANTS, sim_steps_per_env_step
 from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import N_COMMANDS, REFUSAL_CODES
 from tprl_sumo.planning.driver import DriverConfig, PlannerDriver
+from tprl_sumo.planning.hybrid_astar import PlannerConfig
+from tprl_sumo.planning.mpc import MPCConfig
+from tprl_sumo.planning.policies import RulePolicy
+from tprl_sumo.planning.safety import EmergencyBrakeConfig
 from tprl_sumo.rules.reward import RuleBook
-from tprl_sumo.scenario import Scenario
+from tprl_sumo.scaling import Scale, scaling_table
+from tprl_sumo.scenario import LabelParams, Scenario
 from tprl_sumo.sim.observation import nearest_vehicles, paper_observation
 from tprl_sumo.sim.world import SumoDriver, World
 
-__all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size"]
+__all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size", "SCALED_SETTINGS",
+           "scaling_reference"]
 
 OBSERVATIONS = ("paper", "extended")
 
@@ -50,13 +56,19 @@ class EnvConfig:
     gamma: float = 0.99  # discount inside a period (tprl)
     observation: str = "paper"  # paper = {r_s, r_d, d_l, d_r, v}; extended = + K nearest vehicles
     k_nearest: int = 2  # vehicles in the extended observation
-    sensing_range: float = 10.0  # [m] r_s is clipped to +-this; no vehicle in range -> r_s = +range
+    sensing_range: float = 10.0  # [m] r_s is clipped to +-this; no vehicle in range -> r_s = +range; a model-car
+                                 # value scaled to each ego as a distance driven (x desired speed / 0.556 m/s)
     randomize: bool = False  # jitter depart times and target speeds per episode (seeded) for training
     max_time: float | None = None  # [s] override of the scenario's episode max_time
     record_step_rewards: bool = False  # keep every simulation step's reward per agent in `env.step_rewards`
     sumo_backend: str = "libsumo"  # or "traci" (slower; several simulations in one process)
     ego_driver: str = "planner"  # planner = hybrid A* + MPC + brake (actions are commands); sumo = SUMO drives
                                  # the egos (actions are ignored: a baseline for evaluation)
+
+    #: sensing_range is scaled to each ego (`TPRLParallelEnv.sensing_range`); the rest is not a length
+    SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {"sensing_range": "travel"}
+    UNSCALED: ClassVar[tuple[str, ...]] = ("variant", "gamma", "observation", "k_nearest", "randomize", "max_time",
+                                           "record_step_rewards", "sumo_backend", "ego_driver")
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -98,6 +110,7 @@ class TPRLParallelEnv(ParallelEnv):
         self.last_reason: dict[str, str] = {}
         self.commands_this_step: dict[str, tuple] = {}
         self._si_cache: dict[str, tuple[int, np.ndarray]] = {}
+        self._sensing: dict[str, float] = {}  # per agent [m], scaled to its vehicle (sensing_range)
         self.agents: list[str] = []
         self.period = scenario.decision_period
         self._world: World | None = None
@@ -151,6 +164,7 @@ class TPRLParallelEnv(ParallelEnv):
             for vid in self.possible_agents:
                 self._world.drivers[vid] = self._make_driver(vid)
         self._drivers = dict(self._world.drivers)  # type: ignore[arg-type]
+        self._sensing = {}
         self._world.reset(sumo_seed)
         self._book = RuleBook.from_scenario(sc)
         self._book.reset()
@@ -269,12 +283,23 @@ class TPRLParallelEnv(ParallelEnv):
         self._si_cache[a] = (world.session.step_count, vec)
         return (vec / self._scales(a)).astype(np.float32)
 
+    def sensing_range(self, a: str) -> float:
+        """Agent `a`'s sensing range [m]: `EnvConfig.sensing_range` scaled to its vehicle (tprl_sumo.scaling), so
+        the scaled observation means the same at 20 m/s as on the 0.556 m/s model car."""
+        hit = self._sensing.get(a)
+        if hit is None:
+            st = self._world.states[a]  # type: ignore[union-attr]
+            scale = Scale.of(st.spec.length, st.geometry.lane_width, st.spec.desired_speed)
+            hit = self._sensing[a] = scale.apply(EnvConfig.SCALING["sensing_range"], self.config.sensing_range)
+        return hit
+
     def _scales(self, a: str) -> np.ndarray:
         st = self._world.states[a]  # type: ignore[union-attr]
         w = st.geometry.lane_width
-        base = [self.config.sensing_range, w, w, w, st.spec.desired_speed]
+        r = self.sensing_range(a)
+        base = [r, w, w, w, st.spec.desired_speed]
         if self.config.observation == "extended":
-            base += [self.config.sensing_range, w, st.spec.desired_speed] * self.config.k_nearest
+            base += [r, w, st.spec.desired_speed] * self.config.k_nearest
         return np.asarray(base, dtype=np.float64)
 
     def _cached_si(self, a: str) -> np.ndarray:
@@ -293,11 +318,12 @@ class TPRLParallelEnv(ParallelEnv):
         world = self._world
         assert world is not None
         cfg = self.config
-        near = nearest_vehicles(world, a, cfg.sensing_range)
-        vec = list(paper_observation(world, a, cfg.sensing_range, near=near).astype(np.float64))
+        r = self.sensing_range(a)
+        near = nearest_vehicles(world, a, r)
+        vec = list(paper_observation(world, a, r, near=near).astype(np.float64))
         if cfg.observation == "extended":
             for k in range(cfg.k_nearest):
-                vec += list(near[k]) if k < len(near) else [cfg.sensing_range, 0.0, 0.0]
+                vec += list(near[k]) if k < len(near) else [r, 0.0, 0.0]
         return np.asarray(vec, dtype=np.float64)
 
     def _info(self, a: str, result) -> dict[str, Any]:
@@ -393,3 +419,13 @@ def make_parallel_env(scenario_path: str | Path | Scenario, **overrides: Any) ->
     if sc_kw:
         sc = replace(sc, **sc_kw)
     return TPRLParallelEnv(sc, EnvConfig(**env_kw))
+
+
+#: every settings class whose lengths, speeds and tolerances follow the vehicle and net (tprl_sumo.scaling)
+SCALED_SETTINGS: tuple[type, ...] = (EnvConfig, DriverConfig, PlannerConfig, MPCConfig, EmergencyBrakeConfig,
+                                     RulePolicy, LabelParams)
+
+
+def scaling_reference() -> str:
+    """The table of docs/scenarios.md ("Scale"): every scaled setting, its model-car value and its rule."""
+    return scaling_table(*SCALED_SETTINGS)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -35,10 +36,20 @@ from tprl_sumo.layout import EpisodeDir
 from tprl_sumo.ltl import KNOWN_ATOMS
 from tprl_sumo.scenario import Scenario
 from tprl_sumo.sim.recording import Recorder
+from tprl_sumo.sim.world import VehicleState
 
 __all__ = ["StepTracer", "EpisodeResult", "run_episode", "evaluate_episode"]
 
 ActFn = Callable[[TPRLParallelEnv, str, Any], int]
+
+
+def off_road(st: VehicleState) -> bool:
+    """The vehicle's footprint reaches past the road's outer lane borders (its half extent across the road from
+    its length, width and heading against the reference line)."""
+    lo, hi = st.geometry.road_bounds()
+    dpsi = st.psi - st.geometry.frame.heading_at(st.s)
+    half = 0.5 * (st.spec.length * abs(math.sin(dpsi)) + st.spec.width * abs(math.cos(dpsi)))
+    return st.d - half < lo - 1e-9 or st.d + half > hi + 1e-9
 
 
 class StepTracer:
@@ -68,6 +79,7 @@ class StepTracer:
                 "command": "", "accepted": "", "refusal": "",
                 "executing": int(bool(getattr(drv, "world", None) is not None and drv.executing)),
                 "emergency_brake": int(bool(getattr(getattr(drv, "brake", None), "active", False))),
+                "off_road": int(off_road(st)),
             }
             if cmd is not None and cmd[1] is not None:
                 row["command"], row["accepted"] = cmd[0], int(bool(cmd[1]))

@@ -7,6 +7,8 @@ A trace row is one simulation step of one ego with at least: `ego`, `violated_<r
   several egos, over all their steps.
 - emergency_brakes: activations = rising edges of `emergency_brake`, per ego, summed.
 - emergency_brake_rate: activations per completed lap.
+- off_road_steps: simulation steps in which an ego's footprint reaches past the road's outer lane borders
+  (trace column `off_road`, 0/1), summed over egos.
 - time_cost_s, collisions, laps_completed, sim_steps: facts of the run, passed in.
 - commands: accepted / refused counts of lane-change commands (stay is not a command).
 """
@@ -19,7 +21,7 @@ from typing import Any
 __all__ = ["METRIC_KEYS", "compute_metrics"]
 
 METRIC_KEYS = ("rule_compliance", "emergency_brakes", "emergency_brake_rate", "time_cost_s", "collisions",
-               "laps_completed", "sim_steps", "commands")
+               "off_road_steps", "laps_completed", "sim_steps", "commands")
 
 
 def _flag(v: Any) -> bool:
@@ -44,9 +46,10 @@ def compute_metrics(
     holds = {r: 0 for r in rules}
     brake_prev: dict[str, bool] = {}
     activations = 0
-    accepted = refused = 0
+    accepted = refused = off_road = 0
     for row in trace:
         steps += 1
+        off_road += _flag(row.get("off_road"))
         for r in rules:
             if not _flag(row.get(f"violated_{r}")):
                 holds[r] += 1
@@ -68,6 +71,7 @@ def compute_metrics(
         "emergency_brake_rate": activations / laps_completed if laps_completed > 0 else float(activations),
         "time_cost_s": float(time_cost_s),
         "collisions": int(collisions),
+        "off_road_steps": int(off_road),
         "laps_completed": int(laps_completed),
         "sim_steps": int(sim_steps),
         "commands": {"accepted": accepted, "refused": refused},

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import math
 import weakref
-from dataclasses import dataclass, field
-from typing import Protocol
+from dataclasses import dataclass, field, replace
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -25,6 +25,7 @@ from tprl_sumo.planning.mpc import MPCConfig, MPCSolution, MPCTracker
 from tprl_sumo.planning.road import Corridor, ObstaclePrediction, predict_along_frame
 from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig
 from tprl_sumo.planning.vehicle import VehicleParams, step_scalar
+from tprl_sumo.scaling import REFERENCE, Scale, scaled
 from tprl_sumo.scenario import VehicleSpec
 from tprl_sumo.sim.drivers import idm_accel, take_control
 from tprl_sumo.sim.observation import relative_to
@@ -71,6 +72,25 @@ class DriverConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     brake: EmergencyBrakeConfig = field(default_factory=EmergencyBrakeConfig)
+    scale_free: bool = True  # the values above are model-car values, scaled to each vehicle (tprl_sumo.scaling);
+                             # False: use them as they are, in SI units
+
+    #: how each setting follows the vehicle and net (tprl_sumo.scaling); planner, mpc, brake have their own
+    SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {
+        "follow_min_gap": "body", "sensing_range": "travel", "alongside_margin": "body", "completion_d_tol": "lane",
+        "completion_heading_tol": "heading",
+    }
+    UNSCALED: ClassVar[tuple[str, ...]] = ("mpc_every", "follow_headway", "prediction_horizon", "prediction_dt",
+                                           "planner", "mpc", "brake", "scale_free")
+
+    def for_vehicle(self, spec: VehicleSpec, lane_width: float, leader_decel: float | None = None) -> DriverConfig:
+        """These settings for one vehicle on lanes `lane_width` [m] wide: scaled to it unless `scale_free` is
+        off; the brake assumes the vehicle ahead brakes at `leader_decel` [m/s^2] (the scenario's label
+        parameter `other_decel`) when given."""
+        cfg = scaled(self, Scale.of(spec.length, lane_width, spec.desired_speed)) if self.scale_free else self
+        if leader_decel is not None and leader_decel != cfg.brake.other_decel:
+            cfg = replace(cfg, brake=replace(cfg.brake, other_decel=leader_decel))
+        return cfg
 
 
 def params_from_spec(spec: VehicleSpec) -> VehicleParams:
@@ -92,7 +112,8 @@ def corridor_for(geometry: RouteGeometry) -> Corridor:
     cor = _CORRIDORS.get(geometry)
     if cor is None:
         cor = _CORRIDORS[geometry] = Corridor(frame=geometry.frame, lane_width=geometry.lane_width,
-                                              n_lanes=geometry.n_lanes)
+                                              n_lanes=geometry.n_lanes,
+                                              net_scale=geometry.lane_width / REFERENCE.lane_width)
     return cor
 
 
@@ -107,7 +128,8 @@ class PlannerDriver:
     name = "planner"
 
     def __init__(self, config: DriverConfig | None = None, policy: Policy | None = None) -> None:
-        self.config = config or DriverConfig()
+        self.base_config = config or DriverConfig()
+        self.config = self.base_config  # scaled to the vehicle in `attach`
         self.policy = policy
         self.world: World | None = None
         self.vid = ""
@@ -137,6 +159,8 @@ class PlannerDriver:
         self.spec = st.spec
         self.params = params_from_spec(st.spec)
         self.geometry = st.geometry
+        self.config = self.base_config.for_vehicle(st.spec, st.geometry.lane_width, world.scenario.labels.other_decel)
+        self.brake.config = self.config.brake
         self.frame = st.geometry.frame
         self.corridor = corridor_for(st.geometry)
         self.planner = HybridAStar(self.corridor, self.params, self.config.planner)

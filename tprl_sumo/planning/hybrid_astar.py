@@ -74,6 +74,7 @@ import heapq
 import math
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -252,6 +253,23 @@ class PlannerConfig:
     """Time step of the returned trajectory [s]."""
     max_nodes: int = 20000
     """Hard cap on generated nodes (memory guard); exceeding it fails with 'no path'."""
+
+    #: how each setting follows the vehicle and net (tprl_sumo.scaling; all factors are 1 on the model cars)
+    SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {
+        "heading_bins": "bins", "xy_cell": "travel", "speed_cell": "speed", "primitive_length": "travel",
+        "primitive_samples": "samples", "curvature_offsets": "curvature", "safety_margin": "body",
+        "road_margin": "lane", "lane_change_length": "travel", "shot_delays": "travel", "shot_min_length": "travel",
+        "shot_ds": "body", "goal_d_tol": "lane", "goal_heading_tol": "heading", "goal_s_min": "travel",
+        "goal_s_max": "travel", "accel": "accel", "decel": "accel", "min_speed": "speed", "front_min_gap": "body",
+        "rear_min_gap": "body", "w_curvature": "per_heading", "w_curvature_change": "per_curvature",
+        "w_heading": "per_heading",
+    }
+    #: settings that are the same at every scale (counts, times, ratios, costs per second or per lane width)
+    UNSCALED: ClassVar[tuple[str, ...]] = (
+        "work_budget", "time_budget_ms", "prove_refusals", "curvature_table", "n_circles", "horizon", "obstacle_dt",
+        "shot_length_factors", "batch", "shot_every", "front_time_gap", "rear_time_gap", "curvature_limit_factor",
+        "w_speed", "w_lateral", "heuristic_weight", "w_shot_length", "w_shot_speed", "output_dt", "max_nodes",
+    )
 
     def __post_init__(self) -> None:
         if self.n_circles < 1 or self.n_circles % 2 == 0:
@@ -453,7 +471,14 @@ class HybridAStar:
         self._accel = min(cfg.accel, p.max_accel)
         self._decel = min(cfg.decel, p.max_decel)
         # ---- primitive table in the body frame (rear axle at the origin, heading +x)
-        self._ktab = np.linspace(-self._kmax, self._kmax, cfg.curvature_table)
+        # the table's step must resolve the smallest curvature offset as on the model cars (0.15 1/m over 3.6
+        # steps); a larger car's lane changes bend less, so its table gets more entries (model cars: unchanged)
+        n_tab = cfg.curvature_table
+        offs = [abs(k) for k in cfg.curvature_offsets if k != 0.0]
+        if offs and 2.0 * self._kmax / (n_tab - 1) > min(offs) / 3.0:
+            n_tab = int(math.ceil(2.0 * self._kmax / (min(offs) / 3.6))) + 1
+            n_tab += 1 - n_tab % 2  # odd: 0 is an entry
+        self._ktab = np.linspace(-self._kmax, self._kmax, n_tab)
         m = cfg.primitive_samples
         self._u = cfg.primitive_length * np.arange(1, m + 1) / m  # arc length of each sample [m]
         k = self._ktab[:, None]
@@ -530,7 +555,8 @@ class HybridAStar:
                                                     desired_speed, s_hint, clock0)
         # ---- start state checks
         circ0 = self._circles_world(x0, y0, psi0)  # (C, 2)
-        cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, 0.4, 0.4)
+        w = 0.4 * cor.net_scale
+        cs, cd = cor.project_near(circ0[:, 0], circ0[:, 1], s0 + self._circ_lon, w, w)
         if not np.all(cor.inside(cs, cd, self._radius, 0.0)):
             return PlanResult(False, Refusal.OFF_ROAD, plan_ms=self._ms(clock0),
                               detail=f"start footprint outside d in [{cor.d_min}, {cor.d_max}] (d={d0:.3f})")
@@ -561,7 +587,8 @@ class HybridAStar:
         if s_hint is None:
             s0a, d0a, _ = cor.project(np.array([x0]), np.array([y0]), np.array([psi0]))
         else:
-            s0a, d0a = cor.project_near(np.array([x0]), np.array([y0]), np.array([float(s_hint)]), 1.0, 1.0)
+            s0a, d0a = cor.project_near(np.array([x0]), np.array([y0]), np.array([float(s_hint)]), cor.net_scale,
+                                        cor.net_scale)
         s0, d0 = float(s0a[0]), float(d0a[0])
         start_lane = int(cor.lane_index(d0))
         v_des = float(min(max(desired_speed, cfg.min_speed), self.params.max_speed))
@@ -902,7 +929,8 @@ class HybridAStar:
         sub = np.unique(np.concatenate([np.arange(0, len(xy), 5), [len(xy) - 1]]))
         D = float(travelled[-1])
         s_sub, d_sub = cor.project_near(xy[sub, 0], xy[sub, 1], s_first + travelled[sub],
-                                        back=0.5 + 0.4 * D, ahead=0.5 + 0.8 * D)
+                                        back=0.5 * cor.net_scale + 0.4 * D,
+                                        ahead=0.5 * cor.net_scale + 0.8 * D)
         s_sub = np.unwrap(s_sub, period=cor.length) if cor.closed else s_sub
         idx = np.arange(len(xy))
         s_out = np.interp(idx, sub, s_sub)

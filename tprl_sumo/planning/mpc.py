@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import overload
+from typing import ClassVar, overload
 
 import numpy as np
 import osqp
@@ -109,6 +109,17 @@ class MPCConfig:
     max_nominal_dev: tuple[float, float] = (0.3, 0.5)
     """Largest (position [m], heading [rad]) gap between the state and the shifted previous solution for the
     latter to be the linearisation point; otherwise the reference is used."""
+
+    #: how each setting follows the vehicle and net (tprl_sumo.scaling): weights per squared error of what the
+    #: errors scale as, so that the balance of the cost terms is the same at every scale
+    SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {
+        "w_lat": "per_lane2", "w_lon": "per_travel2", "w_heading": "per_heading2", "w_speed": "per_travel2",
+        "w_accel": "per_travel2", "max_nominal_dev": ("lane", "angle"),
+    }
+    UNSCALED: ClassVar[tuple[str, ...]] = (
+        "horizon", "dt", "control_period", "w_steer", "w_steer_rate", "terminal_factor", "eps_abs", "eps_rel",
+        "max_iter", "polish", "warm_start", "check_termination", "time_limit",
+    )
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or self.horizon < 2:

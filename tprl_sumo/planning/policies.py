@@ -8,10 +8,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import ClassVar
 
 from tprl_sumo.planning.commands import Command
 from tprl_sumo.planning.driver import PlannerDriver
+from tprl_sumo.scaling import Scale, scaled
 from tprl_sumo.sim.observation import relative_to
 from tprl_sumo.sim.world import World
 
@@ -31,7 +33,8 @@ class KeepPolicy:
 class RulePolicy:
     """Overtake a slower leader on the left, return right when the right lane is free.
 
-    Distances are bumper gaps [m] along the route.
+    Distances are bumper gaps [m] along the route, model-car values scaled to each ego as distances driven
+    (tprl_sumo.scaling: x desired speed / 0.556 m/s).
     """
 
     trigger_gap: float = 1.0  # change left when the slower leader is closer than this
@@ -42,6 +45,22 @@ class RulePolicy:
     right_free_ahead: float = 1.5  # ... and this far ahead
     cooldown: float = 0.5  # [s] after a refused command, wait this long before asking again
     name: str = "rule"
+    _per_vehicle: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {
+        "trigger_gap": "travel", "slower_by": "speed", "left_free_behind": "travel", "left_free_ahead": "travel",
+        "right_free_behind": "travel", "right_free_ahead": "travel",
+    }
+    UNSCALED: ClassVar[tuple[str, ...]] = ("cooldown", "name")
+
+    def for_vehicle(self, world: World, vid: str) -> RulePolicy:
+        """These thresholds scaled to vehicle `vid` (computed once per vehicle and geometry)."""
+        st = world.states[vid]
+        hit = self._per_vehicle.get(vid)
+        if hit is None or hit[0] is not st.geometry or hit[1] is not st.spec:
+            hit = self._per_vehicle[vid] = (st.geometry, st.spec, scaled(
+                self, Scale.of(st.spec.length, st.geometry.lane_width, st.spec.desired_speed)))
+        return hit[2]
 
     def _lane_gaps(self, world: World, vid: str, lane: int) -> tuple[float | None, float | None, float | None]:
         """(gap ahead, speed of that vehicle, gap behind) to the nearest vehicles in `lane` [m, m/s, m]."""
@@ -67,6 +86,13 @@ class RulePolicy:
     def act(self, world: World, vid: str, driver: PlannerDriver) -> int:
         if driver.executing:
             return Command.STAY
+        p = self.for_vehicle(world, vid)
+        if p is not self:
+            return p.decide(world, vid, driver)
+        return self.decide(world, vid, driver)
+
+    def decide(self, world: World, vid: str, driver: PlannerDriver) -> int:
+        """The decision with these thresholds as they are (`act` first scales them to the vehicle)."""
         if driver.last_refusal_time is not None and world.time - driver.last_refusal_time < self.cooldown:
             return Command.STAY
         lane = driver.lane

@@ -50,6 +50,9 @@ class Corridor:
     n_lanes: int = 2
     resolution: float = 0.1
     smooth_sigma: float = 0.15
+    #: the net's size against the model-car nets' (lane width / 0.5 m): resolution, smoothing and the projection
+    #: windows are model-car values multiplied by it (`for_lanes`), as the net's curves grow with its lanes
+    net_scale: float = 1.0
     # ---- precomputed (filled in __post_init__)
     closed: bool = field(init=False)
     length: float = field(init=False)
@@ -62,7 +65,7 @@ class Corridor:
         f = self.frame
         self.closed = bool(f.closed)
         self.length = float(f.length)
-        n = max(int(math.ceil(self.length / self.resolution)), 2)
+        n = max(int(math.ceil(self.length / (self.resolution * self.net_scale))), 2)
         self.ds = self.length / n
         s_nodes = np.arange(n + 1) * self.ds
         pts = np.asarray(f.xy(np.minimum(s_nodes, self.length - 1e-9) if self.closed else s_nodes, 0.0))
@@ -84,7 +87,7 @@ class Corridor:
         # the same per segment in one (5, n) array: one `take` gathers a point window's ux, uy, ax, ay, length
         self._seg_rows = np.ascontiguousarray(np.stack([self._ux, self._uy, self._ax, self._ay, seg_len]))
         # ---- smoothed reference for path generation
-        sigma = max(self.smooth_sigma / self.ds, 1e-6)
+        sigma = max(self.smooth_sigma * self.net_scale / self.ds, 1e-6)
         mode = "wrap" if self.closed else "nearest"
         sm = np.stack([gaussian_filter1d(pts[:, i], sigma, mode=mode) for i in range(2)], axis=1)
         if self.closed:
@@ -166,9 +169,11 @@ class Corridor:
 
     # ------------------------------------------------------------------------------------------ projection
     def project_near(
-        self, x: np.ndarray, y: np.ndarray, s_hint: np.ndarray | float, back: float = 0.35, ahead: float = 0.35
+        self, x: np.ndarray, y: np.ndarray, s_hint: np.ndarray | float, back: float | None = None,
+        ahead: float | None = None
     ) -> tuple[FloatArray, FloatArray]:
-        """(s, d) [m] of points whose arc length is known to lie in [s_hint - back, s_hint + ahead].
+        """(s, d) [m] of points whose arc length is known to lie in [s_hint - back, s_hint + ahead] (default
+        0.35 m x `net_scale` each).
 
         Vectorised over any shape; `s_hint` broadcasts against `x`. Each point is tested against the fixed
         window of resampled segments around its hint only, so the cost is O(points x window) and a route that
@@ -180,6 +185,8 @@ class Corridor:
         py = np.asarray(y, dtype=float).ravel()
         h = np.asarray(s_hint, dtype=float)
         h = h.ravel() if h.shape == shape else np.broadcast_to(h, shape).ravel()
+        back = 0.35 * self.net_scale if back is None else back
+        ahead = 0.35 * self.net_scale if ahead is None else ahead
         nb = int(math.ceil(back / self.ds)) + 1
         nw = nb + int(math.ceil(ahead / self.ds)) + 2
         first = np.floor(h * (1.0 / self.ds)).astype(np.int64) - nb

@@ -18,6 +18,7 @@ Every activation (rising edge) is counted and its time recorded: a test metric o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from tprl_sumo.geometry import safe_distance
 
@@ -39,6 +40,14 @@ class EmergencyBrakeConfig:
     predict_dt: float = 0.1  # [s]
     predict_slack: float = 0.5  # [s] added to the stopping time within which a predicted overlap triggers
     predict_margin: float = 0.02  # [m] added to the circles' radii
+
+    #: how each setting follows the vehicle and net (tprl_sumo.scaling)
+    SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {
+        "min_gap": "body", "lateral_margin": "body", "predict_range": "travel", "predict_margin": "body",
+    }
+    #: (other_decel: the vehicle ahead's braking, set from the scenario's label parameters by the driver)
+    UNSCALED: ClassVar[tuple[str, ...]] = ("ttc", "other_decel", "corridor_horizon", "release_steps",
+                                           "predict_horizon", "predict_dt", "predict_slack")
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,9 @@ from tprl_sumo.sim.world import VehicleState, World
 __all__ = ["OBS_NAMES", "relative_to", "nearest_vehicles", "paper_observation"]
 
 OBS_NAMES = ("r_s", "r_d", "d_l", "d_r", "v")
-LOCAL_RANGE = 4.0  # [m] other vehicles closer than this (Euclidean) are also located on the road near the ego
+#: [lane widths] other vehicles closer than this (Euclidean) are also located on the road near the ego (4 m on the
+#: model-car nets' 0.5 m lanes: the size of their junctions and the distance between two passes of one road)
+LOCAL_RANGE_LANES = 8.0
 
 
 def relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] | None:
@@ -48,16 +50,17 @@ def _relative_to(ego: VehicleState, other: VehicleState) -> tuple[float, float] 
     g = ego.geometry
     lo, hi = g.road_bounds()
     margin = 0.5 * g.lane_width
+    local = LOCAL_RANGE_LANES * g.lane_width
     dx, dy = other.x - ego.x, other.y - ego.y
     local_ok = False
-    if dx * dx + dy * dy < LOCAL_RANGE * LOCAL_RANGE:  # physically close: where is it on my road here?
+    if dx * dx + dy * dy < local * local:  # physically close: where is it on my road here?
         s_loc, d_loc = g.frame.project_point(other.x, other.y, ego.s)
         local_ok = lo - margin <= d_loc <= hi + margin
     if other.geometry is g:
         gap = g.frame.signed_gap(ego.s, other.s)
         if local_ok:
             gap_loc = g.frame.signed_gap(ego.s, s_loc)
-            if abs(gap_loc) < abs(gap) - 0.5:
+            if abs(gap_loc) < abs(gap) - g.lane_width:  # (by more than a lane width: physically elsewhere)
                 return gap_loc, d_loc - ego.d
         return gap, other.d - ego.d
     if not local_ok:

@@ -131,3 +131,19 @@ def test_full_scale_rule_policy_overtakes_safely_and_keep_follows(tmp_path):
     assert rule["commands"]["accepted"] >= 2  # it overtakes: at least one accepted lane change per lap
     assert rule["time_cost_s"] < keep["time_cost_s"]
     assert math.isfinite(rule["rule_compliance"]["R1"])
+
+
+@pytest.mark.slow
+def test_a_policy_trained_on_the_oval_drives_the_full_scale_ring(tmp_path):
+    """The observation means the same at any scale, so an oval policy loads and acts on the highway ring."""
+    from tprl_sumo.agents.config import TrainConfig
+    from tprl_sumo.agents.train import train
+    from tprl_sumo.evaluation.evaluate import evaluate
+
+    cfg = TrainConfig().with_overrides({"env.scenario": "oval_train", "run.steps_per_epoch": 600, "run.epochs": 1,
+                                        "env.max_episode_time": 20.0, "run.progress": False,
+                                        "run.tensorboard": False})
+    train(cfg, tmp_path / "run")
+    m = evaluate(str(tmp_path / "run"), scenario_path="highway_ring", laps=1, out_dir=str(tmp_path / "ev"),
+                 progress=False)
+    assert m["collisions"] == 0 and m["off_road_steps"] == 0 and m["laps_completed"] == 1

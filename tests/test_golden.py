@@ -55,7 +55,7 @@ def drive(name: str) -> dict:
 def train_metrics(out: Path) -> list[dict[str, str]]:
     """metrics.csv of a short seeded TPRL PPO run, without the machine-dependent timing columns."""
     from tprl_sumo.agents.config import TrainConfig
-    from tprl_sumo.agents.metrics_log import TIME_COLUMNS
+    from tprl_sumo.agents.metrics_log import PLACEMENT_COLUMNS, TIME_COLUMNS
     from tprl_sumo.agents.train import train
     from tprl_sumo.layout import RunDir, read_csv_rows
 
@@ -63,7 +63,8 @@ def train_metrics(out: Path) -> list[dict[str, str]]:
         "run.seed": 3, "run.epochs": TRAIN_EPOCHS, "run.steps_per_epoch": TRAIN_STEPS_PER_EPOCH,
         "run.progress": False, "run.tensorboard": False, "env.variant": "tprl", "env.max_episode_time": 30.0})
     train(cfg, out)
-    return [{k: v for k, v in row.items() if k not in TIME_COLUMNS} for row in read_csv_rows(RunDir(out).metrics)]
+    drop = TIME_COLUMNS + PLACEMENT_COLUMNS  # (collector_nodes: where it ran, added after the recording)
+    return [{k: v for k, v in row.items() if k not in drop} for row in read_csv_rows(RunDir(out).metrics)]
 
 
 @pytest.mark.parametrize("name", MAPS)

@@ -23,7 +23,7 @@ from tprl_sumo.agents import load_policy, train
 from tprl_sumo.agents.batch import episode_metrics, flat_samples
 from tprl_sumo.agents.config import SECTIONS, TrainConfig, config_reference, field_docs, load_config
 from tprl_sumo.agents.env_handle import EnvHandle
-from tprl_sumo.agents.metrics_log import TIME_COLUMNS
+from tprl_sumo.agents.metrics_log import PLACEMENT_COLUMNS, TIME_COLUMNS
 from tprl_sumo.cli import main
 from tprl_sumo.cli.train import config_from_args, register
 from tprl_sumo.data import SCENARIOS_DIR
@@ -48,7 +48,7 @@ def rows(run: Path) -> list[dict[str, str]]:
 
 
 def no_time(rs: list[dict[str, str]]) -> list[dict[str, str]]:
-    return [{k: v for k, v in r.items() if k not in TIME_COLUMNS} for r in rs]
+    return [{k: v for k, v in r.items() if k not in TIME_COLUMNS + PLACEMENT_COLUMNS} for r in rs]
 
 
 def weights(path: Path) -> dict[str, torch.Tensor]:
@@ -257,7 +257,7 @@ def test_a_failed_start_leaves_no_run_dir_and_no_open_simulation(tmp_path, monke
             raise RuntimeError("collector exploded")
 
     with monkeypatch.context() as m:
-        m.setattr(ppo, "make_collector", Broken)
+        m.setattr(ppo, "build_collector", Broken)
         with pytest.raises(RuntimeError, match="exploded"):
             train(tiny_config(), tmp_path / "run")
     assert not (tmp_path / "run").exists()  # nothing half-made to refuse or resume

@@ -124,6 +124,11 @@ class RunDir:
         return self.root / "metrics.csv"
 
     @property
+    def collectors(self) -> Path:
+        """Where the rollout workers run (index, pid, node), rewritten when one is replaced."""
+        return self.root / "collectors.json"
+
+    @property
     def checkpoints(self) -> Path:
         return self.root / "checkpoints"
 

@@ -52,7 +52,7 @@ TARGET_UPDATES = ("soft", "hard")
 DQN_LOSSES = ("l2", "smooth_l1")
 
 #: keys that may differ between a run and its `--resume` (they do not change what is computed)
-RESUME_MUTABLE = frozenset({"run.epochs", "run.progress", "run.tensorboard"})
+RESUME_MUTABLE = frozenset({"run.epochs", "run.progress", "run.tensorboard", "run.ray", "run.collector"})
 
 
 def _bad(key: str, expected: str, got: Any) -> UserError:
@@ -79,6 +79,12 @@ class RunSection:
     """rollout collector for one ego in one process: direct (plain arrays per step, the batch built once) |
     torchrl (TorchRL's Collector); both give the same batch, direct in less time; several workers or egos
     always use TorchRL's"""
+    collectors: int = 0
+    """rollout workers (processes, each with its own SUMO and a seed stream from (seed, epoch, worker)); the
+    epoch's steps are split evenly between them; 0 = collect in the trainer's process (or env.workers)"""
+    ray: str = ""
+    """run the rollout workers as Ray actors: auto (the running cluster) | local (start one here) | HOST:PORT;
+    empty = local processes"""
     progress: bool = True
     """show a tqdm progress bar over simulation steps"""
     tensorboard: bool = True
@@ -96,6 +102,9 @@ class RunSection:
         _positive("run.reward_scale", self.reward_scale)
         _int_range("run.torch_threads", self.torch_threads, 1)
         _choice("run.collector", self.collector, COLLECTORS)
+        _int_range("run.collectors", self.collectors, 0, 256)
+        if self.ray and not self.collectors:
+            raise _bad("run.ray", "to be used with run.collectors >= 1", self.ray)
 
 
 @dataclass(frozen=True)
@@ -259,6 +268,9 @@ class TrainConfig:
     def validate(self) -> TrainConfig:
         for name in SECTIONS:
             getattr(self, name).validate()
+        if self.run.collectors and self.env.workers > 1:
+            raise _bad("env.workers", "1 with run.collectors (the rollout workers are the processes)",
+                       self.env.workers)
         return self
 
     # ----------------------------------------------------------------------------------------- conversion

@@ -32,9 +32,9 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from tprl_sumo.agents.batch import episode_metrics, flat_samples
 from tprl_sumo.agents.config import TrainConfig
-from tprl_sumo.agents.direct_collector import make_collector
 from tprl_sumo.agents.env_handle import EnvHandle, build_env
 from tprl_sumo.agents.policy import build_mlp, policy_record
+from tprl_sumo.agents.rollout_workers import build_collector, collector_nodes
 from tprl_sumo.agents.seeding import epoch_seed, seed_everything
 from tprl_sumo.agents.training_run import TrainingRun
 from tprl_sumo.layout import RunDir
@@ -49,6 +49,23 @@ def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, An
         return _train_ddqn(cfg, run, ckpt, cleanup)
 
 
+def acting_policy(envh: EnvHandle, cfg: TrainConfig) -> TensorDictSequential:
+    """The collector's acting policy over a new Q MLP (the learner's, and each rollout worker's copy)."""
+    d = cfg.ddqn
+    q_net = build_mlp(envh.obs_size, N_COMMANDS, d.hidden, d.activation)
+    anneal_frames = math.ceil(d.eps_anneal_sim_steps / envh.sim_per_env_step)
+    egreedy = EGreedyModule(envh.collection_action_spec, eps_init=d.eps_init, eps_end=d.eps_end,
+                            annealing_num_steps=anneal_frames, action_key=envh.key("action"))
+    acting = TensorDictSequential(
+        TensorDictModule(q_net, in_keys=[envh.key("observation")], out_keys=[envh.key("action_value")]),
+        QValueModule(action_value_key=envh.key("action_value"), spec=envh.action_spec,
+                     out_keys=[envh.key("action"), envh.key("action_value"), envh.key("chosen_action_value")]),
+    )
+    policy = TensorDictSequential(acting, egreedy)
+    policy.__dict__.update(q_net=q_net, egreedy=egreedy)  # plain attributes: not registered twice as submodules
+    return policy
+
+
 def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
                 cleanup: contextlib.ExitStack) -> dict[str, Any]:
     d, r = cfg.ddqn, cfg.run
@@ -61,23 +78,14 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     frames = envh.frames_per_epoch(r.steps_per_epoch)
     n_chunks = math.ceil(frames / envh.frames_per_epoch(d.collect_sim_steps))
     chunk = envh.frames_per_epoch(math.ceil(frames / n_chunks) * envh.sim_per_env_step)  # env steps per chunk
-    anneal_frames = math.ceil(d.eps_anneal_sim_steps / envh.sim_per_env_step)
 
     # ---- models: one Q MLP; acting = greedy Q + epsilon-greedy; the loss sees the same net on flat samples
-    q_net = build_mlp(envh.obs_size, N_COMMANDS, d.hidden, d.activation)
-    spec = envh.collection_action_spec
-    egreedy = EGreedyModule(spec, eps_init=d.eps_init, eps_end=d.eps_end, annealing_num_steps=anneal_frames,
-                            action_key=envh.key("action"))
-    acting = TensorDictSequential(
-        TensorDictModule(q_net, in_keys=[envh.key("observation")], out_keys=[envh.key("action_value")]),
-        QValueModule(action_value_key=envh.key("action_value"), spec=envh.action_spec,
-                     out_keys=[envh.key("action"), envh.key("action_value"), envh.key("chosen_action_value")]),
-    )
-    policy = TensorDictSequential(acting, egreedy)
+    policy = acting_policy(envh, cfg)  # rollout workers build the same
+    q_net, egreedy = policy.q_net, policy.egreedy
     q_actor = QValueActor(q_net, in_keys=["observation"], spec=envh.action_spec)
 
     # ---- collector: one batch = one chunk
-    collector = make_collector(envh, policy, chunk, r.collector)
+    collector = build_collector(cfg, envh, policy, chunk, run, acting_policy)
     cleanup.callback(collector.shutdown)
     batches = iter(collector)
 
@@ -133,6 +141,7 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
             # collect one chunk, store its transitions, anneal epsilon
             t0 = time.perf_counter()
             data = next(batches).clone()
+            book.collector_nodes = collector_nodes(collector)
             parts.append(data)
             t_collect += time.perf_counter() - t0
             t0 = time.perf_counter()

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
+from torchrl.envs import ParallelEnv
 
 from tprl_sumo.agents.config import COLLECTORS
 from tprl_sumo.agents.env_handle import EnvHandle
@@ -52,7 +53,8 @@ class DirectCollector:
         # as Collector is built: one reset, one policy call on it (the outputs' keys; the same torch RNG draw)
         self._root: StepRow | None = self._reset()
         self._td.set("observation", torch.from_numpy(self._root.observation))
-        out = self.policy(self._td)
+        with torch.no_grad():  # (as Collector: acting builds no autograd graph)
+            out = self.policy(self._td)
         self._keys = [k for k in out.keys() if k != "observation"]  # what it writes: logits, action, ...
 
     # ------------------------------------------------------------------------------------ Collector API
@@ -91,7 +93,8 @@ class DirectCollector:
         keys = self._keys
         for _ in range(T):
             td.set("observation", torch.from_numpy(root.observation))
-            out = self.policy(td)
+            with torch.no_grad():
+                out = self.policy(td)
             action = int(out.get("action").reshape(-1)[0].item())
             acted.append({k: out.get(k) for k in keys})
             t0 = time.perf_counter()
@@ -121,7 +124,8 @@ class DirectCollector:
 def make_collector(envh: EnvHandle, policy: torch.nn.Module, frames_per_batch: int, kind: str = "direct"):
     """The trainers' collector: `DirectCollector` for one ego in one process when `kind` is "direct",
     else TorchRL's `Collector` (several workers or egos always use it)."""
-    if kind == "direct" and envh.workers <= 1 and envh.group is None:
+    if kind == "direct" and envh.workers <= 1 and envh.group is None and not isinstance(envh.env.base_env,
+                                                                                      ParallelEnv):
         return DirectCollector(envh, policy, frames_per_batch)
     return Collector(envh.env, policy, frames_per_batch=frames_per_batch, total_frames=-1, track_traj_ids=False,
                      auto_register_policy_transforms=False)

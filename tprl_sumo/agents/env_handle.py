@@ -38,6 +38,9 @@ class StepMeter(Transform):
         self._t0 = 0.0
         self.on_step: Callable[[TensorDictBase, TensorDictBase], None] | None = None
         self.on_row: Callable[[StepRow], None] | None = None
+        #: rollout workers (agents.rollout_workers) report their env and policy time here, and their batch
+        self.policy_s = 0.0
+        self.on_batch: Callable[[TensorDictBase], None] | None = None
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._t0 = time.perf_counter()
@@ -168,7 +171,9 @@ def build_env(cfg: TrainConfig) -> EnvHandle:
             with contextlib.suppress(Exception):
                 base.close(raise_if_closed=False)
         raise
-    return EnvHandle(env=env, meter=meter, group=group, n_agents=n_agents, workers=e.workers,
+    # with rollout workers the env here is only the specs' source; a batch has one row per worker
+    return EnvHandle(env=env, meter=meter, group=group, n_agents=n_agents,
+                     workers=cfg.run.collectors or e.workers,
                      obs_size=observation_size(EnvConfig(observation=e.observation)), rule_names=rule_names,
                      scenario_name=sc.name, sim_per_env_step=sim_steps_per_env_step(e.variant, sc.decision_period))
 

@@ -12,7 +12,7 @@ from typing import Any
 from tprl_sumo.atomic import atomic_write_text
 from tprl_sumo.layout import RunDir, read_csv_rows
 
-__all__ = ["MetricsLog", "METRIC_COLUMNS", "TIME_COLUMNS"]
+__all__ = ["MetricsLog", "METRIC_COLUMNS", "TIME_COLUMNS", "PLACEMENT_COLUMNS"]
 
 #: metrics.csv columns; `ep_<rule>` columns (one per scenario rule) follow `ep_len_sim`
 METRIC_COLUMNS = (
@@ -34,10 +34,13 @@ METRIC_COLUMNS = (
     "loss_policy", "loss_value", "entropy", "kl", "clip_fraction", "policy_steps",  # PPO
     "loss_td", "q_mean", "epsilon",  # DDQN
     "grad_steps",     # cumulative gradient steps
+    "collector_nodes",  # where the epoch's samples came from: distinct Ray node ids (';'-joined) or 'local'
     "time_env_s", "time_policy_s", "time_collect_s", "time_update_s", "time_epoch_s", "wall_s",
 )
 #: columns that depend on the machine's speed (everything else is reproducible from the seed)
 TIME_COLUMNS = ("time_env_s", "time_policy_s", "time_collect_s", "time_update_s", "time_epoch_s", "wall_s")
+#: columns that say where the run ran (equal metrics otherwise, local or on Ray, on one node or several)
+PLACEMENT_COLUMNS = ("collector_nodes",)
 
 
 def _fmt(v: Any) -> str:

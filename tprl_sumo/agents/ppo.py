@@ -36,15 +36,15 @@ from torchrl.objectives.value import GAE
 
 from tprl_sumo.agents.batch import episode_metrics, flat_samples
 from tprl_sumo.agents.config import TrainConfig
-from tprl_sumo.agents.direct_collector import make_collector
 from tprl_sumo.agents.env_handle import EnvHandle, build_env
 from tprl_sumo.agents.policy import build_mlp, mlp_inference, policy_record
+from tprl_sumo.agents.rollout_workers import build_collector, collector_nodes
 from tprl_sumo.agents.seeding import epoch_seed, seed_everything
 from tprl_sumo.agents.training_run import TrainingRun
 from tprl_sumo.layout import RunDir
 from tprl_sumo.planning.commands import N_COMMANDS
 
-__all__ = ["train_ppo", "make_actor", "SampleCategorical"]
+__all__ = ["train_ppo", "make_actor", "SampleCategorical", "acting_policy"]
 
 
 def make_actor(net: torch.nn.Module, spec: Any, group: str | None = None) -> ProbabilisticActor:
@@ -89,6 +89,12 @@ class SampleCategorical(TensorDictModuleBase):
         return tensordict
 
 
+def acting_policy(envh: EnvHandle, cfg: TrainConfig) -> SampleCategorical:
+    """The collector's acting policy over a new policy MLP (the learner's, and each rollout worker's copy)."""
+    c = cfg.ppo
+    return SampleCategorical(build_mlp(envh.obs_size, N_COMMANDS, c.hidden, c.activation), envh.group)
+
+
 def approx_kl(policy_net: torch.nn.Module, batch) -> float:
     """Spinning Up's approximate KL, mean(log pi_old - log pi), over the whole epoch batch."""
     with torch.no_grad():
@@ -115,15 +121,15 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     g = envh.group
 
     # ---- models: policy logits MLP and value MLP, both obs -> 64 -> 32 (tanh)
-    policy_net = build_mlp(envh.obs_size, N_COMMANDS, c.hidden, c.activation)
+    actor = acting_policy(envh, cfg)  # acts in the env (group keys); rollout workers build the same
+    policy_net = actor.net
     value_net = build_mlp(envh.obs_size, 1, c.value_hidden, c.activation)
-    actor = SampleCategorical(policy_net, g)  # acts in the env (group keys)
     critic = ValueOperator(value_net, in_keys=[envh.key("observation")], out_keys=[envh.key("state_value")])
     loss_actor = make_actor(policy_net, envh.action_spec)  # the same nets on flat samples
     loss_critic = ValueOperator(value_net, in_keys=["observation"])
 
     # ---- collector: one batch = one epoch of env steps
-    collector = make_collector(envh, actor, frames, r.collector)
+    collector = build_collector(cfg, envh, actor, frames, run, acting_policy)
     cleanup.callback(collector.shutdown)
     batches = iter(collector)
 
@@ -170,6 +176,7 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
         collector.set_seed(epoch_seed(r.seed, epoch))
         collector.reset()
         data = next(batches).clone()
+        book.collector_nodes = collector_nodes(collector)
         t_collect = time.perf_counter() - t_start
         stats = episode_metrics(data, envh)
 

@@ -30,6 +30,7 @@ class Progress:
                             smoothing=0.05)
             envh.meter.on_step = self._on_step
             envh.meter.on_row = self._on_row
+            envh.meter.on_batch = self._on_batch
 
     def _on_step(self, td: TensorDictBase, nxt: TensorDictBase) -> None:
         e = self.envh
@@ -43,6 +44,23 @@ class Progress:
 
     def _on_row(self, row: StepRow) -> None:
         self._advance(np.array([row.reward]), np.array([row.done]), int(row.sim_steps))
+
+    def _on_batch(self, data: TensorDictBase) -> None:
+        """A whole batch at once (rollout workers): its simulation steps; the last finished episode's return."""
+        e = self.envh
+        nxt = data.get("next")
+        sim = nxt.get("sim_steps") if e.group is None else nxt.get((e.group, "info", "sim_steps")).amax(-2)
+        rew = nxt.get("reward") if e.group is None else nxt.get((e.group, "reward")).mean(-2)
+        done = nxt.get("done").reshape(*data.batch_size)
+        rew = rew.reshape(*data.batch_size).numpy()
+        for w in range(data.batch_size[0]):
+            for t in range(data.batch_size[1]):
+                self._ret[0] += rew[w, t]
+                if done[w, t]:
+                    self.last_return, self._ret[0] = float(self._ret[0]), 0.0
+            self._ret[0] = 0.0
+        self.bar.set_postfix(epoch=self.epoch, ep_return=f"{self.last_return:.1f}", refresh=False)
+        self.bar.update(int(sim.sum().item()))
 
     def _advance(self, rewards: np.ndarray, done: np.ndarray, sim_steps: int) -> None:
         """One env step: per-worker rewards and dones, simulation steps over all workers."""
@@ -62,6 +80,7 @@ class Progress:
             self.bar.close()
             self.envh.meter.on_step = None
             self.envh.meter.on_row = None
+            self.envh.meter.on_batch = None
 
 
 def summary_line(row: dict[str, Any], rules: list[str]) -> str:

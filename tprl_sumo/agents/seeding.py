@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["seed_everything", "epoch_seed", "capture_rng", "restore_rng"]
+__all__ = ["worker_seed", "seed_everything", "epoch_seed", "capture_rng", "restore_rng"]
 
 
 def seed_everything(seed: int) -> None:
@@ -21,6 +21,13 @@ def seed_everything(seed: int) -> None:
 def epoch_seed(seed: int, epoch: int) -> int:
     """The env seed of an epoch's reset (independent streams per epoch, reproducible on resume)."""
     return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0] % (2**31 - 1))
+
+
+def worker_seed(epoch_seed: int, worker: int, batch: int, stream: str) -> int:
+    """Rollout worker `worker`'s seed for `stream` ('env': its reset, 'act': its acting RNG) in batch `batch` of
+    the epoch whose seed is `epoch_seed`: from these numbers only, so any process on any node draws the same."""
+    code = {"env": 0, "act": 1}[stream]
+    return int(np.random.SeedSequence([epoch_seed, worker, batch, code]).generate_state(1)[0] % (2**31 - 1))
 
 
 def capture_rng() -> dict[str, Any]:

@@ -8,7 +8,7 @@ import signal
 import threading
 from collections.abc import Iterator
 
-__all__ = ["termination_as_interrupt", "deferred_interrupts", "workers_ignore_sigint"]
+__all__ = ["ignore_sigint", "termination_as_interrupt", "deferred_interrupts", "workers_ignore_sigint"]
 
 
 def _main_thread() -> bool:
@@ -65,3 +65,8 @@ def workers_ignore_sigint() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, old)
+
+
+def ignore_sigint() -> None:
+    """In a worker process: Ctrl-C belongs to the trainer, which stops the workers itself."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)

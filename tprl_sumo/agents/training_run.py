@@ -101,6 +101,8 @@ class TrainingRun:
         cleanup.callback(self.recorder.close)
         self.policy_time = PolicyTimer(acting)
         self._state: Callable[[], dict[str, Any]] | None = None
+        #: where this epoch's samples came from: distinct Ray node ids of the rollout workers, or 'local'
+        self.collector_nodes = "local"
         self._t_start = 0.0
 
     def checkpoint(self, modules: dict[str, Any], policy: dict[str, Any]) -> dict[str, Any]:
@@ -126,7 +128,7 @@ class TrainingRun:
         epoch = self.counters.epoch + 1
         self._t_start = time.perf_counter()
         self.progress.new_epoch(epoch)
-        self.envh.meter.env_s, self.policy_time.s = 0.0, 0.0
+        self.envh.meter.env_s, self.envh.meter.policy_s, self.policy_time.s = 0.0, 0.0, 0.0
         return epoch
 
     def end_epoch(self, stats: dict[str, Any], env_steps: int, t_collect: float, t_update: float,
@@ -144,7 +146,9 @@ class TrainingRun:
         row = {"epoch": c.epoch, "sim_steps": c.sim_steps, "env_steps": c.env_steps,
                "episodes_total": c.episodes, **{k: v for k, v in stats.items() if k != "epoch_sim_steps"},
                **algo_columns, "grad_steps": c.grad_steps,
-               "time_env_s": envh.meter.env_s, "time_policy_s": self.policy_time.s, "time_collect_s": t_collect,
+               "collector_nodes": self.collector_nodes,
+               "time_env_s": envh.meter.env_s, "time_policy_s": self.policy_time.s + envh.meter.policy_s,
+               "time_collect_s": t_collect,
                "time_update_s": t_update, "time_epoch_s": t_epoch, "wall_s": c.wall_s}
         improved = c.improves(stats["ep_return"])
         ckpt = self._state()

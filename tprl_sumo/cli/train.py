@@ -24,6 +24,8 @@ FLAG_KEYS = {
     "epochs": "run.epochs",
     "steps_per_epoch": "run.steps_per_epoch",
     "workers": "env.workers",
+    "collectors": "run.collectors",
+    "ray": "run.ray",
     "max_episode_time": "env.max_episode_time",
 }
 
@@ -43,6 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--steps-per-epoch", type=int, dest="steps_per_epoch",
                    help="SIMULATION steps per epoch (run.steps_per_epoch; default 20000)")
     p.add_argument("--workers", type=int, help="env worker processes, one SUMO each (env.workers; default 1)")
+    p.add_argument("--collectors", type=int, help="rollout workers, each with its own SUMO; the epoch's steps are "
+                   "split between them (run.collectors; default 0: collect in this process)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the rollout workers as Ray actors: auto (the running "
+                   "cluster), local (start one here) or HOST:PORT (run.ray; needs --collectors)")
     p.add_argument("--max-episode-time", type=float, dest="max_episode_time",
                    help="[s] shorter episodes than the scenario's max_time (env.max_episode_time)")
     p.add_argument("--config", type=Path, help="TOML file with [run] [env] [ppo] [ddqn] tables")

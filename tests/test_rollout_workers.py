@@ -1,0 +1,138 @@
+"""Rollout workers (issue 14): K processes, local or Ray actors, each with its own SUMO (real SUMO, real Ray).
+
+The same seed and K give the same metrics.csv (all but the timing and placement columns) locally and on a
+2-node Ray cluster; a worker killed mid-epoch is replaced and the epoch's metrics equal an uninterrupted run's;
+resume works with collectors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tprl_sumo.agents.config import TrainConfig
+from tprl_sumo.agents.metrics_log import PLACEMENT_COLUMNS, TIME_COLUMNS
+from tprl_sumo.agents.train import train
+from tprl_sumo.errors import UserError
+from tprl_sumo.layout import RunDir, read_csv_rows
+
+pytestmark = pytest.mark.slow
+
+
+def config(**over) -> TrainConfig:
+    base = {"env.scenario": "oval_train", "run.steps_per_epoch": 1200, "run.epochs": 2, "env.max_episode_time": 20.0,
+            "run.progress": False, "run.tensorboard": False, "run.collectors": 2}
+    base.update(over)
+    return TrainConfig().with_overrides(base)
+
+
+def metrics(run: Path) -> list[dict[str, str]]:
+    drop = TIME_COLUMNS + PLACEMENT_COLUMNS
+    return [{k: v for k, v in r.items() if k not in drop} for r in read_csv_rows(RunDir(run).metrics)]
+
+
+def nodes(run: Path) -> list[str]:
+    return [r["collector_nodes"] for r in read_csv_rows(RunDir(run).metrics)]
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("local") / "run"
+    train(config(), out)
+    return out
+
+
+def test_local_collectors_are_reproducible_and_say_where_they_ran(local_run, tmp_path):
+    train(config(), tmp_path / "again")
+    assert metrics(tmp_path / "again") == metrics(local_run)
+    assert nodes(local_run) == ["local", "local"]
+    info = json.loads(RunDir(local_run).collectors.read_text())
+    assert [w["index"] for w in info["workers"]] == [0, 1] and info["ray"] is False
+    rows = read_csv_rows(RunDir(local_run).metrics)
+    assert int(rows[0]["env_steps"]) % 2 == 0  # the epoch's steps are split evenly between the 2 workers
+
+
+def test_resume_with_collectors_equals_the_straight_run(local_run, tmp_path):
+    out = tmp_path / "run"
+    train(config(**{"run.epochs": 1}), out)
+    train(config(), out, resume=True)
+    assert metrics(out) == metrics(local_run)
+
+
+def test_ddqn_with_collectors_runs_its_chunks(tmp_path):
+    train(config(**{"run.algo": "ddqn", "env.variant": "no-skip", "run.epochs": 1, "ddqn.collect_sim_steps": 600}),
+          tmp_path / "run")
+    assert len(read_csv_rows(RunDir(tmp_path / "run").metrics)) == 1
+
+
+def test_config_errors():
+    with pytest.raises(UserError, match="run.ray"):
+        TrainConfig().with_overrides({"run.ray": "auto"})
+    with pytest.raises(UserError, match="env.workers"):
+        TrainConfig().with_overrides({"run.collectors": 2, "env.workers": 2})
+
+
+def _kill_a_worker_mid_epoch(out: Path, after_s: float) -> dict:
+    """Wait until the workers of `out` are up, then SIGKILL worker 1 `after_s` later (during collection)."""
+    seen: dict = {}
+    path = RunDir(out).collectors
+    for _ in range(600):
+        if path.is_file():
+            break
+        time.sleep(0.1)
+    info = json.loads(path.read_text())
+    time.sleep(after_s)
+    pid = info["workers"][1]["pid"]
+    os.kill(pid, signal.SIGKILL)
+    seen["killed"] = pid
+    return seen
+
+
+def test_a_worker_killed_mid_epoch_is_replaced_and_the_metrics_do_not_change(tmp_path):
+    cfg = config(**{"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1})
+    ref = tmp_path / "ref"
+    train(cfg, ref)
+    out = tmp_path / "killed"
+    result: dict = {}
+    killer = threading.Thread(target=lambda: result.update(_kill_a_worker_mid_epoch(out, 1.0)))
+    killer.start()
+    train(cfg, out)
+    killer.join()
+    assert "killed" in result
+    after = json.loads(RunDir(out).collectors.read_text())
+    assert after["workers"][1]["pid"] != result["killed"]  # a new process took its place
+    assert metrics(out) == metrics(ref)
+
+
+ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]')")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from ray.cluster_utils import Cluster
+
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        c.add_node(num_cpus=1)
+        c.wait_for_nodes()
+        yield c
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        c.shutdown()
+
+
+def test_on_a_two_node_ray_cluster_the_metrics_equal_the_local_run(cluster, local_run, tmp_path):
+    out = tmp_path / "ray"
+    train(config(**{"run.ray": cluster.address}), out)
+    assert metrics(out) == metrics(local_run)
+    for row_nodes in nodes(out):
+        assert len(row_nodes.split(";")) == 2 and "local" not in row_nodes  # both nodes took part
+    info = json.loads(RunDir(out).collectors.read_text())
+    assert info["ray"] is True and len({w["node"] for w in info["workers"]}) == 2

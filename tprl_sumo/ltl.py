@@ -12,9 +12,15 @@ Grammar (tightest binding first; see docs/rules.md)::
     implies := or ('->' implies)?               right-associative
     or      := and ('|' and)*
     and     := until ('&' until)*
-    until   := unary ('U' until)?               right-associative
-    unary   := ('!' | 'X' | 'G' | 'F') unary | primary
+    until   := unary (('U' | 'S') bounds? until)?  right-associative
+    unary   := ('!' | 'X' | 'Y') unary | ('G' | 'F' | 'O' | 'H') bounds? unary | primary
+    bounds  := '[' NUMBER ',' NUMBER ']'         seconds of simulated time, 0 <= a <= b
     primary := ATOM | 'true' | 'false' | '(' formula ')'
+
+Bounded operators (``G[a,b]``, ``F[a,b]``, ``U[a,b]``) and the past-time operators (``Y`` previous, ``O`` once,
+``H`` historically, ``S`` since; bounded or not) count time in seconds; evaluation converts a bound to steps with
+the trace's step length (docs/rules.md, "Time bounds and past-time operators"). Robustness (quantitative
+semantics) over real-valued atom signals is the standard min/max semantics: :func:`robustness`.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, TypeVar
@@ -45,13 +52,26 @@ __all__ = [
     "Globally",
     "Finally",
     "Until",
+    "Previous",
+    "Once",
+    "Historically",
+    "Since",
+    "BoundedGlobally",
+    "BoundedFinally",
+    "BoundedUntil",
+    "step_window",
     "FormulaError",
     "MissingAtomError",
     "parse",
     "holds",
     "truth_values",
+    "robustness",
+    "robustness_values",
     "atoms",
     "has_future_operators",
+    "has_past_operators",
+    "has_unbounded_future",
+    "future_horizon",
     "is_propositional",
 ]
 
@@ -65,7 +85,7 @@ KNOWN_ATOMS: frozenset[str] = frozenset(
 #: progression) far below Python's recursion limit; real traffic rules nest a handful of levels.
 MAX_NESTING = 100
 
-_KEYWORDS = {"true", "false", "X", "G", "F", "U"}
+_KEYWORDS = {"true", "false", "X", "G", "F", "U", "Y", "O", "H", "S"}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -256,20 +276,167 @@ class Until(_Binary):
     _hash: int = field(init=False, repr=False, compare=False)
 
 
+@_node
+class Previous(_Unary):
+    """``Y arg``: arg held at the previous step, which must exist (false at the first step)."""
+
+    arg: Formula
+    _hash: int = field(init=False, repr=False, compare=False)
+
+
+def _float_bounds(node: Formula) -> None:
+    """Store integer bounds as floats (``Once(a, 0, 5)`` == ``Once(a, 0.0, 5.0)``, as the parser builds it)."""
+    for name in ("lo", "hi"):
+        value = getattr(node, name)
+        if isinstance(value, int) and not isinstance(value, bool):
+            object.__setattr__(node, name, float(value))
+
+
+def _check_bounds(owner: str, lo: object, hi: object, *, finite: bool) -> None:
+    for name, value in (("lo", lo), ("hi", hi)):
+        if isinstance(value, bool) or not isinstance(value, float):
+            raise TypeError(f"{owner} bound {name} must be a float [s], got {value!r}")
+    assert isinstance(lo, float) and isinstance(hi, float)
+    if not (math.isfinite(lo) and lo >= 0.0):
+        raise ValueError(f"{owner} lower bound must be a finite number >= 0 [s], got {lo!r}")
+    if finite and not math.isfinite(hi):
+        raise ValueError(f"{owner} upper bound must be finite [s], got {hi!r}")
+    if math.isnan(hi) or hi < lo:
+        raise ValueError(f"{owner} bounds need lo <= hi [s], got [{lo!r}, {hi!r}]")
+
+
+class _BoundedUnary(Formula):
+    """An operator over a time window [lo, hi] [s] of one operand (``hi`` = inf: unbounded past)."""
+
+    __slots__ = ()
+    arg: Formula  # fields of each subclass
+    lo: float
+    hi: float
+    _finite: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        _check_child(type(self).__name__, self.arg)
+        _float_bounds(self)
+        _check_bounds(type(self).__name__, self.lo, self.hi, finite=self._finite)
+        _seal(self, self.arg, self.lo, self.hi)
+
+
+class _BoundedBinary(Formula):
+    """A binary operator over a time window [lo, hi] [s] (``hi`` = inf: unbounded past)."""
+
+    __slots__ = ()
+    left: Formula  # fields of each subclass
+    right: Formula
+    lo: float
+    hi: float
+    _finite: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        _check_child(type(self).__name__, self.left)
+        _check_child(type(self).__name__, self.right)
+        _float_bounds(self)
+        _check_bounds(type(self).__name__, self.lo, self.hi, finite=self._finite)
+        _seal(self, self.left, self.right, self.lo, self.hi)
+
+
+@_node
+class BoundedGlobally(_BoundedUnary):
+    """``G[lo,hi] arg``: arg holds at every step j with lo <= t_j - t_now <= hi [s] (true if there is none)."""
+
+    arg: Formula
+    lo: float
+    hi: float
+    _hash: int = field(init=False, repr=False, compare=False)
+
+
+@_node
+class BoundedFinally(_BoundedUnary):
+    """``F[lo,hi] arg``: arg holds at some step j with lo <= t_j - t_now <= hi [s] (false if there is none)."""
+
+    arg: Formula
+    lo: float
+    hi: float
+    _hash: int = field(init=False, repr=False, compare=False)
+
+
+@_node
+class BoundedUntil(_BoundedBinary):
+    """``left U[lo,hi] right``: right at some step j with lo <= t_j - t_now <= hi [s], left at every step before j."""
+
+    left: Formula
+    right: Formula
+    lo: float
+    hi: float
+    _hash: int = field(init=False, repr=False, compare=False)
+
+
+@_node
+class Once(_BoundedUnary):
+    """``O[lo,hi] arg`` (``O arg``: [0, inf)): arg held at some step j with lo <= t_now - t_j <= hi [s]."""
+
+    arg: Formula
+    lo: float = 0.0
+    hi: float = math.inf
+    _hash: int = field(init=False, repr=False, compare=False)
+    _finite: ClassVar[bool] = False
+
+
+@_node
+class Historically(_BoundedUnary):
+    """``H[lo,hi] arg`` (``H arg``: [0, inf)): arg held at every step j with lo <= t_now - t_j <= hi [s]."""
+
+    arg: Formula
+    lo: float = 0.0
+    hi: float = math.inf
+    _hash: int = field(init=False, repr=False, compare=False)
+    _finite: ClassVar[bool] = False
+
+
+@_node
+class Since(_BoundedBinary):
+    """``left S[lo,hi] right``: right held at a step j with lo <= t_now - t_j <= hi [s], left at every step after j."""
+
+    left: Formula
+    right: Formula
+    lo: float = 0.0
+    hi: float = math.inf
+    _hash: int = field(init=False, repr=False, compare=False)
+    _finite: ClassVar[bool] = False
+
+
 TRUE = Const(True)
 FALSE = Const(False)
 
-_UNARY_TYPES = (Not, Next, Globally, Finally)
+_UNARY_TYPES = (Not, Next, Globally, Finally, Previous)
 _BINARY_TYPES = (And, Or, Implies, Iff, Until)
-_TEMPORAL_TYPES = (Next, Globally, Finally, Until)
+_BOUNDED_UNARY_TYPES = (BoundedGlobally, BoundedFinally, Once, Historically)
+_BOUNDED_BINARY_TYPES = (BoundedUntil, Since)
+_FUTURE_TYPES = (Next, Globally, Finally, Until, BoundedGlobally, BoundedFinally, BoundedUntil)
+_UNBOUNDED_FUTURE_TYPES = (Globally, Finally, Until)
+_PAST_TYPES = (Previous, Once, Historically, Since)
+_TEMPORAL_TYPES = _FUTURE_TYPES + _PAST_TYPES
+_NEW_TYPES = (Previous, *_BOUNDED_UNARY_TYPES, *_BOUNDED_BINARY_TYPES)  # evaluated by the real-valued path
 
 
 def _children(f: Formula) -> tuple[Formula, ...]:
-    if isinstance(f, _UNARY_TYPES):
+    if isinstance(f, (_UNARY_TYPES, _BOUNDED_UNARY_TYPES)):
         return (f.arg,)
-    if isinstance(f, _BINARY_TYPES):
+    if isinstance(f, (_BINARY_TYPES, _BOUNDED_BINARY_TYPES)):
         return (f.left, f.right)
     return ()
+
+
+def step_window(lo: float, hi: float, step_length: float) -> tuple[int, float]:
+    """A time window [lo, hi] [s] as whole steps (k_lo, k_hi): the steps k with lo <= k * step_length <= hi.
+
+    A tolerance of 1e-9 steps absorbs decimal rounding (0.3 s / 0.02 s is 15 steps, not 14.999...). ``k_hi`` is
+    ``inf`` for an unbounded window; the window is empty when ``k_hi < k_lo`` (e.g. [0.01, 0.015] at 0.02 s).
+    """
+    if not (step_length > 0.0 and math.isfinite(step_length)):
+        raise ValueError(f"step_length must be a finite number > 0 [s], got {step_length!r}")
+    k_lo = math.ceil(lo / step_length - 1e-9)
+    k_hi = math.inf if math.isinf(hi) else float(math.floor(hi / step_length + 1e-9))
+    return max(k_lo, 0), k_hi
 
 
 def _walk(f: Formula) -> Iterable[Formula]:
@@ -287,13 +454,65 @@ def atoms(formula: Formula) -> frozenset[str]:
 
 
 def has_future_operators(formula: Formula) -> bool:
-    """True when ``formula`` contains ``X``, ``G``, ``F`` or ``U`` (the language has no past operators)."""
-    return any(isinstance(node, _TEMPORAL_TYPES) for node in _walk(formula))
+    """True when ``formula`` contains ``X``, ``G``, ``F`` or ``U`` (bounded or not): it looks at later steps."""
+    return any(isinstance(node, _FUTURE_TYPES) for node in _walk(formula))
+
+
+def has_past_operators(formula: Formula) -> bool:
+    """True when ``formula`` contains ``Y``, ``O``, ``H`` or ``S``: it looks at earlier steps."""
+    return any(isinstance(node, _PAST_TYPES) for node in _walk(formula))
+
+
+def has_unbounded_future(formula: Formula) -> bool:
+    """True when ``formula`` contains an unbounded ``G``, ``F`` or ``U`` (its truth may wait for the trace's end)."""
+    return any(isinstance(node, _UNBOUNDED_FUTURE_TYPES) for node in _walk(formula))
+
+
+def future_horizon(formula: Formula, step_length: float) -> int:
+    """How many steps ahead of now the truth of ``formula`` can depend on (``X``: 1, ``F[a,b]``: b) [steps].
+
+    A window that holds no step (e.g. [0.01, 0.015] at 0.02 s) makes its operator a constant, with no horizon.
+
+    The delay of an online monitor of a formula without unbounded future operators (ValueError otherwise).
+    """
+    if has_unbounded_future(formula):
+        raise ValueError(f"{formula} has an unbounded future operator: no finite horizon")
+    memo: dict[Formula, int] = {}
+    for node in _postorder(formula):
+        kids = max((memo[c] for c in _children(node)), default=0)
+        if isinstance(node, Next):
+            kids += 1
+        elif isinstance(node, (*_BOUNDED_UNARY_TYPES, *_BOUNDED_BINARY_TYPES)):
+            k_lo, k_hi = step_window(node.lo, node.hi, step_length)
+            if k_hi < k_lo:
+                kids = 0  # a window without a step is a constant
+            elif isinstance(node, (BoundedGlobally, BoundedFinally, BoundedUntil)):
+                kids += int(k_hi)
+        memo[node] = kids
+    return memo[formula]
+
+
+def _postorder(f: Formula) -> list[Formula]:
+    """Distinct nodes of ``f``, children before parents (iterative)."""
+    seen: set[Formula] = set()
+    out: list[Formula] = []
+    stack: list[tuple[Formula, bool]] = [(f, False)]
+    while stack:
+        node, expanded = stack.pop()
+        if node in seen:
+            continue
+        if not expanded:
+            stack.append((node, True))
+            stack.extend((child, False) for child in _children(node))
+            continue
+        seen.add(node)
+        out.append(node)
+    return out
 
 
 def is_propositional(formula: Formula) -> bool:
     """True when ``formula`` has no temporal operator: its truth at a step depends on that step's labels only."""
-    return not has_future_operators(formula)
+    return not any(isinstance(node, _TEMPORAL_TYPES) for node in _walk(formula))
 
 
 def _height(f: Formula) -> int:
@@ -319,15 +538,34 @@ _BINARY_SYNTAX: dict[type, tuple[str, int, bool]] = {  # type -> (operator, prec
     And: ("&", 4, False),
     Until: ("U", 5, True),
 }
-_UNARY_KEYWORD = {Not: "!", Next: "X", Globally: "G", Finally: "F"}
+_BINARY_SYNTAX[BoundedUntil] = ("U", 5, True)
+_BINARY_SYNTAX[Since] = ("S", 5, True)
+_UNARY_KEYWORD = {
+    Not: "!", Next: "X", Globally: "G", Finally: "F", Previous: "Y",
+    BoundedGlobally: "G", BoundedFinally: "F", Once: "O", Historically: "H",
+}
 _UNARY_PREC = 6
+
+
+def _number(x: float) -> str:
+    """Shortest text of a bound that reads back as the same float."""
+    if x.is_integer() and abs(x) < 1e15:
+        return str(int(x))
+    return repr(x)
+
+
+def _bounds_text(f: Formula) -> str:
+    lo, hi = f.lo, f.hi  # type: ignore[attr-defined]
+    if isinstance(f, _PAST_TYPES) and lo == 0.0 and math.isinf(hi):
+        return ""  # the unbounded past operator
+    return f"[{_number(lo)},{_number(hi)}]"
 
 
 def _prec(f: Formula) -> int:
     syntax = _BINARY_SYNTAX.get(type(f))
     if syntax is not None:
         return syntax[1]
-    return _UNARY_PREC if isinstance(f, _UNARY_TYPES) else 7
+    return _UNARY_PREC if isinstance(f, (_UNARY_TYPES, _BOUNDED_UNARY_TYPES)) else 7
 
 
 def _format(f: Formula) -> str:
@@ -336,15 +574,19 @@ def _format(f: Formula) -> str:
         return f.name
     if isinstance(f, Const):
         return "true" if f.value else "false"
-    if isinstance(f, _UNARY_TYPES):
+    if isinstance(f, (_UNARY_TYPES, _BOUNDED_UNARY_TYPES)):
         inner = _format(f.arg)
         keyword = _UNARY_KEYWORD[type(f)]
+        if isinstance(f, _BOUNDED_UNARY_TYPES):
+            keyword += _bounds_text(f)
         if _prec(f.arg) < _UNARY_PREC:
             return f"{keyword}({inner})"
         # A letter operator needs a space or `X a` would read as the atom `Xa`.
         return f"{keyword}{inner}" if keyword == "!" else f"{keyword} {inner}"
     op, prec, right_assoc = _BINARY_SYNTAX[type(f)]
-    assert isinstance(f, _Binary)
+    assert isinstance(f, (_Binary, _BoundedBinary))
+    if isinstance(f, _BoundedBinary):
+        op += _bounds_text(f)
     left, right = _format(f.left), _format(f.right)
     lp, rp = _prec(f.left), _prec(f.right)
     if lp < prec or (lp == prec and right_assoc):
@@ -423,8 +665,14 @@ _SYMBOLS: tuple[tuple[str, str], ...] = (
     ("◊", "F"),
     ("(", "LPAREN"),
     (")", "RPAREN"),
+    ("[", "LBRACK"),
+    ("]", "RBRACK"),
+    (",", "COMMA"),
 )
-_WORDS = {"true": "TRUE", "false": "FALSE", "X": "X", "G": "G", "F": "F", "U": "U"}
+_WORDS = {
+    "true": "TRUE", "false": "FALSE", "X": "X", "G": "G", "F": "F", "U": "U", "Y": "Y", "O": "O", "H": "H", "S": "S",
+}
+_DIGITS = frozenset("0123456789")
 _IDENT_START = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz_")
 _IDENT_CHARS = _IDENT_START | frozenset("0123456789")
 _BAD_HINTS = {
@@ -436,6 +684,27 @@ _BAD_HINTS = {
 
 def _is_identifier(name: str) -> bool:
     return bool(name) and name[0] in _IDENT_START and all(c in _IDENT_CHARS for c in name)
+
+
+def _number_end(text: str, i: int) -> int:
+    """End of the decimal number starting at ``i``: digits, an optional fraction and exponent (``1.5``, ``2e-1``)."""
+    n = len(text)
+    j = i
+    while j < n and text[j] in _DIGITS:
+        j += 1
+    if j < n and text[j] == ".":
+        j += 1
+        while j < n and text[j] in _DIGITS:
+            j += 1
+    if j < n and text[j] in "eE":
+        k = j + 1
+        if k < n and text[k] in "+-":
+            k += 1
+        if k < n and text[k] in _DIGITS:
+            j = k
+            while j < n and text[j] in _DIGITS:
+                j += 1
+    return j
 
 
 def _tokenize(text: str) -> list[_Tok]:
@@ -455,6 +724,12 @@ def _tokenize(text: str) -> list[_Tok]:
             tokens.append(_Tok(_WORDS.get(word, "ATOM"), word, i + 1))
             i = j
             continue
+        # numbers only as time bounds (after '[' or ','): elsewhere a digit stays an invalid character
+        if (c in _DIGITS or c == ".") and tokens and tokens[-1].kind in ("LBRACK", "COMMA"):
+            j = _number_end(text, i)
+            tokens.append(_Tok("NUM", text[i:j], i + 1))
+            i = j
+            continue
         for spelling, kind in _SYMBOLS:
             if text.startswith(spelling, i):
                 tokens.append(_Tok(kind, spelling, i + 1))
@@ -471,7 +746,13 @@ _EXPECT_OPERAND = "an atom, '(' or a unary operator"
 _EXPECT_AFTER_TOP = "a binary operator or end of input"
 _EXPECT_AFTER_GROUP = "a binary operator or ')'"
 
-_UNARY_NODES: dict[str, Callable[[Formula], Formula]] = {"NOT": Not, "X": Next, "G": Globally, "F": Finally}
+_UNARY_NODES: dict[str, Callable[[Formula], Formula]] = {
+    "NOT": Not, "X": Next, "G": Globally, "F": Finally, "Y": Previous, "O": Once, "H": Historically,
+}
+# operators that take an optional [a, b] window: token kind -> node built with (operand(s), lo, hi)
+_BOUNDED_NODES: dict[str, Callable[..., Formula]] = {
+    "G": BoundedGlobally, "F": BoundedFinally, "U": BoundedUntil, "O": Once, "H": Historically, "S": Since,
+}
 # token kind -> (precedence, right-associative, node type); precedences match _BINARY_SYNTAX.
 _BINARY_TOKENS: dict[str, tuple[int, bool, Callable[[Formula, Formula], Formula]]] = {
     "IFF": (1, False, Iff),
@@ -479,6 +760,7 @@ _BINARY_TOKENS: dict[str, tuple[int, bool, Callable[[Formula, Formula], Formula]
     "OR": (3, False, Or),
     "AND": (4, False, And),
     "U": (5, True, Until),
+    "S": (5, True, Since),
 }
 
 
@@ -554,8 +836,9 @@ class _Parser:
                 break
             prec, right_assoc, node = info
             self.pos += 1
+            bounds = self.bounds(tok)
             right = self.expr(prec if right_assoc else prec + 1)
-            left = node(left, right)
+            left = node(left, right) if bounds is None else _BOUNDED_NODES[tok.kind](left, right, *bounds)
         self.depth -= 1
         return left
 
@@ -566,9 +849,39 @@ class _Parser:
             return self.primary()
         self.enter(tok)
         self.pos += 1
-        result = node(self.unary())
+        bounds = self.bounds(tok)
+        operand = self.unary()
+        result = node(operand) if bounds is None else _BOUNDED_NODES[tok.kind](operand, *bounds)
         self.depth -= 1
         return result
+
+    def bounds(self, op: _Tok) -> tuple[float, float] | None:
+        """The optional ``[a, b]`` window [s] right after ``op`` (None when there is none)."""
+        open_ = self.peek()
+        if open_.kind != "LBRACK":
+            return None
+        if op.kind not in _BOUNDED_NODES:
+            raise self.fail(open_, _EXPECT_OPERAND, f" ({op.text!r} takes no time bounds)")
+        self.pos += 1
+        values: list[float] = []
+        for closer, what in (("COMMA", "','"), ("RBRACK", "']'")):
+            tok = self.peek()
+            if tok.kind != "NUM":
+                raise self.fail(tok, "a number of seconds (a bound such as 0, 2.5)")
+            value = float(tok.text)
+            if not math.isfinite(value):
+                raise self.fail(tok, "a finite number of seconds")
+            values.append(value)
+            self.pos += 1
+            sep = self.peek()
+            if sep.kind != closer:
+                raise self.fail(sep, what, f" (bounds are written {op.text}[a,b])")
+            self.pos += 1
+        lo, hi = values
+        if hi < lo:
+            message = f"column {open_.column}: time bounds [a,b] of {op.text!r} need a <= b (got [{lo:g}, {hi:g}])"
+            raise FormulaError(message, open_.column, "bounds with a <= b", f"[{lo:g}, {hi:g}]", self.text)
+        return lo, hi
 
     def primary(self) -> Formula:
         tok = self.peek()
@@ -595,7 +908,7 @@ class _Parser:
 
 def _glued_keyword_hint(previous: _Tok) -> str:
     """Hint for `XG a` or `Ga`: letters glued together form one atom, not operators."""
-    if previous.kind == "ATOM" and len(previous.text) > 1 and set(previous.text) <= set("XGFU"):
+    if previous.kind == "ATOM" and len(previous.text) > 1 and set(previous.text) <= set("XGFUYOHS"):
         spaced = " ".join(previous.text)
         return f" ({previous.text!r} is one atom; write {spaced!r} for operators)"
     return ""
@@ -666,6 +979,10 @@ def _plan(formula: Formula) -> tuple[_Instr, ...]:
             op = ("const", node.value, None)
         elif isinstance(node, _UNARY_TYPES):
             op = (type(node).__name__, index[node.arg], None)
+        elif isinstance(node, _BOUNDED_UNARY_TYPES):
+            op = (type(node).__name__, index[node.arg], (node.lo, node.hi))
+        elif isinstance(node, _BOUNDED_BINARY_TYPES):
+            op = (type(node).__name__, (index[node.left], index[node.right]), (node.lo, node.hi))
         else:
             assert isinstance(node, _Binary)
             op = (type(node).__name__, index[node.left], index[node.right])
@@ -728,27 +1045,202 @@ def _evaluate(formula: Formula, trace: Trace, start: int) -> np.ndarray:
     return v[-1]
 
 
-def truth_values(formula: FormulaLike, trace: Trace) -> np.ndarray:
-    """Boolean array: element t is ``holds(formula, trace, t)`` for every step t (offline evaluation, replays)."""
+_NEG_INF = -math.inf
+_POS_INF = math.inf
+
+
+def _shift_back(x: np.ndarray, k: int, fill: float) -> np.ndarray:
+    """y[i] = x[i - k] (``fill`` before the start): a signal delayed by k steps."""
+    n = len(x)
+    y = np.full(n, fill)
+    if k < n:
+        y[k:] = x[: n - k]
+    return y
+
+
+def _window_past(x: np.ndarray, k_lo: int, k_hi: float, pick: Callable, empty: float) -> np.ndarray:
+    """y[t] = pick over x[j], j in [t - k_hi, t - k_lo] and j >= 0 (``empty`` when there is no such j)."""
+    n = len(x)
+    if math.isinf(k_hi):
+        acc = np.maximum.accumulate(x) if pick is np.maximum else np.minimum.accumulate(x)
+        return _shift_back(acc, k_lo, empty)
+    y = np.full(n, empty)
+    for k in range(k_lo, min(int(k_hi), n - 1) + 1):
+        y[k:] = pick(y[k:], x[: n - k])
+    return y
+
+
+def _window_future(x: np.ndarray, k_lo: int, k_hi: float, pick: Callable, empty: float) -> np.ndarray:
+    """y[i] = pick over x[j], j in [i + k_lo, i + k_hi] and j <= n - 1 (``empty`` when there is no such j)."""
+    n = len(x)
+    y = np.full(n, empty)
+    for k in range(k_lo, min(int(k_hi), n - 1) + 1):
+        y[: n - k] = pick(y[: n - k], x[k:])
+    return y
+
+
+def _until(left: np.ndarray, right: np.ndarray, k_lo: int, k_hi: float) -> np.ndarray:
+    """y[i] = max_{j in [i+k_lo, i+k_hi], j < n} min(right[j], min left[i..j-1]) (-inf when there is no j)."""
+    n = len(left)
+    y = np.full(n, _NEG_INF)
+    if math.isinf(k_hi):  # the unbounded until: y[i] = max(right[i], min(left[i], y[i+1]))
+        acc = _NEG_INF
+        for i in range(n - 1, -1, -1):
+            acc = max(float(right[i]), min(float(left[i]), acc))
+            y[i] = acc
+        return y
+    prefix = np.full(n, _POS_INF)  # min left[i .. i+k-1]
+    for k in range(0, min(int(k_hi), n - 1) + 1):
+        if k >= k_lo:
+            y[: n - k] = np.maximum(y[: n - k], np.minimum(right[k:], prefix[: n - k]))
+        prefix[: n - k] = np.minimum(prefix[: n - k], left[k:])
+    return y
+
+
+def _since(left: np.ndarray, right: np.ndarray, k_lo: int, k_hi: float) -> np.ndarray:
+    """y[t] = max_{j in [t-k_hi, t-k_lo], j >= 0} min(right[j], min left[j+1..t]) (-inf when there is no j)."""
+    n = len(left)
+    y = np.full(n, _NEG_INF)
+    if math.isinf(k_hi):
+        inner = np.empty(n)
+        acc = _NEG_INF
+        for t in range(n):  # (left S right)[t] = max(right[t], min(left[t], (left S right)[t-1]))
+            acc = max(float(right[t]), min(float(left[t]), acc))
+            inner[t] = acc
+        # with k_lo > 0: min(H[0,k_lo-1] left, (left S right) k_lo steps ago)
+        if k_lo == 0:
+            return inner
+        recent = _window_past(left, 0, float(k_lo - 1), np.minimum, _POS_INF)
+        return np.minimum(recent, _shift_back(inner, k_lo, _NEG_INF))
+    suffix = np.full(n, _POS_INF)  # min left[t-k+1 .. t]
+    for k in range(0, min(int(k_hi), n - 1) + 1):
+        if k >= k_lo:
+            y[k:] = np.maximum(y[k:], np.minimum(right[: n - k], suffix[k:]))
+        suffix[k:] = np.minimum(suffix[k:], left[: n - k])
+    return y
+
+
+def _evaluate_real(formula: Formula, trace: Trace, step_length: float, boolean: bool) -> np.ndarray:
+    """Robustness of ``formula`` at every step of ``trace`` (min/max semantics, ``inf`` for empty windows).
+
+    ``boolean``: atoms are truth values read as +1 / -1, so the result's sign is the Boolean semantics (the
+    min/max semantics of +-1 signals is exactly the Boolean one); otherwise atoms are robustness numbers.
+    """
+    n = len(trace)
+    v: list[np.ndarray] = []
+    out: np.ndarray
+    for op, x, y in _plan(formula):
+        if op == "atom":
+            try:
+                if boolean:
+                    out = np.fromiter((1.0 if trace[i][x] else -1.0 for i in range(n)), dtype=float, count=n)
+                else:
+                    out = np.fromiter((float(trace[i][x]) for i in range(n)), dtype=float, count=n)  # type: ignore[arg-type]
+            except KeyError:
+                missing = next(i for i in range(n) if x not in trace[i])
+                raise MissingAtomError(x, missing, f"(the formula {str(formula)!r} needs it)") from None
+        elif op == "const":
+            out = np.full(n, _POS_INF if x else _NEG_INF)
+        elif op == "Not":
+            out = -v[x]
+        elif op == "And":
+            out = np.minimum(v[x], v[y])
+        elif op == "Or":
+            out = np.maximum(v[x], v[y])
+        elif op == "Implies":
+            out = np.maximum(-v[x], v[y])
+        elif op == "Iff":
+            out = np.minimum(np.maximum(-v[x], v[y]), np.maximum(v[x], -v[y]))
+        elif op == "Next":
+            out = _window_future(v[x], 1, 1.0, np.maximum, _NEG_INF)
+        elif op == "Previous":
+            out = _shift_back(v[x], 1, _NEG_INF)
+        elif op == "Globally":
+            out = np.minimum.accumulate(v[x][::-1])[::-1]
+        elif op == "Finally":
+            out = np.maximum.accumulate(v[x][::-1])[::-1]
+        elif op == "Until":
+            out = _until(v[x], v[y], 0, math.inf)
+        else:
+            k_lo, k_hi = step_window(y[0], y[1], step_length)
+            if op == "BoundedGlobally":
+                out = _window_future(v[x], k_lo, k_hi, np.minimum, _POS_INF)
+            elif op == "BoundedFinally":
+                out = _window_future(v[x], k_lo, k_hi, np.maximum, _NEG_INF)
+            elif op == "Once":
+                out = _window_past(v[x], k_lo, k_hi, np.maximum, _NEG_INF)
+            elif op == "Historically":
+                out = _window_past(v[x], k_lo, k_hi, np.minimum, _POS_INF)
+            elif op == "BoundedUntil":
+                out = _until(v[x[0]], v[x[1]], k_lo, k_hi)
+            elif op == "Since":
+                out = _since(v[x[0]], v[x[1]], k_lo, k_hi)
+            else:  # pragma: no cover - _plan emits only the ops above
+                raise AssertionError(op)
+        v.append(out)
+    return v[-1]
+
+
+def _needs_real_path(formula: Formula) -> bool:
+    return any(isinstance(node, _NEW_TYPES) for node in _walk(formula))
+
+
+def _check_step(t: object, n: int) -> int:
+    if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
+        raise TypeError(f"t must be an int step index, got {t!r}")
+    if not 0 <= t < n:
+        raise ValueError(f"t={t} is outside the trace: valid steps are 0..{n - 1} (length {n})")
+    return int(t)
+
+
+def truth_values(formula: FormulaLike, trace: Trace, *, step_length: float = 1.0) -> np.ndarray:
+    """Boolean array: element t is ``holds(formula, trace, t)`` for every step t (offline evaluation, replays).
+
+    ``step_length`` [s]: time between trace steps, for the time bounds (default 1: bounds count steps).
+    """
     formula = _as_formula(formula)
     if len(trace) == 0:
         raise ValueError("truth_values() needs a non-empty trace: LTLf is defined on non-empty finite traces")
+    if _needs_real_path(formula):
+        return _evaluate_real(formula, trace, step_length, True) > 0.0
     return _evaluate(formula, trace, 0)
 
 
-def holds(formula: FormulaLike, trace: Trace, t: int = 0) -> bool:
+def holds(formula: FormulaLike, trace: Trace, t: int = 0, *, step_length: float = 1.0) -> bool:
     """Whether ``formula`` holds at step ``t`` of the finite ``trace`` (LTLf semantics).
 
     ``trace``: sequence of mappings atom name -> bool (truthiness is used), one per step; only steps from ``t`` on
-    are read. Raises ``ValueError`` for an empty trace or ``t`` outside ``0 .. len(trace)-1``, and
-    :class:`MissingAtomError` naming the atom and the step index when a step lacks an atom of the formula.
+    are read (earlier ones too by past-time operators). ``step_length`` [s]: time between steps, for the time
+    bounds (default 1: bounds count steps). Raises ``ValueError`` for an empty trace or ``t`` outside
+    ``0 .. len(trace)-1``, and :class:`MissingAtomError` naming the atom and the step index when a step lacks an
+    atom of the formula.
     """
     formula = _as_formula(formula)
     n = len(trace)
     if n == 0:
         raise ValueError("holds() needs a non-empty trace: LTLf is defined on non-empty finite traces")
-    if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
-        raise TypeError(f"t must be an int step index, got {t!r}")
-    if not 0 <= t < n:
-        raise ValueError(f"t={t} is outside the trace: valid steps are 0..{n - 1} (length {n})")
-    return bool(_evaluate(formula, trace, int(t))[0])
+    t = _check_step(t, n)
+    if _needs_real_path(formula):
+        return bool(_evaluate_real(formula, trace, step_length, True)[t] > 0.0)
+    return bool(_evaluate(formula, trace, t)[0])
+
+
+def robustness_values(formula: FormulaLike, trace: Trace, *, step_length: float = 1.0) -> np.ndarray:
+    """Robustness of ``formula`` at every step of ``trace`` (float array; docs/rules.md, "Robustness").
+
+    ``trace``: one mapping atom name -> robustness number per step (positive: the atom holds, negative: it fails,
+    in the atom's SI unit). Standard min/max semantics: ``!`` negates, ``&`` / ``G`` / ``H`` take the minimum,
+    ``|`` / ``F`` / ``O`` the maximum, ``U`` / ``S`` the max over witnesses of the min along the way; an empty
+    window gives ``+inf`` (G, H) or ``-inf`` (F, O, U, S, X, Y), constants are ``+-inf``. A positive value implies
+    that the formula holds on the Boolean trace of the signs, a negative one that it fails.
+    """
+    formula = _as_formula(formula)
+    if len(trace) == 0:
+        raise ValueError("robustness_values() needs a non-empty trace")
+    return _evaluate_real(formula, trace, step_length, False)
+
+
+def robustness(formula: FormulaLike, trace: Trace, t: int = 0, *, step_length: float = 1.0) -> float:
+    """Robustness of ``formula`` at step ``t`` of ``trace`` (see :func:`robustness_values`)."""
+    values = robustness_values(formula, trace, step_length=step_length)
+    return float(values[_check_step(t, len(trace))])

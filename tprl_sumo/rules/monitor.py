@@ -9,9 +9,17 @@ Two evaluation paths, chosen automatically:
 
 * ``G(f)`` with ``f`` propositional (both paper rules): ``f`` is compiled to one generated Python function; a step
   is violated exactly when ``f`` is false at it (about 0.5 µs per step).
-* anything else: LTLf formula progression (Bacchus & Kabanza 1998, with the last-step distinction of LTLf) over
-  simplified residual formulas; every (residual, labels) transition is memoised, so after warm-up a step is a
-  tuple build plus one dict lookup (about 1 µs).
+* ``G(f)`` with ``f`` in the past-time and bounded fragment (``Y``, ``O``, ``H``, ``S``, ``X``, ``F[a,b]``,
+  ``G[a,b]``, ``U[a,b]``; no unbounded ``G``, ``F``, ``U`` inside): ``f`` is evaluated position by position by
+  `rules.online.OnlineFormula` (O(1) amortised per operator); with future bounds the verdict of a position comes
+  ``delay`` steps later (the formula's horizon), and ``finish()`` judges the last ``delay`` positions.
+* any other formula of the unbounded language (``X``, ``G``, ``F``, ``U``): LTLf formula progression (Bacchus &
+  Kabanza 1998, with the last-step distinction of LTLf) over simplified residual formulas; every (residual,
+  labels) transition is memoised, so after warm-up a step is a tuple build plus one dict lookup (about 1 µs).
+
+Other mixes (a past or bounded operator under an unbounded one other than the outermost ``G``) are rejected.
+With ``robust=True`` the monitor also computes the robustness of ``f`` at each judged position (the first two
+paths; docs/rules.md, "Robustness").
 
 The exact verdict semantics are in docs/rules.md, "Online monitoring".
 """
@@ -41,9 +49,12 @@ from tprl_sumo.ltl import (
     Or,
     Until,
     atoms,
+    has_past_operators,
+    has_unbounded_future,
     is_propositional,
     parse,
 )
+from tprl_sumo.rules.online import OnlineFormula
 
 __all__ = ["Verdict", "RuleMonitor", "PAPER_RULES"]
 
@@ -110,6 +121,38 @@ def _compile_predicate(f: Formula) -> Callable[[Mapping[str, Any]], Any]:
     namespace: dict[str, Any] = {}
     exec("\n".join(lines), {"__builtins__": {}}, namespace)  # generated from a validated AST
     return namespace["predicate"]
+
+
+def _robust_source(f: Formula, local: Mapping[str, str]) -> str:
+    """Python expression with the robustness (min/max semantics) of the propositional ``f`` over float locals."""
+    if isinstance(f, Atom):
+        return local[f.name]
+    if isinstance(f, Const):
+        return "INF" if f.value else "(-INF)"
+    if isinstance(f, Not):
+        return f"(-{_robust_source(f.arg, local)})"
+    if isinstance(f, And):
+        return f"min({_robust_source(f.left, local)}, {_robust_source(f.right, local)})"
+    if isinstance(f, Or):
+        return f"max({_robust_source(f.left, local)}, {_robust_source(f.right, local)})"
+    if isinstance(f, Implies):
+        return f"max(-{_robust_source(f.left, local)}, {_robust_source(f.right, local)})"
+    if isinstance(f, Iff):
+        a, b = _robust_source(f.left, local), _robust_source(f.right, local)
+        return f"min(max(-{a}, {b}), max({a}, -{b}))"
+    raise ValueError(f"not a propositional formula: {f}")
+
+
+def _compile_robust(f: Formula) -> Callable[[Mapping[str, Any]], float]:
+    """One generated function: the robustness of the propositional ``f`` on a mapping atom -> robustness."""
+    names = sorted(atoms(f))
+    local = {name: f"v{i}" for i, name in enumerate(names)}
+    lines = ["def robustness(R):"]
+    lines += [f"    {local[name]} = R[{name!r}]" for name in names]  # names are validated identifiers
+    lines.append(f"    return {_robust_source(f, local)}")
+    namespace: dict[str, Any] = {}
+    exec("\n".join(lines), {"__builtins__": {}, "min": min, "max": max, "INF": math.inf}, namespace)
+    return namespace["robustness"]
 
 
 def _compile_key(names: tuple[str, ...]) -> Callable[[Mapping[str, Any]], tuple]:
@@ -312,6 +355,38 @@ def _invariant_body(f: Formula) -> Formula | None:
     return None
 
 
+def _bounded_body(f: Formula) -> Formula | None:
+    """``g`` when ``f`` is ``G(g)`` with ``g`` in the past-time and bounded fragment and using a past-time or
+    time-bounded operator (formulas of the unbounded language alone keep formula progression, as before)."""
+    if isinstance(f, Globally) and not has_unbounded_future(f.arg) and not _is_classic(f.arg):
+        return f.arg
+    return None
+
+
+def _is_classic(f: Formula) -> bool:
+    """True when ``f`` uses only the unbounded language (formula progression handles it)."""
+    return not has_past_operators(f) and all(
+        isinstance(node, (Atom, Const, Not, And, Or, Implies, Iff, Next, Globally, Finally, Until))
+        for node in _nodes(f)
+    )
+
+
+def _nodes(f: Formula) -> list[Formula]:
+    out, stack = [], [f]
+    while stack:
+        node = stack.pop()
+        out.append(node)
+        for name in ("arg", "left", "right"):
+            child = getattr(node, name, None)
+            if isinstance(child, Formula):
+                stack.append(child)
+    return out
+
+
+def _has_time_bounds(f: Formula) -> bool:
+    return any(hasattr(node, "lo") for node in _nodes(f))
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Monitor
 # ----------------------------------------------------------------------------------------------------------------
@@ -329,6 +404,13 @@ class RuleMonitor:
 
     ``weight``: reward scale of one violation (the reward is minus the weight per violated step).
     ``fast_path=False`` forces formula progression even for ``G(f)`` (for tests and benchmarks).
+    ``step_length`` [s]: time between steps, needed when the rule has time bounds (``F[0,5]``, ``O[0,2]``).
+    ``robust``: also compute the robustness of ``f`` for ``G(f)`` rules (``step(labels, robustness)``,
+    ``last_robustness``); NaN for rules outside that fragment.
+
+    For ``G(f)`` with ``f`` past-time or bounded, ``delay`` is the number of steps a position's verdict lags
+    (the future horizon of ``f``; 0 for past-time rules): the verdict returned by step k judges position
+    ``k - delay``, and ``violation_steps`` lists the judged positions. Every other path has ``delay`` 0.
     """
 
     __slots__ = (
@@ -351,6 +433,13 @@ class RuleMonitor:
         "_state",
         "_accepts",
         "_final",
+        "delay",
+        "step_length",
+        "robust",
+        "last_robustness",
+        "_circuit",
+        "_rcircuit",
+        "_rpred",
     )
 
     def __init__(
@@ -361,6 +450,8 @@ class RuleMonitor:
         *,
         known_atoms: Iterable[str] | None = None,
         fast_path: bool = True,
+        step_length: float | None = None,
+        robust: bool = False,
     ) -> None:
         if isinstance(formula, str):
             formula = parse(formula, known_atoms)
@@ -376,14 +467,37 @@ class RuleMonitor:
         self.weight: float = weight
         #: Atoms the labels mapping must provide at every step (sorted).
         self.atoms: tuple[str, ...] = tuple(sorted(atoms(formula)))
+        if step_length is None and _has_time_bounds(formula):
+            raise ValueError(f"rule {self.name!r} has time bounds: give step_length [s] to count them in steps")
+        if step_length is not None and not (math.isfinite(step_length) and step_length > 0.0):
+            raise ValueError(f"step_length must be a finite number > 0 [s], got {step_length!r}")
+        if not _is_classic(formula) and _bounded_body(formula) is None:
+            raise ValueError(
+                f"rule {self.name!r}: {formula} mixes past-time or bounded operators with unbounded ones; the "
+                "online monitor takes G(f) with f past-time / bounded (e.g. G(lane_change -> F[0,5] "
+                "rightmost_lane)), or formulas of X, G, F, U only"
+            )
         self._fast = fast_path
+        self.step_length: float = 1.0 if step_length is None else float(step_length)
+        self.robust: bool = bool(robust)
         self._compile()
         self.reset()
 
     def _compile(self) -> None:
         body = _invariant_body(self.formula) if self._fast else None
         self._pred = None if body is None else _compile_predicate(body)
-        self._prog = _progressor(self.formula)
+        self._rpred = _compile_robust(body) if (body is not None and self.robust) else None
+        bounded = _bounded_body(self.formula)
+        self._circuit = None if bounded is None else OnlineFormula(bounded, self.step_length)
+        self._rcircuit = (
+            None if bounded is None or not self.robust else OnlineFormula(bounded, self.step_length, robust=True)
+        )
+        #: [steps] how far behind the newest step a position is judged (G(f) with future-bounded f)
+        self.delay: int = 0 if self._circuit is None else self._circuit.delay
+        if self._circuit is None:
+            self._prog = _progressor(self.formula)
+        else:  # the progressor is not used; an automaton of `G true` keeps `residual` and pickling uniform
+            self._prog = _progressor(Globally(TRUE))
         self._key = self._prog.key
         self._table = self._prog.table
 
@@ -401,12 +515,23 @@ class RuleMonitor:
         self._state = self._prog.root
         self._accepts = True
         self._final: Verdict | None = None
+        #: robustness of the rule's body at the position judged by the last step (NaN: none, or not robust)
+        self.last_robustness: float = math.nan
+        if self._circuit is not None:
+            self._circuit.reset()
+        if self._rcircuit is not None:
+            self._rcircuit.reset()
 
-    def step(self, labels: Mapping[str, Any]) -> Verdict:
-        """Advance by one simulation step; ``labels`` maps (at least) every atom of the rule to a bool."""
+    def step(self, labels: Mapping[str, Any], robustness: Mapping[str, float] | None = None) -> Verdict:
+        """Advance by one simulation step; ``labels`` maps (at least) every atom of the rule to a bool.
+
+        ``robustness`` (monitors built with ``robust=True``): the atoms' robustness values at this step.
+        """
         if self._final is not None:
             raise RuntimeError(f"rule {self.name!r}: step() after finish(); call reset() to start a new episode")
         k = self.steps
+        if self.robust:
+            self._step_robustness(labels, robustness, k)
         pred = self._pred
         if pred is not None:  # G(f), f propositional: violated exactly when f is false
             try:
@@ -420,6 +545,22 @@ class RuleMonitor:
                 return _UNDECIDED
             self.violations += 1
             self.violation_steps.append(k)
+            self.segment_start = k + 1
+            self.last_verdict = _VIOLATED
+            return _VIOLATED
+        circuit = self._circuit
+        if circuit is not None:  # G(f), f past-time / bounded: judge position k - delay
+            try:
+                value = circuit.push(labels)
+            except KeyError:
+                raise self._missing(labels, k) from None
+            self.steps = k + 1
+            if value is None or value:
+                self.holding_steps += 1
+                self.last_verdict = _UNDECIDED
+                return _UNDECIDED
+            self.violations += 1
+            self.violation_steps.append(k - self.delay)
             self.segment_start = k + 1
             self.last_verdict = _VIOLATED
             return _VIOLATED
@@ -460,7 +601,24 @@ class RuleMonitor:
             )
         verdict = self.last_verdict
         assert verdict is not None  # set by every step()
-        if verdict is _UNDECIDED:
+        if self._circuit is not None:
+            # the last `delay` positions, their windows cut at the episode's end
+            tail = self._circuit.flush()
+            if self._rcircuit is not None:
+                rtail = self._rcircuit.flush()
+                if rtail:
+                    self.last_robustness = float(rtail[-1])
+            first = self.steps - len(tail)
+            failed = [first + i for i, ok in enumerate(tail) if not ok]
+            if failed:
+                self.violations += len(failed)
+                self.violation_steps.extend(failed)
+                self.holding_steps -= len(failed)
+                verdict = _VIOLATED
+            elif verdict is _UNDECIDED:
+                verdict = _SATISFIED
+                self.satisfactions += 1
+        elif verdict is _UNDECIDED:
             if self._pred is not None or self._accepts:
                 verdict = _SATISFIED
                 self.satisfactions += 1
@@ -472,6 +630,19 @@ class RuleMonitor:
         self._final = verdict
         self.last_verdict = verdict
         return verdict
+
+    def _step_robustness(self, labels: Mapping[str, Any], robustness: Mapping[str, float] | None, k: int) -> None:
+        """Robustness of the body at the judged position (before the Boolean step, so both see the same step)."""
+        if robustness is None:
+            raise ValueError(f"rule {self.name!r} is monitored with robust=True: step() needs the robustness values")
+        try:
+            if self._rpred is not None:
+                self.last_robustness = float(self._rpred(robustness))
+            elif self._rcircuit is not None:
+                value = self._rcircuit.push(robustness)
+                self.last_robustness = math.nan if value is None else float(value)
+        except KeyError:
+            raise self._missing(robustness, k) from None
 
     # -- derived quantities ----------------------------------------------------------------------------------------
 
@@ -493,7 +664,7 @@ class RuleMonitor:
     @property
     def residual(self) -> Formula:
         """What the current segment still has to satisfy from the next step on (the rule right after a restart)."""
-        if self._pred is not None:
+        if self._pred is not None or self._circuit is not None:
             return self.formula
         return self._prog.states[self._state]
 
@@ -514,6 +685,7 @@ class RuleMonitor:
         state = {name: getattr(self, name) for name in self.__slots__ if not name.startswith("_")}
         state["violation_steps"] = list(self.violation_steps)
         state["_fast"] = self._fast
+        state["_circuits"] = (self._circuit, self._rcircuit)  # their windows travel as they are
         state["_residual"] = self._prog.states[self._state]
         state["_accepts"] = self._accepts
         state["_final"] = self._final
@@ -521,7 +693,9 @@ class RuleMonitor:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         residual = state.pop("_residual")
+        circuits = state.pop("_circuits")
         for name, value in state.items():
             object.__setattr__(self, name, value)
         self._compile()
+        self._circuit, self._rcircuit = circuits
         self._state = self._prog.intern(residual)

@@ -75,6 +75,7 @@ def test_empty_road_in_lane_zero() -> None:
     assert lab == {
         "dense": False, "right": False, "left": False, "in_front": False, "behind": False, "sd_front": True,
         "sd_rear": True, "lane_change": False, "rightmost_lane": True,
+        "speed_limit_ok": True, "braking_hard": False, "faster_than_left": False,
     }
     assert det.lanes == (0, 0) and det.half_length == pytest.approx(0.25) and det.half_width == pytest.approx(0.125)
     assert det.front_id is None and det.front_gap == math.inf
@@ -273,6 +274,7 @@ def test_docs_worked_example() -> None:
     assert lab == {
         "dense": True, "right": False, "left": False, "in_front": True, "behind": False, "sd_front": False,
         "sd_rear": True, "lane_change": True, "rightmost_lane": True,
+        "speed_limit_ok": True, "braking_hard": False, "faster_than_left": False,
     }
     book = RuleBook.from_scenario(OVAL)
     book.reset()

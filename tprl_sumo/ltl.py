@@ -78,7 +78,10 @@ __all__ = [
 #: Atomic propositions the label functions compute for every ego (see docs/rules.md, "Labels"). Scenario
 #: validation parses rules with ``known_atoms=KNOWN_ATOMS`` so that a typo is an error, not a silently-false atom.
 KNOWN_ATOMS: frozenset[str] = frozenset(
-    {"dense", "right", "left", "in_front", "behind", "sd_front", "sd_rear", "lane_change", "rightmost_lane"}
+    {
+        "dense", "right", "left", "in_front", "behind", "sd_front", "sd_rear", "lane_change", "rightmost_lane",
+        "speed_limit_ok", "braking_hard", "faster_than_left",
+    }
 )
 
 #: Deepest allowed nesting (operators and parentheses). Keeps every recursive pass (printing, equality, hashing,

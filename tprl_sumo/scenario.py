@@ -113,6 +113,10 @@ class LabelParams:
     min_safe_gap: float = 0.1  # [m] added to every safe distance (so it is never below this)
     relation_range: float = 5.0  # [m] route distance (centre to centre) of in_front / behind / left / right / sd_*
     lane_end_threshold: float = 1.0  # [m] a right lane closed to the car within this distance ahead counts as none
+    speed_limit: float = 0.6  # [m/s] speed_limit_ok: the ego's speed is at most this (the nets' lanes allow 1.0)
+    brake_threshold: float = 0.5  # [m/s^2] braking_hard: the ego decelerates at least this hard
+    pass_range: float = 1.0  # [m] faster_than_left: route distance (centre to centre) of a vehicle being passed
+    pass_speed_margin: float = 0.05  # [m/s] faster_than_left: the ego is faster than it by more than this
 
 
 @dataclass(frozen=True)
@@ -465,7 +469,7 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         for key, f in _LABEL_FIELDS.items():
             kind = "an integer" if f.type in ("int", int) else "a number"
             rng = ({"ge": 1} if kind == "an integer"
-                   else {"ge": 0.0} if key in ("reaction_time", "min_safe_gap") else {"gt": 0.0})
+                   else {"ge": 0.0} if key in ("reaction_time", "min_safe_gap", "pass_speed_margin") else {"gt": 0.0})
             vals[key] = ck.take(lt, key, "labels.", kind, default=f.default, **rng)
         ck.unknown(lt, "labels.", list(_LABEL_FIELDS))
         if None not in vals.values():

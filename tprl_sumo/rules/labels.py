@@ -237,11 +237,13 @@ class Labeler:
 
     __slots__ = (
         "vid", "params", "net_file", "vclass", "_geometry", "_tab", "_spec", "_dims", "_consts", "_prev_lane",
-        "_front", "_frontq", "_frontid", "_rear", "_rearq", "_rearid", "_last",
+        "_front", "_frontq", "_frontid", "_rear", "_rearq", "_rearid", "_last", "robust", "robustness",
+        "_extra",
     )
 
     def __init__(
         self, vid: str, params: LabelParams | None = None, *, net_file: str | None = None, vclass: str = "passenger",
+        robust: bool = False,
     ) -> None:
         p = params if params is not None else LabelParams()
         if p.dense_radius <= 0 or p.relation_range <= 0 or p.ego_decel <= 0 or p.other_decel <= 0:
@@ -272,6 +274,11 @@ class Labeler:
         self._rearid: list[Any] = []
         self._last: tuple | None = None
         self._prev_lane = -1
+        self._extra = (p.speed_limit, -p.brake_threshold, p.pass_range, p.pass_speed_margin)
+        #: also compute the robustness of every label at each `compute` (into `robustness`)
+        self.robust: bool = bool(robust)
+        #: label -> robustness of the last `compute` (robust labelers only; docs/rules.md, "Label robustness")
+        self.robustness: dict[str, float] = {}
 
     def reset(self) -> None:
         """Start a new episode: no previous lane (``lane_change`` looks at the footprint only at the first step)."""
@@ -383,11 +390,19 @@ class Labeler:
         repeats = tab.repeats
         near = 0
         in_front = behind = left = right = False
+        v_limit, a_hard, pass_rng, pass_margin = self._extra
+        faster_left = False
+        robust = self.robust
+        if robust:
+            dists: list[float] = []
+            r_front = r_behind = r_left = r_right = r_fast = -_INF
         for o in states.values():
             if o is ego or not o.present:
                 continue
             dx = o.x - ex
             dy = o.y - ey
+            if robust:
+                dists.append(dx * dx + dy * dy)
             if dx * dx + dy * dy <= r2:
                 near += 1
             # the other vehicle on the ego's route: route gap ds [m] (centre to centre, + = ahead), its s and d
@@ -436,11 +451,36 @@ class Labeler:
             ohi = floor((od + o_hd) / w + 0.5)
             olo = 0 if olo < 0 else (top if olo > top else olo)
             ohi = 0 if ohi < 0 else (top if ohi > top else ohi)
+            ads = ds if ds >= 0.0 else -ds
+            passing = olo > hi and ads <= pass_rng and v_ego - v_long > pass_margin
+            if robust:
+                # lane relations are discrete: their lateral margin is the lane count past the relation - 1/2 [m]
+                in_rng = rng - ads
+                lat = ((olo - hi) - 0.5) * w
+                c = lat if lat < in_rng else in_rng
+                if c > r_left:
+                    r_left = c
+                c2 = min(c, pass_rng - ads, (v_ego - v_long) - pass_margin)
+                if c2 > r_fast:
+                    r_fast = c2
+                lat = ((lo - ohi) - 0.5) * w
+                c = lat if lat < in_rng else in_rng
+                if c > r_right:
+                    r_right = c
+                share = ((hi if hi < ohi else ohi) - (lo if lo > olo else olo) + 0.5) * w
+                c = min(share, ds, in_rng)
+                if c > r_front:
+                    r_front = c
+                c = min(share, -ds, in_rng)
+                if c > r_behind:
+                    r_behind = c
             if ohi < lo:
                 right = True
                 continue
             if olo > hi:
                 left = True
+                if passing:
+                    faster_left = True
                 continue
             # shares a lane with the ego: ahead or behind; the bumper gap along each shared lane k is
             # ds - d_k * (heading change of the road between the centres) - both half lengths
@@ -477,6 +517,12 @@ class Labeler:
                 if rear[k] < rearq[k]:
                     sd_rear = False
         self._last = (lo, hi, e_hs, e_hd, near)
+        accel = ego.accel
+        if robust:
+            self._robustness(
+                ego, tab, lane, prev, e_hd, lo, hi, rightmost, dists,
+                (r_front, r_behind, r_left, r_right, r_fast), accel,
+            )
         return {
             "dense": near >= count,
             "right": right,
@@ -487,7 +533,71 @@ class Labeler:
             "sd_rear": sd_rear,
             "lane_change": lane_change,
             "rightmost_lane": rightmost,
+            "speed_limit_ok": v_ego <= v_limit,
+            "braking_hard": accel <= a_hard,
+            "faster_than_left": faster_left,
         }
+
+    def _robustness(
+        self, ego: Any, tab: RouteTables, lane: int, prev: int, e_hd: float, lo: int, hi: int, rightmost: bool,
+        dists: list[float], relations: tuple[float, float, float, float, float], accel: float,
+    ) -> None:
+        """The robustness of every label of this step, into ``self.robustness`` (definitions: docs/rules.md).
+
+        Each value has the sign of its label (positive: true, negative: false, zero: at the boundary) and is
+        clipped to +-relation_range in its unit ([m], [m/s] or [m/s^2]).
+        """
+        p = self.params
+        cap = p.relation_range
+        w = tab.lane_width
+        ed = ego.d
+        out: dict[str, float] = {}
+        # dense: r_dense - (distance to the dense_count-th nearest vehicle), as (r^2 - d^2) / (r + d) so that its
+        # sign is exactly that of the label's test d^2 <= r^2
+        if len(dists) >= p.dense_count:
+            d2 = sorted(dists)[p.dense_count - 1]
+            r = p.dense_radius
+            out["dense"] = (r * r - d2) / (r + math.sqrt(d2))
+        else:
+            out["dense"] = -_INF
+        r_front, r_behind, r_left, r_right, r_fast = relations
+        out["in_front"] = r_front
+        out["behind"] = r_behind
+        out["left"] = r_left
+        out["right"] = r_right
+        out["faster_than_left"] = r_fast
+        # sd_front / sd_rear: the smallest gap - required safe distance over the occupied lanes [m]
+        front, frontq, rear, rearq = self._front, self._frontq, self._rear, self._rearq
+        out["sd_front"] = min(front[k] - frontq[k] for k in range(lo, hi + 1))
+        out["sd_rear"] = min(rear[k] - rearq[k] for k in range(lo, hi + 1))
+        # lane_change: how far the footprint reaches over a lane boundary (negative: the distance to the nearest
+        # one); after a lane jump at least how far the centre is past the boundary it crossed
+        top = tab.n_lanes - 1
+        lower, upper = ed - e_hd, ed + e_hd
+        straddle = -_INF
+        for k in range(top):
+            b = (k + 0.5) * w
+            c = upper - b if upper - b < b - lower else b - lower
+            if c > straddle:
+                straddle = c
+        if prev >= 0 and prev != lane:
+            b = (lane - 0.5) * w if lane > prev else (lane + 0.5) * w
+            jump = ed - b if lane > prev else b - ed
+            straddle = max(straddle, jump, 0.0)
+        out["lane_change"] = straddle
+        # rightmost_lane: how far the centre is right of the boundary of lane 0 (or of its own lane, when the lane
+        # to its right is closed to the car)
+        if lane <= 0:
+            out["rightmost_lane"] = 0.5 * w - ed
+        elif rightmost:
+            out["rightmost_lane"] = max((lane + 0.5) * w - ed, 0.0)
+        else:
+            out["rightmost_lane"] = 0.5 * w - ed
+        out["speed_limit_ok"] = p.speed_limit - ego.speed
+        out["braking_hard"] = -p.brake_threshold - accel
+        for name, value in out.items():
+            out[name] = cap if value > cap else (-cap if value < -cap else value)
+        self.robustness = out
 
     @property
     def detail(self) -> LabelDetail:
@@ -564,6 +674,6 @@ def compute_labels(world: Any, vid: str, params: LabelParams | None = None) -> d
 
 
 _LABEL_NAMES = ("dense", "right", "left", "in_front", "behind", "sd_front", "sd_rear", "lane_change",
-                "rightmost_lane")
+                "rightmost_lane", "speed_limit_ok", "braking_hard", "faster_than_left")
 if frozenset(_LABEL_NAMES) != KNOWN_ATOMS:  # pragma: no cover - guards against the atom list drifting
     raise ImportError(f"labels.py computes {sorted(_LABEL_NAMES)} but KNOWN_ATOMS is {sorted(KNOWN_ATOMS)}")

@@ -3,7 +3,8 @@
 Four runs on the oval cover every label both true and false: a lane change into a short gap (sd_front false),
 a scripted overtake on the left (lane changes, dense, the relations, sd_rear at the cut back in), a pass on
 the right of a slow target in the left lane (faster_than_left), and the planner's rule policy driving behind
-the target (braking; speed_limit_ok with a limit just below the ego's speed). At every labelled step: robustness > 0 => the label is true, < 0 => false.
+the target (braking; speed_limit_ok with a limit just below the ego's speed). At every labelled step:
+robustness > 0 => the label is true, < 0 => false.
 """
 
 from __future__ import annotations

@@ -291,9 +291,9 @@ def test_bounded_rules_monitored_online_with_their_delay():
 def test_monitor_rejects_what_it_cannot_monitor():
     with pytest.raises(ValueError, match="step_length"):
         RuleMonitor("G(O[0,2] a)")
-    with pytest.raises(ValueError, match="mixes"):
+    with pytest.raises(ValueError, match="mixes past-time"):
         RuleMonitor("G(a -> F(O b))", step_length=0.1)
-    with pytest.raises(ValueError, match="mixes"):
+    with pytest.raises(ValueError, match="mixes past-time"):
         RuleMonitor("F[0,1] a", step_length=0.1)
     RuleMonitor("G(Y a -> X b)")  # no time bounds: no step length needed
 

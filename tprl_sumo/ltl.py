@@ -73,6 +73,9 @@ __all__ = [
     "has_unbounded_future",
     "future_horizon",
     "is_propositional",
+    "uses_only_unbounded_language",
+    "bounded_invariant_body",
+    "monitorability_problem",
 ]
 
 #: Atomic propositions the label functions compute for every ego (see docs/rules.md, "Labels"). Scenario
@@ -511,6 +514,37 @@ def _postorder(f: Formula) -> list[Formula]:
         seen.add(node)
         out.append(node)
     return out
+
+
+def uses_only_unbounded_language(formula: Formula) -> bool:
+    """True when ``formula`` has no past-time or time-bounded operator (the language before time bounds)."""
+    return not any(isinstance(node, _NEW_TYPES) for node in _walk(formula))
+
+
+def bounded_invariant_body(formula: Formula) -> Formula | None:
+    """``f`` when ``formula`` is ``G(f)`` with ``f`` in the past-time and bounded fragment and using a past-time
+    or time-bounded operator (what the online monitor evaluates position by position), else None."""
+    if (
+        isinstance(formula, Globally)
+        and not has_unbounded_future(formula.arg)
+        and not uses_only_unbounded_language(formula.arg)
+    ):
+        return formula.arg
+    return None
+
+
+def monitorability_problem(formula: Formula) -> str | None:
+    """Why the online monitor cannot take ``formula`` (None when it can; docs/rules.md, "Online monitoring").
+
+    The monitor takes every formula of the unbounded language (X, G, F, U) and ``G(f)`` with ``f`` past-time /
+    bounded; other mixes of past-time or bounded operators with unbounded ones are rejected.
+    """
+    if uses_only_unbounded_language(formula) or bounded_invariant_body(formula) is not None:
+        return None
+    return (
+        f"{formula} mixes past-time or time-bounded operators with unbounded G, F, U; a rule with Y, O, H, S or "
+        "time bounds must be G(f) with no unbounded G, F, U inside f (e.g. G(lane_change -> F[0,5] rightmost_lane))"
+    )
 
 
 def is_propositional(formula: Formula) -> bool:

@@ -22,9 +22,10 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 from tprl_sumo import nets
+from tprl_sumo.catalogue import CatalogueError, catalogue_rule
 from tprl_sumo.data import SCENARIOS_DIR
 from tprl_sumo.errors import ScenarioError
-from tprl_sumo.ltl import KNOWN_ATOMS, FormulaError, parse
+from tprl_sumo.ltl import KNOWN_ATOMS, FormulaError, monitorability_problem, parse
 
 __all__ = [
     "Scenario",
@@ -47,7 +48,7 @@ __all__ = [
 TRAIN_SCENARIO = "oval_train"
 TEST_SCENARIO = "crossroad_test"
 ROLES = ("target", "ego")
-REWARD_PRESETS = ("paper", "progress")
+REWARD_PRESETS = ("paper", "progress", "robustness")
 
 
 @dataclass(frozen=True)
@@ -92,11 +93,17 @@ class EpisodeEnd:
 
 @dataclass(frozen=True)
 class RuleSpec:
-    """A traffic rule: LTL text over the label atoms, weighted in the reward."""
+    """A traffic rule: LTL text over the label atoms, weighted in the reward.
+
+    ``scale``: the robustness [the rule's unit] that earns the full weight in the ``robustness`` preset;
+    ``use``: the catalogue id it came from (its parameters filled into ``formula``), empty for a written rule.
+    """
 
     name: str
     formula: str
     weight: float = 1.0
+    scale: float = 1.0
+    use: str = ""
 
 
 @dataclass(frozen=True)
@@ -121,13 +128,15 @@ class LabelParams:
 
 @dataclass(frozen=True)
 class RewardSpec:
-    """Reward preset: `paper` = rules only; `progress` adds a progress term (why: docs/rules.md, "Rewards").
+    """Reward preset: `paper` = rules only; `progress` adds a progress term (why: docs/rules.md, "Rewards");
+    `robustness` = per rule weight x the rule's robustness / scale clipped to [-1, 1], plus an optional progress
+    term.
 
-    Scenario files default `progress_weight` to 1.0 with preset `progress`; `paper` requires 0.
+    Scenario files default `progress_weight` to 1.0 with preset `progress`, 0 with `robustness`; `paper` requires 0.
     """
 
     preset: str = "paper"
-    progress_weight: float = 0.0  # reward per metre of route progress (used by the `progress` preset)
+    progress_weight: float = 0.0  # reward per metre of route progress (`progress`, and `robustness` if > 0)
 
 
 @dataclass(frozen=True)
@@ -445,10 +454,34 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
             ck.err(f"rules[{i}]", f"must be a table (got {rtab!r})")
             continue
         rtab = dict(rtab)
-        rname = ck.take(rtab, "name", where, "a string")
-        formula = ck.take(rtab, "formula", where, "a string")
+        use = ck.take(rtab, "use", where, "a string", default=None)
+        entry = None
+        if use is not None:
+            try:
+                entry = catalogue_rule(use)
+            except CatalogueError as exc:
+                ck.err(f"{where}{exc.field}", exc.message)
+        rname = ck.take(rtab, "name", where, "a string", default=use if use is not None else _MISSING)
+        if use is None:
+            formula = ck.take(rtab, "formula", where, "a string")
+        elif "formula" in rtab:
+            ck.err(f"{where}formula", f"a rule that uses catalogue rule {use!r} takes its formula (override params)")
+            rtab.pop("formula")
+            formula = None
+        else:
+            formula = None
+        params = ck.take(rtab, "params", where, "a table", default={}) if use is not None else {}
         weight = ck.take(rtab, "weight", where, "a number", default=1.0, ge=0.0)
-        ck.unknown(rtab, where, ["name", "formula", "weight"])
+        scale = ck.take(rtab, "scale", where, "a number", default=entry.scale if entry else 1.0, gt=0.0)
+        ck.unknown(rtab, where, ["use", "name", "formula", "params", "weight", "scale"] if use is not None
+                   else ["use", "name", "formula", "weight", "scale"])
+        if entry is not None and params is not None:
+            try:
+                formula = entry.formula_text(params)
+                entry.formula(params)
+            except CatalogueError as exc:
+                ck.err(f"{where}{exc.field}", exc.message)
+                formula = None
         if rname is not None:
             if rname in rule_names:
                 ck.err(f"{where}name", f"duplicate rule name (got {rname!r})")
@@ -456,9 +489,9 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         if formula is not None:
             msg = _formula_problem(formula)
             if msg:
-                ck.err(f"{where}formula", msg)
-        if None not in (rname, formula, weight):
-            rules.append(RuleSpec(name=rname, formula=formula, weight=weight))
+                ck.err(f"{where}{'params' if use is not None else 'formula'}", msg)
+        if None not in (rname, formula, weight, scale):
+            rules.append(RuleSpec(name=rname, formula=formula, weight=weight, scale=scale, use=use or ""))
 
     # labels
     labels = LabelParams()
@@ -483,12 +516,13 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         preset = ck.take(rw, "preset", "reward.", "a string", default="paper")
         if preset is not None and preset not in REWARD_PRESETS:
             ck.err("reward.preset", f"must be one of {', '.join(REWARD_PRESETS)} (got {preset!r})")
-        default_w = 0.0 if preset == "paper" else 1.0
+        default_w = 1.0 if preset == "progress" else 0.0
         pw = ck.take(rw, "progress_weight", "reward.", "a number", default=default_w, ge=0.0)
         ck.unknown(rw, "reward.", ["preset", "progress_weight"])
         if preset in REWARD_PRESETS and pw is not None:
             if preset == "paper" and pw != 0.0:
                 ck.err("reward.progress_weight", f"must be 0 with preset 'paper' (got {pw})")
+            # preset 'robustness' may add a progress term too (progress_weight, default 0)
             reward = RewardSpec(preset=preset, progress_weight=pw)
 
     ck.unknown(
@@ -508,12 +542,17 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
 
 
 def _formula_problem(text: str) -> str | None:
-    """Parse an LTL rule with the formula language (`tprl_sumo.ltl`); the error text names the column."""
+    """Parse an LTL rule with the formula language (`tprl_sumo.ltl`); the error text names the column.
+
+    A formula that parses but that the online monitor cannot take (a past-time or bounded operator under an
+    unbounded one) is a problem too.
+    """
     try:
-        parse(text, known_atoms=KNOWN_ATOMS)
+        formula = parse(text, known_atoms=KNOWN_ATOMS)
     except FormulaError as exc:
         return f"{exc} (got {text!r})"
-    return None
+    problem = monitorability_problem(formula)
+    return None if problem is None else f"{problem} (got {text!r})"
 
 
 def _check_departures(ck: _Checker, vehicles: list[VehicleSpec]) -> None:

@@ -1,4 +1,5 @@
-"""Files shipped inside the package: the built-in nets (plain-XML sources + built ``*.net.xml``) and scenarios.
+"""Files shipped inside the package: the built-in nets (plain-XML sources + built ``*.net.xml``), scenarios and
+the rule catalogue.
 
 Read through :mod:`importlib.resources`, so an installed wheel needs no checkout. SUMO reads files by path, so
 the package must be installed as files on disk (what pip does), not zipped.
@@ -9,7 +10,7 @@ from __future__ import annotations
 from importlib.resources import files
 from pathlib import Path
 
-__all__ = ["NETS_DIR", "SCENARIOS_DIR"]
+__all__ = ["NETS_DIR", "SCENARIOS_DIR", "RULES_DIR"]
 
 
 def _directory(name: str) -> Path:
@@ -23,3 +24,5 @@ def _directory(name: str) -> Path:
 NETS_DIR: Path = _directory("sumo_nets")
 #: built-in scenarios: ``<name>.toml``, loadable by name (``scenario.load("oval_train")``)
 SCENARIOS_DIR: Path = _directory("scenarios")
+#: the rule catalogue: ``catalogue.toml`` (`tprl_sumo.catalogue`)
+RULES_DIR: Path = _directory("rules")

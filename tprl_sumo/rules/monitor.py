@@ -49,9 +49,9 @@ from tprl_sumo.ltl import (
     Or,
     Until,
     atoms,
-    has_past_operators,
-    has_unbounded_future,
+    bounded_invariant_body,
     is_propositional,
+    monitorability_problem,
     parse,
 )
 from tprl_sumo.rules.online import OnlineFormula
@@ -355,22 +355,6 @@ def _invariant_body(f: Formula) -> Formula | None:
     return None
 
 
-def _bounded_body(f: Formula) -> Formula | None:
-    """``g`` when ``f`` is ``G(g)`` with ``g`` in the past-time and bounded fragment and using a past-time or
-    time-bounded operator (formulas of the unbounded language alone keep formula progression, as before)."""
-    if isinstance(f, Globally) and not has_unbounded_future(f.arg) and not _is_classic(f.arg):
-        return f.arg
-    return None
-
-
-def _is_classic(f: Formula) -> bool:
-    """True when ``f`` uses only the unbounded language (formula progression handles it)."""
-    return not has_past_operators(f) and all(
-        isinstance(node, (Atom, Const, Not, And, Or, Implies, Iff, Next, Globally, Finally, Until))
-        for node in _nodes(f)
-    )
-
-
 def _nodes(f: Formula) -> list[Formula]:
     out, stack = [], [f]
     while stack:
@@ -440,6 +424,7 @@ class RuleMonitor:
         "_circuit",
         "_rcircuit",
         "_rpred",
+        "tail_robustness",
     )
 
     def __init__(
@@ -471,12 +456,9 @@ class RuleMonitor:
             raise ValueError(f"rule {self.name!r} has time bounds: give step_length [s] to count them in steps")
         if step_length is not None and not (math.isfinite(step_length) and step_length > 0.0):
             raise ValueError(f"step_length must be a finite number > 0 [s], got {step_length!r}")
-        if not _is_classic(formula) and _bounded_body(formula) is None:
-            raise ValueError(
-                f"rule {self.name!r}: {formula} mixes past-time or bounded operators with unbounded ones; the "
-                "online monitor takes G(f) with f past-time / bounded (e.g. G(lane_change -> F[0,5] "
-                "rightmost_lane)), or formulas of X, G, F, U only"
-            )
+        problem = monitorability_problem(formula)
+        if problem is not None:
+            raise ValueError(f"rule {self.name!r}: {problem}")
         self._fast = fast_path
         self.step_length: float = 1.0 if step_length is None else float(step_length)
         self.robust: bool = bool(robust)
@@ -487,7 +469,7 @@ class RuleMonitor:
         body = _invariant_body(self.formula) if self._fast else None
         self._pred = None if body is None else _compile_predicate(body)
         self._rpred = _compile_robust(body) if (body is not None and self.robust) else None
-        bounded = _bounded_body(self.formula)
+        bounded = bounded_invariant_body(self.formula)
         self._circuit = None if bounded is None else OnlineFormula(bounded, self.step_length)
         self._rcircuit = (
             None if bounded is None or not self.robust else OnlineFormula(bounded, self.step_length, robust=True)
@@ -517,6 +499,8 @@ class RuleMonitor:
         self._final: Verdict | None = None
         #: robustness of the rule's body at the position judged by the last step (NaN: none, or not robust)
         self.last_robustness: float = math.nan
+        #: robustness of the positions judged by finish() (the last ``delay`` ones; robust monitors)
+        self.tail_robustness: list[float] = []
         if self._circuit is not None:
             self._circuit.reset()
         if self._rcircuit is not None:
@@ -605,9 +589,9 @@ class RuleMonitor:
             # the last `delay` positions, their windows cut at the episode's end
             tail = self._circuit.flush()
             if self._rcircuit is not None:
-                rtail = self._rcircuit.flush()
-                if rtail:
-                    self.last_robustness = float(rtail[-1])
+                self.tail_robustness = [float(x) for x in self._rcircuit.flush()]
+                if self.tail_robustness:
+                    self.last_robustness = self.tail_robustness[-1]
             first = self.steps - len(tail)
             failed = [first + i for i, ok in enumerate(tail) if not ok]
             if failed:

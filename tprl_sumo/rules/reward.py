@@ -8,6 +8,12 @@
   ``paper``;
 * ``total = sum(per_rule) + progress``. With the paper's two rules at weight 1 and preset ``paper``,
   ``total = R1 + R2 in {-2, -1, 0}``.
+* preset ``robustness``: ``per_rule[name] = weight * clip(robustness / scale, -1, 1)`` for every rule whose
+  monitor gives a robustness (``G(f)`` with f propositional, past-time or bounded), the paper's ``-weight`` per
+  violation for the others; ``progress`` as above when ``progress_weight`` > 0.
+
+With ``robustness=True`` (always with that preset) each `StepRewards` also carries every rule's robustness
+(NaN where there is none yet: the first ``delay`` steps of a future-bounded rule, or an unbounded rule).
 
 ``finish()`` ends the episode (resolves rules that are still undecided, LTLf semantics), ``compliance()`` gives
 the fraction of steps each rule holds, ``events()`` the violations with their step and time. Why a progress term
@@ -18,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from tprl_sumo.ltl import KNOWN_ATOMS
@@ -42,6 +48,8 @@ class StepRewards:
     progress_m: float  #: [m] route progress of the ego during this step
     labels: dict[str, bool]  #: the atomic propositions at this step
     violated: tuple[str, ...]  #: names of the rules violated at this step (in rule order)
+    #: rule name -> robustness of the position judged at this step (books with robustness=True only)
+    robustness: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,8 +71,11 @@ class RuleBook:
         rules: the traffic rules (name, LTL formula text, weight); formulas are parsed with ``KNOWN_ATOMS``.
         egos: the ego vehicle ids to monitor.
         labels: label parameters.
-        reward: reward preset (``paper``: rules only; ``progress``: rules + ``progress_weight`` per metre).
+        reward: reward preset (``paper``: rules only; ``progress``: rules + ``progress_weight`` per metre;
+            ``robustness``: clipped robustness per rule).
         net_file: the SUMO net (default: taken from ``world.scenario`` at the first step).
+        step_length: simulation step [s]; needed by rules with time bounds.
+        robustness: compute every rule's robustness each step (for evaluation; implied by preset robustness).
 
     Usage per episode: ``reset()``, then ``step(world)`` after every ``world.step()``, then ``finish()``.
     Egos that are not present (not departed yet, or arrived) are skipped: no labels, no rule steps, no entry in
@@ -79,6 +90,8 @@ class RuleBook:
         reward: RewardSpec | None = None,
         *,
         net_file: str | None = None,
+        step_length: float | None = None,
+        robustness: bool = False,
     ) -> None:
         self.rules: tuple[RuleSpec, ...] = tuple(rules)
         self.egos: tuple[str, ...] = tuple(egos)
@@ -99,12 +112,28 @@ class RuleBook:
                 f"preset 'paper' is rules only: progress_weight must be 0 (got {rs.progress_weight}); "
                 "use preset 'progress' for a progress term"
             )
-        self.progress_weight = rs.progress_weight if rs.preset == "progress" else 0.0
+        if any(not (math.isfinite(r.scale) and r.scale > 0.0) for r in self.rules):
+            raise ValueError(f"rule scales must be finite numbers > 0 (got {[r.scale for r in self.rules]!r})")
+        self.progress_weight = rs.progress_weight if rs.preset in ("progress", "robustness") else 0.0
+        self.step_length = step_length
+        #: every rule's robustness is computed each step (preset robustness, or asked for)
+        self.robust: bool = bool(robustness) or rs.preset == "robustness"
+        self._robust_reward = rs.preset == "robustness"
         self.labelers: dict[str, Labeler] = {
-            e: Labeler(e, self.label_params, net_file=net_file) for e in self.egos
+            e: Labeler(e, self.label_params, net_file=net_file, robust=self.robust) for e in self.egos
         }
         self.monitors: dict[str, tuple[RuleMonitor, ...]] = {
-            e: tuple(RuleMonitor(r.formula, r.name, r.weight, known_atoms=KNOWN_ATOMS) for r in self.rules)
+            e: tuple(
+                RuleMonitor(r.formula, r.name, r.weight, known_atoms=KNOWN_ATOMS, step_length=step_length,
+                            robust=self.robust)
+                for r in self.rules
+            )
+            for e in self.egos
+        }
+        #: rule name -> delay [steps] of its verdicts (0 but for future-bounded rules)
+        self.delays: dict[str, int] = {m.name: m.delay for m in self.monitors[self.egos[0]]} if self.egos else {}
+        self._rplan = {
+            e: tuple((m, m.name, -m.weight, m.weight, r.scale) for m, r in zip(self.monitors[e], self.rules))
             for e in self.egos
         }
         self._egos_plan = tuple(
@@ -117,16 +146,20 @@ class RuleBook:
             for e in self.egos
         )
         self._events: list[ViolationEvent] = []
+        self._world_dt = step_length if step_length is not None else 1.0  # [s] the world's step, seen in step()
         self._progress: dict[str, float] = {}
         self._last: dict[str, tuple[int, float]] = {}
         self._first_step: dict[str, int] = {}
         self._finished = False
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, egos: Sequence[str] | None = None) -> RuleBook:
+    def from_scenario(
+        cls, scenario: Scenario, egos: Sequence[str] | None = None, *, robustness: bool = False
+    ) -> RuleBook:
         """The scenario's rules, label parameters and reward preset for its egos (or the ``egos`` given)."""
         ids = tuple(v.id for v in scenario.egos) if egos is None else tuple(egos)
-        return cls(scenario.rules, ids, scenario.labels, scenario.reward, net_file=str(scenario.net_file))
+        return cls(scenario.rules, ids, scenario.labels, scenario.reward, net_file=str(scenario.net_file),
+                   step_length=scenario.step_length, robustness=robustness)
 
     # ----------------------------------------------------------------------------------------------- episode
     def reset(self) -> None:
@@ -148,6 +181,7 @@ class RuleBook:
         states = world.states
         now = world.time
         sim_step = int(round(now / world.step_length))
+        self._world_dt = world.step_length
         out: dict[str, StepRewards] = {}
         pw = self.progress_weight
         progress = self._progress
@@ -160,24 +194,59 @@ class RuleBook:
             per_rule = zeros.copy()
             violated: tuple[str, ...] = ()
             total = 0.0
-            for step, name, penalty in plan:
-                if step(labels) is _VIOLATED:
-                    per_rule[name] = penalty
-                    total += penalty
-                    violated += (name,)
+            rob_out: dict[str, float] = {}
+            if self.robust:
+                total, violated = self._step_robust(ego, labels, labeler.robustness, per_rule, rob_out)
+            else:
+                for step, name, penalty in plan:
+                    if step(labels) is _VIOLATED:
+                        per_rule[name] = penalty
+                        total += penalty
+                        violated += (name,)
             if ego not in last:
                 self._first_step[ego] = sim_step
             if violated:
                 first = self._first_step[ego]
+                delays = self.delays
                 for name in violated:
-                    self._events.append(ViolationEvent(ego, name, sim_step, now, sim_step - first))
+                    lag = delays[name]
+                    if lag:  # a future-bounded rule judges the state `lag` steps back
+                        at = sim_step - lag
+                        self._events.append(ViolationEvent(ego, name, at, now - lag * world.step_length, at - first))
+                    else:
+                        self._events.append(ViolationEvent(ego, name, sim_step, now, sim_step - first))
             prog = st.progress
             dm = prog - progress.get(ego, 0.0)
             progress[ego] = prog
             last[ego] = (sim_step, now)
             pr = pw * dm
-            out[ego] = StepRewards(total + pr, per_rule, pr, dm, labels, violated)
+            out[ego] = StepRewards(total + pr, per_rule, pr, dm, labels, violated, rob_out)
         return out
+
+    def _step_robust(
+        self, ego: str, labels: dict[str, bool], rob: dict[str, float], per_rule: dict[str, float],
+        rob_out: dict[str, float],
+    ) -> tuple[float, tuple[str, ...]]:
+        """Monitors with robustness; the reward terms of the preset (robustness, or the Boolean penalties)."""
+        total = 0.0
+        violated: tuple[str, ...] = ()
+        by_robustness = self._robust_reward
+        for m, name, penalty, weight, scale in self._rplan[ego]:
+            bad = m.step(labels, rob) is _VIOLATED
+            r = m.last_robustness
+            rob_out[name] = r
+            if bad:
+                violated += (name,)
+            if by_robustness and r == r:  # not NaN
+                x = r / scale
+                term = weight * (1.0 if x > 1.0 else (-1.0 if x < -1.0 else x))
+            elif bad:
+                term = penalty
+            else:
+                continue
+            per_rule[name] = term
+            total += term
+        return total, violated
 
     def finish(self) -> dict[str, float]:
         """End the episode: resolve undecided rules; returns each ego's extra reward (<= 0) to add to its last one.
@@ -192,14 +261,27 @@ class RuleBook:
             if ego not in self._last:
                 continue
             sim_step, now = self._last[ego]
+            first = self._first_step[ego]
             add = 0.0
-            for m in self.monitors[ego]:
+            for m, r in zip(self.monitors[ego], self.rules):
                 before = m.violations
                 m.finish()
-                if m.violations > before:
-                    add -= m.weight
+                new = m.violations - before
+                if self._robust_reward and m.tail_robustness:  # the positions judged only now
+                    for value in m.tail_robustness:
+                        x = value / r.scale
+                        add += m.weight * (1.0 if x > 1.0 else (-1.0 if x < -1.0 else x))
+                elif new:
+                    add -= m.weight * new
+                if not new:
+                    continue
+                if m.delay == 0:
+                    self._events.append(ViolationEvent(ego, m.name, sim_step, now, sim_step - first, at_finish=True))
+                    continue
+                for pos in m.violation_steps[-new:]:  # the positions of the last `delay` steps that failed
+                    at = first + pos
                     self._events.append(
-                        ViolationEvent(ego, m.name, sim_step, now, sim_step - self._first_step[ego], at_finish=True)
+                        ViolationEvent(ego, m.name, at, now - (sim_step - at) * self._world_dt, pos, at_finish=True)
                     )
             extra[ego] = add
         self._finished = True

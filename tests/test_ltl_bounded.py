@@ -21,6 +21,7 @@ from tprl_sumo.ltl import (
     FormulaError,
     Once,
     future_horizon,
+    has_future_operators,
     holds,
     parse,
     robustness,
@@ -28,7 +29,7 @@ from tprl_sumo.ltl import (
     truth_values,
 )
 from tprl_sumo.rules.monitor import RuleMonitor, Verdict
-from tprl_sumo.rules.online import OnlineFormula
+from tprl_sumo.rules.online import DelayedBooleanFormula, OnlineFormula, PastBooleanFormula, pastify
 
 INF = math.inf
 ATOMS = ("a", "b")
@@ -236,6 +237,28 @@ def test_online_evaluation_equals_the_offline_one(f, w, dt):
         got = [v for v in emitted if v is not None] + online.flush()
         want = [rho(f, w, i, dt) for i in range(len(w))] if robust else [sat(f, trace, i, dt) for i in range(len(w))]
         assert got == want
+
+
+@settings(max_examples=300, deadline=None)
+@given(formulas(unbounded=False), signals, step_lengths)
+def test_generated_boolean_evaluators_equal_the_definitions(f, w, dt):
+    """The monitor's fast Boolean paths: generated past-time code, and future bounds pastified with a delay."""
+    formula = parse(render(f))
+    trace = signs(w)
+    want = [sat(f, trace, i, dt) for i in range(len(w))]
+    made = pastify(formula, dt)
+    if made is None:  # a bounded until: OnlineFormula's business
+        assert "U[" in str(formula)
+        return
+    delayed = DelayedBooleanFormula(formula, dt)
+    assert delayed.delay == made[1] == future_horizon(formula, dt)
+    got = [v for v in (delayed.push(s) for s in trace) if v is not None] + delayed.flush()
+    assert got == want
+    if not has_future_operators(formula):
+        past = PastBooleanFormula(formula, dt)
+        assert [past.push(s) for s in trace] == want
+        clone = pickle.loads(pickle.dumps(past))
+        assert clone.push(trace[0]) == past.push(trace[0])
 
 
 @settings(max_examples=200, deadline=None)

@@ -94,9 +94,16 @@ def _bench_once(scenario: Scenario, steps: int, warmup: int, seed: int | None) -
     from tprl_sumo.sim.world import World
 
     book = RuleBook.from_scenario(scenario)
+    robust = book.robust
     # a second set of monitors, stepped on the same labels, times the monitors alone
-    shadow = {e: tuple(RuleMonitor(r.formula, r.name, r.weight) for r in scenario.rules) for e in book.egos}
-    labelers = {e: Labeler(e, scenario.labels, net_file=str(scenario.net_file)) for e in book.egos}
+    shadow = {
+        e: tuple(
+            RuleMonitor(r.formula, r.name, r.weight, step_length=scenario.step_length, robust=robust)
+            for r in scenario.rules
+        )
+        for e in book.egos
+    }
+    labelers = {e: Labeler(e, scenario.labels, net_file=str(scenario.net_file), robust=robust) for e in book.egos}
     world = World(scenario)
     try:
         world.reset(seed)
@@ -124,8 +131,9 @@ def _bench_once(scenario: Scenario, steps: int, warmup: int, seed: int | None) -
                 lb.compute(world)
             t2 = pc()
             for e, r in out.items():
+                rob = labelers[e].robustness if robust else None
                 for m in shadow[e]:
-                    m.step(r.labels)
+                    m.step(r.labels, rob)
             t3 = pc()
             t_book += t1 - t0
             t_lab += t2 - t1

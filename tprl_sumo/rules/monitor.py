@@ -50,11 +50,12 @@ from tprl_sumo.ltl import (
     Until,
     atoms,
     bounded_invariant_body,
+    has_future_operators,
     is_propositional,
     monitorability_problem,
     parse,
 )
-from tprl_sumo.rules.online import OnlineFormula
+from tprl_sumo.rules.online import DelayedBooleanFormula, OnlineFormula, PastBooleanFormula, pastify
 
 __all__ = ["Verdict", "RuleMonitor", "PAPER_RULES"]
 
@@ -470,7 +471,15 @@ class RuleMonitor:
         self._pred = None if body is None else _compile_predicate(body)
         self._rpred = _compile_robust(body) if (body is not None and self.robust) else None
         bounded = bounded_invariant_body(self.formula)
-        self._circuit = None if bounded is None else OnlineFormula(bounded, self.step_length)
+        self._circuit: OnlineFormula | PastBooleanFormula | DelayedBooleanFormula | None
+        if bounded is None:
+            self._circuit = None
+        elif not has_future_operators(bounded):  # past-time: one generated function per step
+            self._circuit = PastBooleanFormula(bounded, self.step_length)
+        elif pastify(bounded, self.step_length) is not None:  # future-bounded: the same, delayed (pastified)
+            self._circuit = DelayedBooleanFormula(bounded, self.step_length)
+        else:  # with a bounded until: the stream pipeline
+            self._circuit = OnlineFormula(bounded, self.step_length)
         self._rcircuit = (
             None if bounded is None or not self.robust else OnlineFormula(bounded, self.step_length, robust=True)
         )

@@ -23,6 +23,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from tprl_sumo.ltl import (
+    TRUE,
     And,
     Atom,
     BoundedFinally,
@@ -44,7 +45,7 @@ from tprl_sumo.ltl import (
     step_window,
 )
 
-__all__ = ["OnlineFormula"]
+__all__ = ["OnlineFormula", "PastBooleanFormula", "DelayedBooleanFormula", "pastify"]
 
 _INF = math.inf
 
@@ -683,3 +684,301 @@ class OnlineFormula:
     def flush(self) -> list[Any]:
         """End of the trace: the values of the positions not emitted yet, windows cut at the last step."""
         return self._root.tail()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Generated code for the Boolean past-time fragment (delay 0): one function per formula, O(1) state per operator
+# ----------------------------------------------------------------------------------------------------------------
+
+_FAR = -(1 << 62)  # "never": a position before any trace
+
+
+class PastBooleanFormula:
+    """Boolean value of a past-time formula (no future operator, so no delay) at each new step, in one call.
+
+    The same values as ``OnlineFormula(formula, step_length)`` (tested), from one generated function whose
+    state is a list of last-seen positions: ``O[a,b] f`` is true when the latest position with f true at or
+    before t - a is no earlier than t - b, ``H`` is its dual over the positions with f false, ``l S[a,b] r``
+    checks the latest r at or before t - a against t - b and against the latest position where l failed. For
+    a > 0 the positions not yet a steps old wait in a deque. Every operator is O(1) amortised per step.
+    """
+
+    __slots__ = ("formula", "atoms", "_fn", "_init", "_state", "_source")
+    delay = 0  #: [steps] a past-time formula is judged at the step itself
+
+    def __init__(self, formula: Formula, step_length: float) -> None:
+        from tprl_sumo.ltl import has_future_operators
+
+        if has_future_operators(formula):
+            raise ValueError(f"{formula} has a future operator: use OnlineFormula (it has a delay)")
+        self.formula = formula
+        self.atoms: tuple[str, ...] = tuple(sorted(atoms(formula)))
+        gen = _PastCodegen(step_length)
+        result = gen.emit(formula)
+        lines = ["def step(L, S):", "    t = S[0]", "    S[0] = t + 1", *gen.lines, f"    return {result}"]
+        self._source = "\n".join(lines)
+        namespace: dict[str, Any] = {}
+        exec(self._source, {"__builtins__": {}, "deque": deque}, namespace)  # generated from a validated AST
+        self._fn = namespace["step"]
+        self._init = gen.init
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every step (a new trace)."""
+        self._state = [0, *(deque() if kind == "deque" else value for kind, value in self._init)]
+
+    def push(self, labels: Mapping[str, Any]) -> bool:
+        """The formula's truth at the new step."""
+        return self._fn(labels, self._state)
+
+    def flush(self) -> list[Any]:
+        """End of the trace: nothing is pending (no delay)."""
+        return []
+
+    def __reduce__(self) -> tuple:  # the generated function is rebuilt from its source
+        return (_rebuild_past, (self.formula, self._state_copy(), self._source, self._init))
+
+    def _state_copy(self) -> list[Any]:
+        return [deque(x) if isinstance(x, deque) else x for x in self._state]
+
+
+def _rebuild_past(formula: Formula, state: list[Any], source: str, init: list[tuple[str, Any]]) -> PastBooleanFormula:
+    obj = PastBooleanFormula.__new__(PastBooleanFormula)
+    obj.formula = formula
+    obj.atoms = tuple(sorted(atoms(formula)))
+    obj._source = source
+    namespace: dict[str, Any] = {}
+    exec(source, {"__builtins__": {}, "deque": deque}, namespace)  # the source generated before pickling
+    obj._fn = namespace["step"]
+    obj._init = init
+    obj._state = state
+    return obj
+
+
+class _PastCodegen:
+    """Emits one statement block per node (children first); each node's value is a local ``v<i>``."""
+
+    def __init__(self, step_length: float) -> None:
+        self.dt = step_length
+        self.lines: list[str] = []
+        self.init: list[tuple[str, Any]] = []  # state slots after S[0] = t: ("int", value) or ("deque", None)
+        self.count = 0
+
+    def var(self) -> str:
+        self.count += 1
+        return f"v{self.count}"
+
+    def slot(self, kind: str = "int", value: Any = _FAR) -> str:
+        self.init.append((kind, value))
+        return f"S[{len(self.init)}]"
+
+    def add(self, line: str) -> None:
+        self.lines.append("    " + line)
+
+    def latest(self, cond: str, k_lo: int) -> str:
+        """A slot holding the latest position j <= t - k_lo at which ``cond`` was true (``_FAR``: none)."""
+        last = self.slot()
+        if k_lo == 0:
+            self.add(f"if {cond}: {last} = t")
+            return last
+        pend = self.slot("deque", None)
+        self.add(f"if {cond}: {pend}.append(t)")
+        self.add(f"while {pend} and {pend}[0] <= t - {k_lo}: {last} = {pend}.popleft()")
+        return last
+
+    def emit(self, f: Formula) -> str:
+        v = self.var()
+        if isinstance(f, Atom):
+            self.add(f"{v} = not not L[{f.name!r}]")  # names are validated identifiers
+        elif isinstance(f, Const):
+            self.add(f"{v} = {f.value!r}")
+        elif isinstance(f, Not):
+            self.add(f"{v} = not {self.emit(f.arg)}")
+        elif isinstance(f, (And, Or, Implies, Iff)):
+            a, b = self.emit(f.left), self.emit(f.right)
+            expr = {And: f"{a} and {b}", Or: f"{a} or {b}", Implies: f"(not {a}) or {b}", Iff: f"{a} == {b}"}
+            self.add(f"{v} = {expr[type(f)]}")
+        elif isinstance(f, Previous):
+            x = self.emit(f.arg)
+            prev = self.slot("int", False)
+            self.add(f"{v} = {prev}")
+            self.add(f"{prev} = {x}")
+        elif isinstance(f, (Once, Historically)):
+            k_lo, k_hi = step_window(f.lo, f.hi, self.dt)
+            x = self.emit(f.arg)
+            if k_hi < k_lo:
+                self.add(f"{v} = {isinstance(f, Historically)!r}")
+                return v
+            cond = x if isinstance(f, Once) else f"not {x}"
+            last = self.latest(cond, k_lo)
+            seen = f"{last} >= 0" if math.isinf(k_hi) else f"{last} >= t - {int(k_hi)}"
+            self.add(f"{v} = {seen}" if isinstance(f, Once) else f"{v} = not ({seen})")
+        elif isinstance(f, Since):
+            k_lo, k_hi = step_window(f.lo, f.hi, self.dt)
+            left, right = self.emit(f.left), self.emit(f.right)
+            if k_hi < k_lo:
+                self.add(f"{v} = False")
+                return v
+            failed = self.latest(f"not {left}", 0)  # the latest position where the left operand failed
+            witness = self.latest(right, k_lo)  # the latest right at or before t - a
+            window = f"{witness} >= 0" if math.isinf(k_hi) else f"{witness} >= t - {int(k_hi)}"
+            self.add(f"{v} = {window} and {witness} >= {failed}")
+        else:
+            raise ValueError(f"{f} is not in the past-time fragment")
+        return v
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Future-bounded Boolean formulas as past-time ones with a delay ("pastification")
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _shift(f: Formula, k: int, dt: float) -> Formula:
+    """``f`` k steps ago (``O[k,k] f``; ``f`` itself for k = 0)."""
+    return f if k == 0 else Once(f, k * dt, k * dt)
+
+
+def _existing(body: Formula, h: int, dt: float, absent: bool = False) -> Formula:
+    """``body`` (an operand pastified with horizon h) restricted to the steps that stand for trace positions.
+
+    At steps t < h the pastified operand stands for positions before the trace; a past operator must not see
+    them: they count as false (``absent=False``, for O, S, Y) or as true (``absent=True``, for H).
+    """
+    if h == 0:
+        return body
+    exists = Once(TRUE, h * dt, h * dt)  # true from step h on
+    return Or(body, Not(exists)) if absent else And(body, exists)
+
+
+def _steps(f: Formula, dt: float) -> tuple[int, float]:
+    return step_window(f.lo, f.hi, dt)  # type: ignore[attr-defined]
+
+
+def pastify(f: Formula, step_length: float) -> tuple[Formula, int] | None:
+    """(p, d): a past-time formula p whose value at step t is the value of ``f`` at position t - d [steps].
+
+    d is the future horizon of ``f``. ``F[a,b] g`` becomes ``O[d-b-h, d-a-h] g'`` (``g'`` = g pastified with its
+    own horizon h), ``G`` likewise ``H``, ``X`` a one-step shift; past operators over future operands are
+    shifted by the operands' horizon. Exact for every position t - d >= 0 (the windows never pass the newest
+    step). None when ``f`` has a bounded until (not pastified here: it is evaluated by `OnlineFormula`).
+    """
+    dt = step_length
+
+    def go(g: Formula) -> tuple[Formula, int] | None:
+        """g pastified with its own horizon h: (g', h)."""
+        if isinstance(g, (Atom, Const)):
+            return g, 0
+        if isinstance(g, Not):
+            inner = go(g.arg)
+            return None if inner is None else (Not(inner[0]), inner[1])
+        if isinstance(g, (And, Or, Implies, Iff)):
+            left, right = go(g.left), go(g.right)
+            if left is None or right is None:
+                return None
+            h = max(left[1], right[1])
+            return type(g)(_shift(left[0], h - left[1], dt), _shift(right[0], h - right[1], dt)), h
+        if isinstance(g, (Next, Previous)):
+            inner = go(g.arg)
+            if inner is None:
+                return None
+            body, h = inner
+            if isinstance(g, Next):  # g at t - (h + 1) is the operand at t - h
+                return body, h + 1
+            if h == 0:
+                return Previous(body), 0
+            return _shift(_existing(body, h, dt), 1, dt), h  # the operand one step earlier, if that position exists
+        if isinstance(g, (BoundedFinally, BoundedGlobally, Once, Historically)):
+            k_lo, k_hi = _steps(g, dt)
+            if k_hi < k_lo:  # no step in the window: a constant
+                return Const(isinstance(g, (BoundedGlobally, Historically))), 0
+            inner = go(g.arg)
+            if inner is None:
+                return None
+            body, h = inner
+            if isinstance(g, (Once, Historically)):
+                hi = math.inf if math.isinf(k_hi) else k_hi * dt
+                if isinstance(g, Once):
+                    return Once(_existing(body, h, dt), k_lo * dt, hi), h
+                return Historically(_existing(body, h, dt, absent=True), k_lo * dt, hi), h
+            kind = Once if isinstance(g, BoundedFinally) else Historically
+            d = h + int(k_hi)  # positions i + a .. i + b of the operand, seen from t = i + d
+            return kind(body, (d - int(k_hi) - h) * dt, (d - k_lo - h) * dt), d
+        if isinstance(g, Since):
+            k_lo, k_hi = _steps(g, dt)
+            if k_hi < k_lo:
+                return Const(False), 0
+            left, right = go(g.left), go(g.right)
+            if left is None or right is None:
+                return None
+            h = max(left[1], right[1])
+            hi = math.inf if math.isinf(k_hi) else k_hi * dt
+            witness = _existing(_shift(right[0], h - right[1], dt), h, dt)
+            since = Since(_shift(left[0], h - left[1], dt), witness, k_lo * dt, hi)
+            return since, h
+        return None  # BoundedUntil (and the unbounded operators, excluded by the caller)
+
+    return go(f)
+
+
+def _past_reach(f: Formula, step_length: float) -> float:
+    """How many steps back the value of ``f`` at a position can look (inf for an unbounded past operator)."""
+    if isinstance(f, (Atom, Const)):
+        return 0.0
+    kids = [_past_reach(c, step_length) for c in (getattr(f, "arg", None), getattr(f, "left", None),
+                                                   getattr(f, "right", None)) if isinstance(c, Formula)]
+    own = max(kids, default=0.0)
+    if isinstance(f, Previous):
+        return own + 1
+    if isinstance(f, (Once, Historically, Since)):
+        return own + _steps(f, step_length)[1]
+    return own
+
+
+class DelayedBooleanFormula:
+    """Boolean values of a future-bounded formula with its delay, from its pastified form (one generated call).
+
+    ``push`` returns the value of position ``t - delay`` (None during the first ``delay`` steps); ``flush``
+    judges the last ``delay`` positions offline (`ltl.truth_values`) on the steps kept for that (``delay`` plus
+    the formula's past reach; every step when that reach is unbounded).
+    """
+
+    __slots__ = ("formula", "delay", "atoms", "step_length", "_past", "_keep", "_recent", "_steps")
+
+    def __init__(self, formula: Formula, step_length: float) -> None:
+        made = pastify(formula, step_length)
+        if made is None:
+            raise ValueError(f"{formula} has a bounded until: use OnlineFormula")
+        past, delay = made
+        self.formula = formula
+        self.delay: int = delay
+        self.atoms: tuple[str, ...] = tuple(sorted(atoms(formula)))
+        self.step_length = step_length
+        self._past = PastBooleanFormula(past, step_length)
+        reach = _past_reach(formula, step_length)
+        self._keep = None if math.isinf(reach) else delay + int(reach) + 1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every step (a new trace)."""
+        self._past.reset()
+        self._recent: deque[Mapping[str, Any]] = deque(maxlen=self._keep)
+        self._steps = 0
+
+    def push(self, labels: Mapping[str, Any]) -> Any:
+        """Add the next step; the value of the position ``delay`` steps back, or None before it exists."""
+        self._recent.append(labels)
+        value = self._past.push(labels)
+        t = self._steps
+        self._steps = t + 1
+        return None if t < self.delay else value
+
+    def flush(self) -> list[Any]:
+        """The last ``delay`` positions (fewer when the trace was shorter), windows cut at the trace's end."""
+        from tprl_sumo.ltl import truth_values
+
+        pending = min(self.delay, self._steps)
+        if not pending:
+            return []
+        recent = list(self._recent)
+        values = truth_values(self.formula, recent, step_length=self.step_length)
+        return [bool(v) for v in values[len(recent) - pending:]]

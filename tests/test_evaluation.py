@@ -60,10 +60,24 @@ def test_evaluate_rule_and_report(tmp_path: Path, capsys) -> None:
                             time_cost_s=metrics["time_cost_s"], collisions=metrics["collisions"],
                             sim_steps=metrics["sim_steps"])
     assert again == metrics
+    # each rule's robustness per step: its sign agrees with the verdict; mean and min in metrics.json
+    for rule in ("R1", "R2"):
+        values = [float(r[f"robustness_{rule}"]) for r in rows]
+        assert all((v < 0) == (r[f"violated_{rule}"] == "1") for v, r in zip(values, rows) if v != 0)
+        assert metrics["rule_robustness"][rule] == {"mean": pytest.approx(sum(values) / len(values)),
+                                                    "min": min(values)}
     rep = tmp_path / "report"
     assert main(["report", str(ev), "--out", str(rep)]) == 0
     assert (rep / "test_metrics.png").stat().st_size > 0
+    assert (rep / "robustness.png").stat().st_size > 0
     assert "| rule |" in (rep / "results.md").read_text()
+
+
+def test_robustness_metrics_on_hand_built_trace() -> None:
+    rows = [{"ego": "e", "violated_R": "0", "robustness_R": "0.5"}, {"ego": "e", "violated_R": "1", "robustness_R":
+            "-0.25"}, {"ego": "e", "violated_R": "0", "robustness_R": ""}]
+    m = compute_metrics(rows, ["R", "S"], laps_completed=1, time_cost_s=1.0, collisions=0, sim_steps=3)
+    assert m["rule_robustness"] == {"R": {"mean": 0.125, "min": -0.25}, "S": None}
 
 
 def test_evaluate_bad_inputs(tmp_path: Path, capsys) -> None:

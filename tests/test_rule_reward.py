@@ -269,6 +269,8 @@ def test_real_run_bookkeeping() -> None:
 def test_bench_rules_smoke() -> None:
     res = bench_rules(steps=200, repeats=1, warmup=10)
     assert res["scenario"] == "oval_train" and res["vehicles"] == 2 and res["egos"] == ["ego"]
-    for key in ("per_step_us", "labels_us", "monitors_us", "two_egos_per_step_us"):
+    for key in ("per_step_us", "labels_us", "monitors_us", "two_egos_per_step_us", "catalogue_per_step_us",
+                "catalogue_robust_per_step_us"):
         assert 0.0 < res[key] < 1000.0, key
+    assert len(res["catalogue_rules"]) >= 6 and set(res["catalogue_violations"]) == {"target", "ego"}
     assert set(res["label_true_fraction"]) >= {"dense", "sd_front"}

@@ -3,7 +3,8 @@
 - `bench_monitors`: the online monitors (`rules.monitor`) alone on random labels: the paper's rules R1, R2 on
   the fast path, forced formula progression, and a liveness rule. No SUMO.
 - `bench_rules`: the whole `RuleBook.step` (labels + monitors + reward terms) on a real SUMO run, with the labels
-  and the monitors also timed alone, for one ego and with both vehicles as egos.
+  and the monitors also timed alone, for one ego and with both vehicles as egos; and the two egos with every rule
+  of the catalogue (Boolean, and with the robustness preset).
 """
 
 from __future__ import annotations
@@ -156,7 +157,7 @@ def _bench_once(scenario: Scenario, steps: int, warmup: int, seed: int | None) -
 
 def bench_rules(
     scenario: Scenario | str | None = None, steps: int = 5000, repeats: int = 5, warmup: int = 200,
-    seed: int | None = None, two_egos: bool = True,
+    seed: int | None = None, two_egos: bool = True, catalogue: bool = True,
 ) -> dict[str, Any]:
     """Cost of the rule machinery per simulation step [µs] on a real SUMO run (SUMO stepping not timed).
 
@@ -165,7 +166,9 @@ def bench_rules(
     episodes. ``per_step_us`` is the whole `RuleBook.step` (labels + monitors + reward terms for every ego);
     ``labels_us`` / ``monitors_us`` time the labels alone and the monitors alone on the same states. With
     ``two_egos``, the same is measured with the target turned into a second ego (``two_egos_*`` keys), the
-    multi-agent case: 2 vehicles, both labelled.
+    multi-agent case: 2 vehicles, both labelled. With ``catalogue``, the same two egos are measured with every
+    rule of the rule catalogue (``catalogue_*`` keys: Boolean verdicts, preset ``paper``) and with the
+    ``robustness`` preset (``catalogue_robust_*``: label and rule robustness every step as well).
     """
     from tprl_sumo import scenario as scenario_mod
 
@@ -205,4 +208,17 @@ def bench_rules(
         res2 = measure(both)
         out.update({f"two_egos_{k}": v for k, v in res2.items()})
         out["two_egos"] = [v.id for v in both.vehicles]
+        if catalogue:
+            from tprl_sumo.catalogue import catalogue as rule_catalogue
+            from tprl_sumo.scenario import RewardSpec, RuleSpec
+
+            rules = tuple(
+                RuleSpec(name=rid, formula=r.formula_text(), scale=r.scale, use=rid)
+                for rid, r in rule_catalogue().items()
+            )
+            every = replace(both, rules=rules, reward=RewardSpec())
+            out["catalogue_rules"] = {r.name: r.formula for r in rules}
+            out.update({f"catalogue_{k}": v for k, v in measure(every).items()})
+            robust = replace(every, reward=RewardSpec(preset="robustness"))
+            out.update({f"catalogue_robust_{k}": v for k, v in measure(robust).items()})
     return out

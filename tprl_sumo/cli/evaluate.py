@@ -27,6 +27,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
               f"{metrics['emergency_brakes']} ({metrics['emergency_brake_rate']:.2f}/lap); time cost "
               f"{metrics['time_cost_s']:.1f} s; collisions {metrics['collisions']}; laps {metrics['laps_completed']}; "
               f"commands {metrics['commands']}")
+        rob = ", ".join(f"{k} mean {v['mean']:.3g} min {v['min']:.3g}"
+                        for k, v in metrics.get("rule_robustness", {}).items() if v is not None)
+        if rob:
+            print(f"robustness (each rule in its unit, docs/rules.md): {rob}")
         print(f"written: {args.out}/metrics.json, trace.csv, events.json, plans.json, eval.json, recording/")
     return 0
 

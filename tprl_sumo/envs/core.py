@@ -57,6 +57,7 @@ class EnvConfig:
     sumo_backend: str = "libsumo"  # or "traci" (slower; several simulations in one process)
     ego_driver: str = "planner"  # planner = hybrid A* + MPC + brake (actions are commands); sumo = SUMO drives
                                  # the egos (actions are ignored: a baseline for evaluation)
+    rule_robustness: bool = False  # compute every rule's robustness each step (StepRewards.robustness; evaluation)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -152,7 +153,7 @@ class TPRLParallelEnv(ParallelEnv):
                 self._world.drivers[vid] = self._make_driver(vid)
         self._drivers = dict(self._world.drivers)  # type: ignore[arg-type]
         self._world.reset(sumo_seed)
-        self._book = RuleBook.from_scenario(sc)
+        self._book = RuleBook.from_scenario(sc, robustness=self.config.rule_robustness)
         self._book.reset()
         self._world.listeners[:] = list(self.listeners)
         self._episode += 1

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -44,8 +45,9 @@ ActFn = Callable[[TPRLParallelEnv, str, Any], int]
 class StepTracer:
     """Collects the per-step trace rows, lap finish times and events while the env runs."""
 
-    def __init__(self, rules: list[str], laps: int | None) -> None:
+    def __init__(self, rules: list[str], laps: int | None, robustness: bool = False) -> None:
         self.rules = rules
+        self.robustness = robustness  # add a robustness_<rule> column per rule
         self.laps = laps
         self.rows: list[dict[str, Any]] = []
         self.finish_time: dict[str, float] = {}
@@ -76,6 +78,10 @@ class StepTracer:
                 row[f"label_{atom}"] = int(bool(sr.labels.get(atom, False)))
             for r in self.rules:
                 row[f"violated_{r}"] = int(r in sr.violated)
+            if self.robustness:  # each rule's robustness at the position judged this step ("": none yet)
+                for r in self.rules:
+                    value = sr.robustness.get(r, math.nan)
+                    row[f"robustness_{r}"] = "" if math.isnan(value) else round(value, 6)
             self.rows.append(row)
             if self.laps is not None and a not in self.finish_time and st.laps >= self.laps:
                 self.finish_time[a] = world.time
@@ -103,7 +109,7 @@ def run_episode(scenario: Scenario, config: EnvConfig, act: ActFn, out: Path, se
     rec.root.mkdir(parents=True, exist_ok=True)
     env = TPRLParallelEnv(scenario, config, fcd_file=str(rec.fcd))
     recorder = Recorder(rec.root)
-    tracer = StepTracer(rules, scenario.episode.ego_laps)
+    tracer = StepTracer(rules, scenario.episode.ego_laps, robustness=config.rule_robustness)
     env.listeners.append(recorder)
     env.step_hooks.append(tracer)
     try:
@@ -197,7 +203,7 @@ def evaluate_episode(controller: Controller, scenario: Scenario, out_dir: str | 
 def _evaluate_into(ctl: Controller, sc: Scenario, tmp: Path, progress: bool) -> dict[str, Any]:
     rules = [r.name for r in sc.rules]
     cfg = EnvConfig(variant=ctl.variant, observation=ctl.observation, k_nearest=ctl.k_nearest,
-                    ego_driver=ctl.ego_driver)
+                    ego_driver=ctl.ego_driver, rule_robustness=True)
     ep = run_episode(sc, cfg, ctl.act, tmp, seed=sc.seed, progress=progress,
                      desc=f"evaluate {ctl.name or ctl.info.get('policy', '')}", meta={"evaluation": ctl.info})
     metrics = compute_metrics(ep.trace, rules, laps_completed=ep.laps_completed, time_cost_s=ep.time_cost_s,

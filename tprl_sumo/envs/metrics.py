@@ -9,17 +9,21 @@ A trace row is one simulation step of one ego with at least: `ego`, `violated_<r
 - emergency_brake_rate: activations per completed lap.
 - time_cost_s, collisions, laps_completed, sim_steps: facts of the run, passed in.
 - commands: accepted / refused counts of lane-change commands (stay is not a command).
+- rule_robustness[rule]: mean and min of the rule's robustness over the steps that have one (trace column
+  `robustness_<rule>`; its unit is the rule's, docs/rules.md "Robustness"); None where there is none (an
+  unbounded rule, or a trace without robustness).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 __all__ = ["METRIC_KEYS", "compute_metrics"]
 
 METRIC_KEYS = ("rule_compliance", "emergency_brakes", "emergency_brake_rate", "time_cost_s", "collisions",
-               "laps_completed", "sim_steps", "commands")
+               "laps_completed", "sim_steps", "commands", "rule_robustness")
 
 
 def _flag(v: Any) -> bool:
@@ -45,11 +49,21 @@ def compute_metrics(
     brake_prev: dict[str, bool] = {}
     activations = 0
     accepted = refused = 0
+    rob_sum = {r: 0.0 for r in rules}
+    rob_min = {r: math.inf for r in rules}
+    rob_n = {r: 0 for r in rules}
     for row in trace:
         steps += 1
         for r in rules:
             if not _flag(row.get(f"violated_{r}")):
                 holds[r] += 1
+            value = row.get(f"robustness_{r}")
+            if value is not None and value != "":
+                x = float(value)
+                rob_sum[r] += x
+                rob_n[r] += 1
+                if x < rob_min[r]:
+                    rob_min[r] = x
         ego = str(row.get("ego", ""))
         active = _flag(row.get("emergency_brake"))
         if active and not brake_prev.get(ego, False):
@@ -71,4 +85,7 @@ def compute_metrics(
         "laps_completed": int(laps_completed),
         "sim_steps": int(sim_steps),
         "commands": {"accepted": accepted, "refused": refused},
+        "rule_robustness": {
+            r: ({"mean": rob_sum[r] / rob_n[r], "min": rob_min[r]} if rob_n[r] else None) for r in rules
+        },
     }

@@ -9,6 +9,7 @@ folders that contain them (searched recursively). Outputs in DIR:
 - training_rules.png: the same for each rule's reward (the paper's R1 and R2 curves);
 - test_metrics.png: box plots across seeds per variant of the test metrics (compliance per rule, emergency-brake
   rate, time cost), with the rule-based policy as a reference line;
+- robustness.png: each rule's robustness over time in one evaluation (the first whose trace.csv has it);
 - results.md: the table of all of it.
 """
 
@@ -221,10 +222,49 @@ def report(paths: list[str | Path], out_dir: str | Path) -> dict[str, Any]:
         plt.close(fig)
         written.append(fname)
 
+    shown_robustness = _plot_robustness(evals, out / "robustness.png", plt)
+    if shown_robustness is not None:
+        written.append("robustness.png")
+
     table = _table(groups, egroups, learned, baselines, eval_rules, rules)
+    if shown_robustness is not None:
+        table += f"\nrobustness.png: each rule's robustness over time in {shown_robustness}\n"
     (out / "results.md").write_text(table)
     written.append("results.md")
     return {"runs": len(runs), "evaluations": len(evals), "written": [str(out / w) for w in written]}
+
+
+def _plot_robustness(evals: list[dict], path: Path, plt: Any) -> str | None:
+    """Each rule's robustness over simulated time in the first evaluation whose trace.csv has it, one panel per
+    rule (own units) and one line per ego; returns that evaluation's directory (None: no trace has robustness)."""
+    for e in evals:
+        trace = EpisodeDir(e["dir"]).trace
+        if not trace.is_file():
+            continue
+        rows = read_csv_rows(trace)
+        rules = [c[len("robustness_"):] for c in (rows[0] if rows else {}) if c.startswith("robustness_")]
+        if not rules:
+            continue
+        fig, axes = plt.subplots(len(rules), 1, figsize=(9, 1.8 * len(rules) + 0.6), sharex=True, squeeze=False)
+        egos = sorted({r["ego"] for r in rows})
+        for ax, rule in zip(axes[:, 0], rules):
+            for ego in egos:
+                pts = [(float(r["time"]), float(r[f"robustness_{rule}"])) for r in rows
+                       if r["ego"] == ego and r[f"robustness_{rule}"] != ""]
+                if pts:
+                    t, v = zip(*pts)
+                    ax.plot(t, v, lw=0.8, label=ego)
+            ax.axhline(0.0, color="k", lw=0.6)
+            ax.set_ylabel(rule, fontsize=8)
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(fontsize=7, loc="upper right")
+        axes[-1, 0].set_xlabel("simulated time [s]")
+        fig.suptitle(f"rule robustness (> 0 holds, < 0 violated): {e['dir'].name}")
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return str(e["dir"])
+    return None
 
 
 def _has_tick_labels() -> bool:

@@ -259,8 +259,8 @@ def test_unknown_atom_lists_known_ones() -> None:
     assert err.column == 3
     assert err.expected == "a known atom"
     assert str(err) == (
-        "column 3: unknown atom 'desne'; known atoms: behind, dense, in_front, lane_change, left, right, "
-        "rightmost_lane, sd_front, sd_rear; did you mean 'dense'?"
+        "column 3: unknown atom 'desne'; known atoms: behind, braking_hard, dense, faster_than_left, in_front, "
+        "lane_change, left, right, rightmost_lane, sd_front, sd_rear, speed_limit_ok; did you mean 'dense'?"
     )
 
 

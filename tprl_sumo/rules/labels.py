@@ -1,8 +1,10 @@
 """Atomic propositions (labels) of the traffic rules, computed from the world state of one ego every step.
 
 `Labeler(vid, params).compute(world) -> dict[str, bool]` gives every atom of `KNOWN_ATOMS` for ego `vid`:
-``dense, right, left, in_front, behind, sd_front, sd_rear, lane_change, rightmost_lane``. The definitions (with
-formulas, parameters and a worked example) are in docs/rules.md, "Labels (atomic propositions)"; in short:
+``dense, right, left, in_front, behind, sd_front, sd_rear, lane_change, rightmost_lane, speed_limit_ok,
+braking_hard, faster_than_left``. With ``robust=True`` it also fills ``robustness`` (label -> SI margin, positive
+when true, negative when false; docs/rules.md, "Label robustness"). The definitions (with formulas, parameters and
+a worked example) are in docs/rules.md, "Labels (atomic propositions)"; in short:
 
 * Footprint: the ego's oriented rectangle (length x width) at its centre (s, d), heading relative to the road
   ``psi - road_heading(s)``. Its longitudinal / lateral half extents are
@@ -22,6 +24,9 @@ formulas, parameters and a worked example) are in docs/rules.md, "Labels (atomic
   vehicle ahead / behind in range is at least the safe distance
   ``max(0, v_f t_r + v_f^2 / (2 b_f) - v_l^2 / (2 b_l)) + min_safe_gap`` (follower f, leader l;
   `tprl_sumo.geometry.safe_distance`, re-exported here).
+* ``speed_limit_ok``: speed <= ``speed_limit``; ``braking_hard``: acceleration <= -``brake_threshold``;
+  ``faster_than_left``: a vehicle left of the ego within ``pass_range`` is slower than it by more than
+  ``pass_speed_margin`` (the ego passes it on its right).
 
 The per-step path is plain Python scalar arithmetic on `VehicleState` fields (no numpy, no allocation but the
 returned dict): about 10 us per ego with one other vehicle on the 2-core test machine. Per-route lookup tables

@@ -29,7 +29,7 @@ from tprl_sumo.ltl import (
     truth_values,
 )
 from tprl_sumo.rules.monitor import RuleMonitor, Verdict
-from tprl_sumo.rules.online import DelayedBooleanFormula, OnlineFormula, PastBooleanFormula, pastify
+from tprl_sumo.rules.online import DelayedFormula, OnlineFormula, PastFormula, pastify
 
 INF = math.inf
 ATOMS = ("a", "b")
@@ -241,8 +241,9 @@ def test_online_evaluation_equals_the_offline_one(f, w, dt):
 
 @settings(max_examples=300, deadline=None)
 @given(formulas(unbounded=False), signals, step_lengths)
-def test_generated_boolean_evaluators_equal_the_definitions(f, w, dt):
-    """The monitor's fast Boolean paths: generated past-time code, and future bounds pastified with a delay."""
+def test_generated_evaluators_equal_the_definitions(f, w, dt):
+    """The monitor's fast paths: generated past-time code, and future bounds pastified with a delay (Boolean and
+    robustness)."""
     formula = parse(render(f))
     trace = signs(w)
     want = [sat(f, trace, i, dt) for i in range(len(w))]
@@ -250,15 +251,23 @@ def test_generated_boolean_evaluators_equal_the_definitions(f, w, dt):
     if made is None:  # a bounded until: OnlineFormula's business
         assert "U[" in str(formula)
         return
-    delayed = DelayedBooleanFormula(formula, dt)
+    delayed = DelayedFormula(formula, dt)
     assert delayed.delay == made[1] == future_horizon(formula, dt)
     got = [v for v in (delayed.push(s) for s in trace) if v is not None] + delayed.flush()
     assert got == want
     if not has_future_operators(formula):
-        past = PastBooleanFormula(formula, dt)
+        past = PastFormula(formula, dt)
         assert [past.push(s) for s in trace] == want
         clone = pickle.loads(pickle.dumps(past))
         assert clone.push(trace[0]) == past.push(trace[0])
+    # robustness: the same generated code over floats (bounded or lagged S are left to OnlineFormula)
+    try:
+        robust = DelayedFormula(formula, dt, robust=True)
+    except ValueError:
+        assert "S[" in str(formula)
+        return
+    got = [v for v in (robust.push(s) for s in w) if v is not None] + robust.flush()
+    assert got == [rho(f, w, i, dt) for i in range(len(w))]
 
 
 @settings(max_examples=200, deadline=None)

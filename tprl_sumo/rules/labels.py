@@ -473,12 +473,13 @@ class Labeler:
                 if c > r_right:
                     r_right = c
                 share = ((hi if hi < ohi else ohi) - (lo if lo > olo else olo) + 0.5) * w
-                c = min(share, ds, in_rng)
-                if c > r_front:
-                    r_front = c
-                c = min(share, -ds, in_rng)
-                if c > r_behind:
-                    r_behind = c
+                c = share if share < in_rng else in_rng
+                c1 = c if c < ds else ds
+                if c1 > r_front:
+                    r_front = c1
+                c1 = c if c < -ds else -ds
+                if c1 > r_behind:
+                    r_behind = c1
             if ohi < lo:
                 right = True
                 continue
@@ -560,7 +561,7 @@ class Labeler:
         # dense: r_dense - (distance to the dense_count-th nearest vehicle), as (r^2 - d^2) / (r + d) so that its
         # sign is exactly that of the label's test d^2 <= r^2
         if len(dists) >= p.dense_count:
-            d2 = sorted(dists)[p.dense_count - 1]
+            d2 = min(dists) if p.dense_count == 1 else sorted(dists)[p.dense_count - 1]
             r = p.dense_radius
             out["dense"] = (r * r - d2) / (r + math.sqrt(d2))
         else:
@@ -573,8 +574,12 @@ class Labeler:
         out["faster_than_left"] = r_fast
         # sd_front / sd_rear: the smallest gap - required safe distance over the occupied lanes [m]
         front, frontq, rear, rearq = self._front, self._frontq, self._rear, self._rearq
-        out["sd_front"] = min(front[k] - frontq[k] for k in range(lo, hi + 1))
-        out["sd_rear"] = min(rear[k] - rearq[k] for k in range(lo, hi + 1))
+        if lo == hi:
+            out["sd_front"] = front[lo] - frontq[lo]
+            out["sd_rear"] = rear[lo] - rearq[lo]
+        else:
+            out["sd_front"] = min([front[k] - frontq[k] for k in range(lo, hi + 1)])
+            out["sd_rear"] = min([rear[k] - rearq[k] for k in range(lo, hi + 1)])
         # lane_change: how far the footprint reaches over a lane boundary (negative: the distance to the nearest
         # one); after a lane jump at least how far the centre is past the boundary it crossed
         top = tab.n_lanes - 1
@@ -600,9 +605,10 @@ class Labeler:
             out["rightmost_lane"] = 0.5 * w - ed
         out["speed_limit_ok"] = p.speed_limit - ego.speed
         out["braking_hard"] = -p.brake_threshold - accel
-        for name, value in out.items():
-            out[name] = cap if value > cap else (-cap if value < -cap else value)
-        self.robustness = out
+        ncap = -cap
+        self.robustness = {
+            name: (cap if value > cap else (ncap if value < ncap else value)) for name, value in out.items()
+        }
 
     @property
     def detail(self) -> LabelDetail:

@@ -55,7 +55,7 @@ from tprl_sumo.ltl import (
     monitorability_problem,
     parse,
 )
-from tprl_sumo.rules.online import DelayedBooleanFormula, OnlineFormula, PastBooleanFormula, pastify
+from tprl_sumo.rules.online import DelayedFormula, OnlineFormula, PastFormula, pastify
 
 __all__ = ["Verdict", "RuleMonitor", "PAPER_RULES"]
 
@@ -356,6 +356,19 @@ def _invariant_body(f: Formula) -> Formula | None:
     return None
 
 
+def _robust_evaluator(f: Formula, step_length: float) -> OnlineFormula | PastFormula | DelayedFormula:
+    """The fastest online robustness of ``f``: generated code (past-time, or pastified future-bounded), else the
+    stream pipeline (bounded until, bounded or lagged since)."""
+    try:
+        if not has_future_operators(f):
+            return PastFormula(f, step_length, robust=True)
+        if pastify(f, step_length) is not None:
+            return DelayedFormula(f, step_length, robust=True)
+    except ValueError:  # a since the generated robustness code does not cover
+        pass
+    return OnlineFormula(f, step_length, robust=True)
+
+
 def _nodes(f: Formula) -> list[Formula]:
     out, stack = [], [f]
     while stack:
@@ -471,18 +484,16 @@ class RuleMonitor:
         self._pred = None if body is None else _compile_predicate(body)
         self._rpred = _compile_robust(body) if (body is not None and self.robust) else None
         bounded = bounded_invariant_body(self.formula)
-        self._circuit: OnlineFormula | PastBooleanFormula | DelayedBooleanFormula | None
+        self._circuit: OnlineFormula | PastFormula | DelayedFormula | None
         if bounded is None:
             self._circuit = None
         elif not has_future_operators(bounded):  # past-time: one generated function per step
-            self._circuit = PastBooleanFormula(bounded, self.step_length)
+            self._circuit = PastFormula(bounded, self.step_length)
         elif pastify(bounded, self.step_length) is not None:  # future-bounded: the same, delayed (pastified)
-            self._circuit = DelayedBooleanFormula(bounded, self.step_length)
+            self._circuit = DelayedFormula(bounded, self.step_length)
         else:  # with a bounded until: the stream pipeline
             self._circuit = OnlineFormula(bounded, self.step_length)
-        self._rcircuit = (
-            None if bounded is None or not self.robust else OnlineFormula(bounded, self.step_length, robust=True)
-        )
+        self._rcircuit = None if bounded is None or not self.robust else _robust_evaluator(bounded, self.step_length)
         #: [steps] how far behind the newest step a position is judged (G(f) with future-bounded f)
         self.delay: int = 0 if self._circuit is None else self._circuit.delay
         if self._circuit is None:

@@ -45,7 +45,7 @@ from tprl_sumo.ltl import (
     step_window,
 )
 
-__all__ = ["OnlineFormula", "PastBooleanFormula", "DelayedBooleanFormula", "pastify"]
+__all__ = ["OnlineFormula", "PastFormula", "DelayedFormula", "pastify"]
 
 _INF = math.inf
 
@@ -693,32 +693,38 @@ class OnlineFormula:
 _FAR = -(1 << 62)  # "never": a position before any trace
 
 
-class PastBooleanFormula:
-    """Boolean value of a past-time formula (no future operator, so no delay) at each new step, in one call.
+_GENERATED_GLOBALS = {"__builtins__": {}, "deque": deque, "INF": math.inf, "min": min, "max": max, "len": len}
 
-    The same values as ``OnlineFormula(formula, step_length)`` (tested), from one generated function whose
-    state is a list of last-seen positions: ``O[a,b] f`` is true when the latest position with f true at or
-    before t - a is no earlier than t - b, ``H`` is its dual over the positions with f false, ``l S[a,b] r``
-    checks the latest r at or before t - a against t - b and against the latest position where l failed. For
-    a > 0 the positions not yet a steps old wait in a deque. Every operator is O(1) amortised per step.
+
+class PastFormula:
+    """Value of a past-time formula (no future operator, so no delay) at each new step, in one generated call.
+
+    The same values as ``OnlineFormula(formula, step_length, robust=robust)`` (tested). Boolean: the state is a
+    list of last-seen positions: ``O[a,b] f`` is true when the latest position with f true at or before t - a is
+    no earlier than t - b, ``H`` is its dual over the positions with f false, ``l S[a,b] r`` checks the latest r at
+    or before t - a against t - b and against the latest position where l failed. Robustness (``robust=True``):
+    ``O``/``H`` keep a monotone deque of their window (a running max / min when unbounded), ``l S r`` the
+    recursion ``max(r, min(l, previous))``; a bounded or lagged ``S`` is not generated (ValueError: use
+    OnlineFormula). For a > 0 the positions not yet a steps old wait in a deque. O(1) amortised per operator.
     """
 
-    __slots__ = ("formula", "atoms", "_fn", "_init", "_state", "_source")
+    __slots__ = ("formula", "atoms", "robust", "_fn", "_init", "_state", "_source")
     delay = 0  #: [steps] a past-time formula is judged at the step itself
 
-    def __init__(self, formula: Formula, step_length: float) -> None:
+    def __init__(self, formula: Formula, step_length: float, *, robust: bool = False) -> None:
         from tprl_sumo.ltl import has_future_operators
 
         if has_future_operators(formula):
             raise ValueError(f"{formula} has a future operator: use OnlineFormula (it has a delay)")
         self.formula = formula
+        self.robust = robust
         self.atoms: tuple[str, ...] = tuple(sorted(atoms(formula)))
-        gen = _PastCodegen(step_length)
+        gen = _RobustCodegen(step_length) if robust else _PastCodegen(step_length)
         result = gen.emit(formula)
         lines = ["def step(L, S):", "    t = S[0]", "    S[0] = t + 1", *gen.lines, f"    return {result}"]
         self._source = "\n".join(lines)
         namespace: dict[str, Any] = {}
-        exec(self._source, {"__builtins__": {}, "deque": deque}, namespace)  # generated from a validated AST
+        exec(self._source, _GENERATED_GLOBALS, namespace)  # generated from a validated AST
         self._fn = namespace["step"]
         self._init = gen.init
         self.reset()
@@ -736,19 +742,22 @@ class PastBooleanFormula:
         return []
 
     def __reduce__(self) -> tuple:  # the generated function is rebuilt from its source
-        return (_rebuild_past, (self.formula, self._state_copy(), self._source, self._init))
+        return (_rebuild_past, (self.formula, self._state_copy(), self._source, self._init, self.robust))
 
     def _state_copy(self) -> list[Any]:
         return [deque(x) if isinstance(x, deque) else x for x in self._state]
 
 
-def _rebuild_past(formula: Formula, state: list[Any], source: str, init: list[tuple[str, Any]]) -> PastBooleanFormula:
-    obj = PastBooleanFormula.__new__(PastBooleanFormula)
+def _rebuild_past(
+    formula: Formula, state: list[Any], source: str, init: list[tuple[str, Any]], robust: bool
+) -> PastFormula:
+    obj = PastFormula.__new__(PastFormula)
     obj.formula = formula
+    obj.robust = robust
     obj.atoms = tuple(sorted(atoms(formula)))
     obj._source = source
     namespace: dict[str, Any] = {}
-    exec(source, {"__builtins__": {}, "deque": deque}, namespace)  # the source generated before pickling
+    exec(source, _GENERATED_GLOBALS, namespace)  # the source generated before pickling
     obj._fn = namespace["step"]
     obj._init = init
     obj._state = state
@@ -769,6 +778,7 @@ class _PastCodegen:
         return f"v{self.count}"
 
     def slot(self, kind: str = "int", value: Any = _FAR) -> str:
+        """A new state slot: ("int" or "float", initial value) or ("deque", None)."""
         self.init.append((kind, value))
         return f"S[{len(self.init)}]"
 
@@ -823,6 +833,75 @@ class _PastCodegen:
             witness = self.latest(right, k_lo)  # the latest right at or before t - a
             window = f"{witness} >= 0" if math.isinf(k_hi) else f"{witness} >= t - {int(k_hi)}"
             self.add(f"{v} = {window} and {witness} >= {failed}")
+        else:
+            raise ValueError(f"{f} is not in the past-time fragment")
+        return v
+
+
+class _RobustCodegen(_PastCodegen):
+    """The robustness version: values are floats, ``&``/``|`` are min/max, windows are monotone deques."""
+
+    def emit(self, f: Formula) -> str:
+        v = self.var()
+        if isinstance(f, Atom):
+            self.add(f"{v} = L[{f.name!r}]")  # names are validated identifiers
+        elif isinstance(f, Const):
+            self.add(f"{v} = {'INF' if f.value else '-INF'}")
+        elif isinstance(f, Not):
+            self.add(f"{v} = -{self.emit(f.arg)}")
+        elif isinstance(f, (And, Or, Implies, Iff)):
+            a, b = self.emit(f.left), self.emit(f.right)
+            if isinstance(f, And):
+                self.add(f"{v} = {a} if {a} <= {b} else {b}")
+            elif isinstance(f, Or):
+                self.add(f"{v} = {a} if {a} >= {b} else {b}")
+            elif isinstance(f, Implies):
+                self.add(f"{v} = -{a} if -{a} >= {b} else {b}")
+            else:
+                self.add(f"{v} = min(max(-{a}, {b}), max({a}, -{b}))")
+        elif isinstance(f, Previous):
+            x = self.emit(f.arg)
+            prev = self.slot("float", -math.inf)
+            self.add(f"{v} = {prev}")
+            self.add(f"{prev} = {x}")
+        elif isinstance(f, (Once, Historically)):
+            k_lo, k_hi = step_window(f.lo, f.hi, self.dt)
+            maximum = isinstance(f, Once)
+            empty = "-INF" if maximum else "INF"
+            x = self.emit(f.arg)
+            if k_hi < k_lo:
+                self.add(f"{v} = {empty}")
+                return v
+            if k_lo:  # the value entering the window now is the one k_lo steps old
+                fifo = self.slot("deque", None)
+                x_in = self.var()
+                self.add(f"{fifo}.append({x})")
+                self.add(f"{x_in} = {fifo}.popleft() if len({fifo}) > {k_lo} else None")
+            else:
+                x_in = x
+            if math.isinf(k_hi):
+                acc = self.slot("float", -math.inf if maximum else math.inf)
+                better = ">" if maximum else "<"
+                self.add(f"if {x_in} is not None and {x_in} {better} {acc}: {acc} = {x_in}")
+                self.add(f"{v} = {acc}")
+            elif k_hi == k_lo:  # a pure shift
+                self.add(f"{v} = {empty} if {x_in} is None else {x_in}")
+            else:
+                dq = self.slot("deque", None)
+                worse = "<=" if maximum else ">="
+                self.add(f"if {x_in} is not None:")
+                self.add(f"    while {dq} and {dq}[-1][1] {worse} {x_in}: {dq}.pop()")
+                self.add(f"    {dq}.append((t - {k_lo}, {x_in}))")
+                self.add(f"while {dq} and {dq}[0][0] < t - {int(k_hi)}: {dq}.popleft()")
+                self.add(f"{v} = {dq}[0][1] if {dq} else {empty}")
+        elif isinstance(f, Since):
+            k_lo, k_hi = step_window(f.lo, f.hi, self.dt)
+            if k_lo or not math.isinf(k_hi):
+                raise ValueError(f"{f}: a bounded or lagged since is not generated")
+            left, right = self.emit(f.left), self.emit(f.right)
+            acc = self.slot("float", -math.inf)
+            self.add(f"{acc} = max({right}, min({left}, {acc}))")
+            self.add(f"{v} = {acc}")
         else:
             raise ValueError(f"{f} is not in the past-time fragment")
         return v
@@ -934,26 +1013,28 @@ def _past_reach(f: Formula, step_length: float) -> float:
     return own
 
 
-class DelayedBooleanFormula:
-    """Boolean values of a future-bounded formula with its delay, from its pastified form (one generated call).
+class DelayedFormula:
+    """Values of a future-bounded formula with its delay, from its pastified form (one generated call per step).
 
     ``push`` returns the value of position ``t - delay`` (None during the first ``delay`` steps); ``flush``
-    judges the last ``delay`` positions offline (`ltl.truth_values`) on the steps kept for that (``delay`` plus
-    the formula's past reach; every step when that reach is unbounded).
+    judges the last ``delay`` positions offline (`ltl.truth_values`, or `ltl.robustness_values` with
+    ``robust``) on the steps kept for that (``delay`` plus the formula's past reach; every step when that reach
+    is unbounded). Pastification keeps the windows' value sets, so it is exact for the robustness too.
     """
 
-    __slots__ = ("formula", "delay", "atoms", "step_length", "_past", "_keep", "_recent", "_steps")
+    __slots__ = ("formula", "delay", "atoms", "step_length", "robust", "_past", "_keep", "_recent", "_steps")
 
-    def __init__(self, formula: Formula, step_length: float) -> None:
+    def __init__(self, formula: Formula, step_length: float, *, robust: bool = False) -> None:
         made = pastify(formula, step_length)
         if made is None:
             raise ValueError(f"{formula} has a bounded until: use OnlineFormula")
         past, delay = made
+        self.robust = robust
         self.formula = formula
         self.delay: int = delay
         self.atoms: tuple[str, ...] = tuple(sorted(atoms(formula)))
         self.step_length = step_length
-        self._past = PastBooleanFormula(past, step_length)
+        self._past = PastFormula(past, step_length, robust=robust)
         reach = _past_reach(formula, step_length)
         self._keep = None if math.isinf(reach) else delay + int(reach) + 1
         self.reset()
@@ -974,11 +1055,14 @@ class DelayedBooleanFormula:
 
     def flush(self) -> list[Any]:
         """The last ``delay`` positions (fewer when the trace was shorter), windows cut at the trace's end."""
-        from tprl_sumo.ltl import truth_values
+        from tprl_sumo.ltl import robustness_values, truth_values
 
         pending = min(self.delay, self._steps)
         if not pending:
             return []
         recent = list(self._recent)
+        if self.robust:
+            rob = robustness_values(self.formula, recent, step_length=self.step_length)
+            return [float(v) for v in rob[len(recent) - pending:]]
         values = truth_values(self.formula, recent, step_length=self.step_length)
         return [bool(v) for v in values[len(recent) - pending:]]

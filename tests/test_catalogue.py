@@ -170,6 +170,9 @@ def test_robustness_preset_rewards(catalogue_run) -> None:
     for ego in book.egos:
         for r in rows[ego]:
             assert set(r.robustness) == set(scales)
+            # clipped like the labels: the infinities of empty windows (lane_change_spacing's !Y at the first
+            # step) become +-relation_range
+            assert all(math.isnan(v) or abs(v) <= sc.labels.relation_range for v in r.robustness.values())
             for name, term in r.per_rule.items():
                 rho = r.robustness[name]
                 weight, scale = scales[name]

@@ -12,8 +12,9 @@
   monitor gives a robustness (``G(f)`` with f propositional, past-time or bounded), the paper's ``-weight`` per
   violation for the others; ``progress`` as above when ``progress_weight`` > 0.
 
-With ``robustness=True`` (always with that preset) each `StepRewards` also carries every rule's robustness
-(NaN where there is none yet: the first ``delay`` steps of a future-bounded rule, or an unbounded rule).
+With ``robustness=True`` (always with that preset) each `StepRewards` also carries every rule's robustness,
+clipped to +-relation_range like the labels' (NaN where there is none yet: the first ``delay`` steps of a
+future-bounded rule, or an unbounded rule).
 
 ``finish()`` ends the episode (resolves rules that are still undecided, LTLf semantics), ``compliance()`` gives
 the fraction of steps each rule holds, ``events()`` the violations with their step and time. Why a progress term
@@ -119,6 +120,9 @@ class RuleBook:
         #: every rule's robustness is computed each step (preset robustness, or asked for)
         self.robust: bool = bool(robustness) or rs.preset == "robustness"
         self._robust_reward = rs.preset == "robustness"
+        #: rule robustness is clipped to the labels' range, +-relation_range (a rule's robustness is a min / max
+        #: of label robustness values, so only the infinities of empty windows and constants change)
+        self._rob_cap = self.label_params.relation_range
         self.labelers: dict[str, Labeler] = {
             e: Labeler(e, self.label_params, net_file=net_file, robust=self.robust) for e in self.egos
         }
@@ -231,9 +235,15 @@ class RuleBook:
         total = 0.0
         violated: tuple[str, ...] = ()
         by_robustness = self._robust_reward
+        cap = self._rob_cap
         for m, name, penalty, weight, scale in self._rplan[ego]:
             bad = m.step(labels, rob) is _VIOLATED
             r = m.last_robustness
+            # +-inf (an empty window, a constant) to the labels' clipping range; NaN stays (no position judged)
+            if r > cap:
+                r = cap
+            elif r < -cap:
+                r = -cap
             rob_out[name] = r
             if bad:
                 violated += (name,)

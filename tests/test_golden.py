@@ -56,7 +56,7 @@ def train_metrics(out: Path) -> list[dict[str, str]]:
     """metrics.csv of a short seeded TPRL PPO run, without the machine-dependent timing columns."""
     from tprl_sumo.agents.config import TrainConfig
     from tprl_sumo.agents.metrics_log import PLACEMENT_COLUMNS, TIME_COLUMNS
-    from tprl_sumo.agents.train import train
+    from tprl_sumo.agents.training import train
     from tprl_sumo.layout import RunDir, read_csv_rows
 
     cfg = TrainConfig().with_overrides({

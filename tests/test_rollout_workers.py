@@ -18,7 +18,7 @@ import pytest
 
 from tprl_sumo.agents.config import TrainConfig
 from tprl_sumo.agents.metrics_log import PLACEMENT_COLUMNS, TIME_COLUMNS
-from tprl_sumo.agents.train import train
+from tprl_sumo.agents.training import train
 from tprl_sumo.errors import UserError
 from tprl_sumo.layout import RunDir, read_csv_rows
 

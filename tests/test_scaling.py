@@ -137,7 +137,7 @@ def test_full_scale_rule_policy_overtakes_safely_and_keep_follows(tmp_path):
 def test_a_policy_trained_on_the_oval_drives_the_full_scale_ring(tmp_path):
     """The observation means the same at any scale, so an oval policy loads and acts on the highway ring."""
     from tprl_sumo.agents.config import TrainConfig
-    from tprl_sumo.agents.train import train
+    from tprl_sumo.agents.training import train
     from tprl_sumo.evaluation.evaluate import evaluate
 
     cfg = TrainConfig().with_overrides({"env.scenario": "oval_train", "run.steps_per_epoch": 600, "run.epochs": 1,

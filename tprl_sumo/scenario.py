@@ -22,9 +22,10 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 from tprl_sumo import nets
+from tprl_sumo.catalogue import CatalogueError, catalogue_rule
 from tprl_sumo.data import SCENARIOS_DIR
 from tprl_sumo.errors import ScenarioError
-from tprl_sumo.ltl import KNOWN_ATOMS, FormulaError, parse
+from tprl_sumo.ltl import KNOWN_ATOMS, FormulaError, monitorability_problem, parse
 
 __all__ = [
     "Scenario",
@@ -47,7 +48,7 @@ __all__ = [
 TRAIN_SCENARIO = "oval_train"
 TEST_SCENARIO = "crossroad_test"
 ROLES = ("target", "ego")
-REWARD_PRESETS = ("paper", "progress")
+REWARD_PRESETS = ("paper", "progress", "robustness")
 
 
 @dataclass(frozen=True)
@@ -92,11 +93,17 @@ class EpisodeEnd:
 
 @dataclass(frozen=True)
 class RuleSpec:
-    """A traffic rule: LTL text over the label atoms, weighted in the reward."""
+    """A traffic rule: LTL text over the label atoms, weighted in the reward.
+
+    ``scale``: the robustness [the rule's unit] that earns the full weight in the ``robustness`` preset;
+    ``use``: the catalogue id it came from (its parameters filled into ``formula``), empty for a written rule.
+    """
 
     name: str
     formula: str
     weight: float = 1.0
+    scale: float = 1.0
+    use: str = ""
 
 
 @dataclass(frozen=True)
@@ -113,24 +120,33 @@ class LabelParams:
     min_safe_gap: float = 0.1  # [m] added to every safe distance (so it is never below this)
     relation_range: float = 5.0  # [m] route distance (centre to centre) of in_front / behind / left / right / sd_*
     lane_end_threshold: float = 1.0  # [m] a right lane closed to the car within this distance ahead counts as none
+    speed_limit: float = 0.6  # [m/s] speed_limit_ok: the ego's speed is at most this (the nets' lanes allow 1.0)
+    brake_threshold: float = 0.5  # [m/s^2] braking_hard: the ego decelerates at least this hard
+    pass_range: float = 1.0  # [m] faster_than_left: route distance (centre to centre) of a vehicle being passed
+    pass_speed_margin: float = 0.05  # [m/s] faster_than_left: the ego is faster than it by more than this
 
     #: what a parameter absent from the scenario file follows (tprl_sumo.scaling): the defaults above are the
     #: model-car values; ego_decel / other_decel come from the vehicles themselves (`label_defaults`)
     SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {
         "dense_radius": "travel", "min_safe_gap": "body", "relation_range": "travel", "lane_end_threshold": "travel",
+        "speed_limit": "speed", "pass_range": "travel", "pass_speed_margin": "speed",
     }
-    UNSCALED: ClassVar[tuple[str, ...]] = ("dense_count", "reaction_time", "ego_decel", "other_decel")
+    #: (brake_threshold follows the ego's max_decel: half of it, as on the model car)
+    UNSCALED: ClassVar[tuple[str, ...]] = ("dense_count", "reaction_time", "ego_decel", "other_decel",
+                                           "brake_threshold")
 
 
 @dataclass(frozen=True)
 class RewardSpec:
-    """Reward preset: `paper` = rules only; `progress` adds a progress term (why: docs/rules.md, "Rewards").
+    """Reward preset: `paper` = rules only; `progress` adds a progress term (why: docs/rules.md, "Rewards");
+    `robustness` = per rule weight x the rule's robustness / scale clipped to [-1, 1], plus an optional progress
+    term.
 
-    Scenario files default `progress_weight` to 1.0 with preset `progress`; `paper` requires 0.
+    Scenario files default `progress_weight` to 1.0 with preset `progress`, 0 with `robustness`; `paper` requires 0.
     """
 
     preset: str = "paper"
-    progress_weight: float = 0.0  # reward per metre of route progress (used by the `progress` preset)
+    progress_weight: float = 0.0  # reward per metre of route progress (`progress`, and `robustness` if > 0)
 
 
 @dataclass(frozen=True)
@@ -448,10 +464,34 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
             ck.err(f"rules[{i}]", f"must be a table (got {rtab!r})")
             continue
         rtab = dict(rtab)
-        rname = ck.take(rtab, "name", where, "a string")
-        formula = ck.take(rtab, "formula", where, "a string")
+        use = ck.take(rtab, "use", where, "a string", default=None)
+        entry = None
+        if use is not None:
+            try:
+                entry = catalogue_rule(use)
+            except CatalogueError as exc:
+                ck.err(f"{where}{exc.field}", exc.message)
+        rname = ck.take(rtab, "name", where, "a string", default=use if use is not None else _MISSING)
+        if use is None:
+            formula = ck.take(rtab, "formula", where, "a string")
+        elif "formula" in rtab:
+            ck.err(f"{where}formula", f"a rule that uses catalogue rule {use!r} takes its formula (override params)")
+            rtab.pop("formula")
+            formula = None
+        else:
+            formula = None
+        params = ck.take(rtab, "params", where, "a table", default={}) if use is not None else {}
         weight = ck.take(rtab, "weight", where, "a number", default=1.0, ge=0.0)
-        ck.unknown(rtab, where, ["name", "formula", "weight"])
+        scale = ck.take(rtab, "scale", where, "a number", default=entry.scale if entry else 1.0, gt=0.0)
+        ck.unknown(rtab, where, ["use", "name", "formula", "params", "weight", "scale"] if use is not None
+                   else ["use", "name", "formula", "weight", "scale"])
+        if entry is not None and params is not None:
+            try:
+                formula = entry.formula_text(params)
+                entry.formula(params)
+            except CatalogueError as exc:
+                ck.err(f"{where}{exc.field}", exc.message)
+                formula = None
         if rname is not None:
             if rname in rule_names:
                 ck.err(f"{where}name", f"duplicate rule name (got {rname!r})")
@@ -459,9 +499,9 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         if formula is not None:
             msg = _formula_problem(formula)
             if msg:
-                ck.err(f"{where}formula", msg)
-        if None not in (rname, formula, weight):
-            rules.append(RuleSpec(name=rname, formula=formula, weight=weight))
+                ck.err(f"{where}{'params' if use is not None else 'formula'}", msg)
+        if None not in (rname, formula, weight, scale):
+            rules.append(RuleSpec(name=rname, formula=formula, weight=weight, scale=scale, use=use or ""))
 
     # labels: what the file leaves out follows the egos' size, speed and braking and the net's lanes
     defaults = label_defaults(vehicles, net)
@@ -473,7 +513,7 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         for key, f in _LABEL_FIELDS.items():
             kind = "an integer" if f.type in ("int", int) else "a number"
             rng = ({"ge": 1} if kind == "an integer"
-                   else {"ge": 0.0} if key in ("reaction_time", "min_safe_gap") else {"gt": 0.0})
+                   else {"ge": 0.0} if key in ("reaction_time", "min_safe_gap", "pass_speed_margin") else {"gt": 0.0})
             vals[key] = ck.take(lt, key, "labels.", kind, default=getattr(defaults, key), **rng)
         ck.unknown(lt, "labels.", list(_LABEL_FIELDS))
         if None not in vals.values():
@@ -487,12 +527,13 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         preset = ck.take(rw, "preset", "reward.", "a string", default="paper")
         if preset is not None and preset not in REWARD_PRESETS:
             ck.err("reward.preset", f"must be one of {', '.join(REWARD_PRESETS)} (got {preset!r})")
-        default_w = 0.0 if preset == "paper" else 1.0
+        default_w = 1.0 if preset == "progress" else 0.0
         pw = ck.take(rw, "progress_weight", "reward.", "a number", default=default_w, ge=0.0)
         ck.unknown(rw, "reward.", ["preset", "progress_weight"])
         if preset in REWARD_PRESETS and pw is not None:
             if preset == "paper" and pw != 0.0:
                 ck.err("reward.progress_weight", f"must be 0 with preset 'paper' (got {pw})")
+            # preset 'robustness' may add a progress term too (progress_weight, default 0)
             reward = RewardSpec(preset=preset, progress_weight=pw)
 
     ck.unknown(
@@ -534,17 +575,22 @@ def label_defaults(vehicles: list[VehicleSpec] | tuple[VehicleSpec, ...], net: A
     others = [v for v in vehicles if v is not ref]
     width = route_lane_width(net, ref.route) or 0.5
     out = scaled(base, Scale.of(ref.length, width, ref.desired_speed if ref.desired_speed > 0 else 0.556))
-    return replace(out, ego_decel=ref.max_decel,
+    return replace(out, ego_decel=ref.max_decel, brake_threshold=0.5 * ref.max_decel,
                    other_decel=max((v.emergency_decel for v in others), default=ref.emergency_decel))
 
 
 def _formula_problem(text: str) -> str | None:
-    """Parse an LTL rule with the formula language (`tprl_sumo.ltl`); the error text names the column."""
+    """Parse an LTL rule with the formula language (`tprl_sumo.ltl`); the error text names the column.
+
+    A formula that parses but that the online monitor cannot take (a past-time or bounded operator under an
+    unbounded one) is a problem too.
+    """
     try:
-        parse(text, known_atoms=KNOWN_ATOMS)
+        formula = parse(text, known_atoms=KNOWN_ATOMS)
     except FormulaError as exc:
         return f"{exc} (got {text!r})"
-    return None
+    problem = monitorability_problem(formula)
+    return None if problem is None else f"{problem} (got {text!r})"
 
 
 def _check_departures(ck: _Checker, vehicles: list[VehicleSpec]) -> None:

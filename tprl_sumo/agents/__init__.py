@@ -11,6 +11,6 @@ __all__ = ["TrainConfig", "load_config", "train", "load_policy", "LoadedPolicy",
 
 __getattr__ = lazy_exports(__name__, {
     "TrainConfig": "config", "load_config": "config",
-    "train": "train",
+    "train": "training",  # (the module is not called `train`: that would shadow this function)
     "load_policy": "policy", "LoadedPolicy": "policy", "PolicyController": "policy",
 })

@@ -34,7 +34,7 @@ def bench_train(scenario: str = TRAIN_SCENARIO, variant: str = "tprl", steps_per
     `breakdown` (seconds per epoch) — see the module docstring."""
     from tprl_sumo.agents.config import TrainConfig
     from tprl_sumo.agents.metrics_log import MetricsLog
-    from tprl_sumo.agents.train import train
+    from tprl_sumo.agents.training import train
     from tprl_sumo.layout import RunDir
 
     path = scenario_mod.resolve_path(scenario).resolve()

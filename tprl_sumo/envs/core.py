@@ -64,11 +64,12 @@ class EnvConfig:
     sumo_backend: str = "libsumo"  # or "traci" (slower; several simulations in one process)
     ego_driver: str = "planner"  # planner = hybrid A* + MPC + brake (actions are commands); sumo = SUMO drives
                                  # the egos (actions are ignored: a baseline for evaluation)
+    rule_robustness: bool = False  # compute every rule's robustness each step (StepRewards.robustness; evaluation)
 
     #: sensing_range is scaled to each ego (`TPRLParallelEnv.sensing_range`); the rest is not a length
     SCALING: ClassVar[dict[str, str | tuple[str, ...]]] = {"sensing_range": "travel"}
     UNSCALED: ClassVar[tuple[str, ...]] = ("variant", "gamma", "observation", "k_nearest", "randomize", "max_time",
-                                           "record_step_rewards", "sumo_backend", "ego_driver")
+                                           "record_step_rewards", "sumo_backend", "ego_driver", "rule_robustness")
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -166,7 +167,7 @@ class TPRLParallelEnv(ParallelEnv):
         self._drivers = dict(self._world.drivers)  # type: ignore[arg-type]
         self._sensing = {}
         self._world.reset(sumo_seed)
-        self._book = RuleBook.from_scenario(sc)
+        self._book = RuleBook.from_scenario(sc, robustness=self.config.rule_robustness)
         self._book.reset()
         self._world.listeners[:] = list(self.listeners)
         self._episode += 1

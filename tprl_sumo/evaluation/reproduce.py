@@ -2,7 +2,7 @@
 
 PPO and Double DQN x {no-skip, period-skip, tprl, tprl-mean} x seeds, trained on the oval, each evaluated on
 the crossroad, plus the rule-based and keep-lane references, then `tprl report`. Every job is a library call
-(`agents.train`, `evaluation.evaluate`) in its own child process (one SUMO per process) with its log in
+(`agents.training`, `evaluation.evaluate`) in its own child process (one SUMO per process) with its log in
 OUT/logs/. Re-running the same command continues: finished jobs are skipped, interrupted trainings resume
 from their last checkpoint.
 
@@ -110,7 +110,7 @@ def run_train_job(*, scenario: str, algo: str, variant: str, seed: int, epochs: 
     """One training of the grid (in its child process): a new run, or the resumed one."""
     from tprl_sumo import scenario as scenario_mod
     from tprl_sumo.agents.config import TrainConfig
-    from tprl_sumo.agents.train import train
+    from tprl_sumo.agents.training import train
 
     cfg = TrainConfig().with_overrides({
         "env.scenario": str(scenario_mod.resolve_path(scenario).resolve()), "run.algo": algo,

@@ -192,11 +192,11 @@ def test_overridden_ego_rear_ending_the_target_is_a_collision() -> None:
         assert world.unconfirmed == []
 
 
-def test_sumo_report_that_footprints_contradict_is_kept_apart() -> None:
+def test_ego_in_lane_1_through_a_junction_is_on_sumo_lanes_beside_a_target() -> None:
     """The ego overrides lane 1 through junction N while the SUMO target goes straight on in lane 0 (0.26 m
-    apart). moveToXY (keepRoute=3) cannot map the ego onto lane 1's junction lane, so SUMO checks it at the
-    end of ring_WN_1 in its move phase and reports a junction collision; the footprints do not touch, so it is
-    recorded as unconfirmed, not as a collision."""
+    apart). SUMO has the ego on lane 1's junction lanes (our lane as moveToXY's hint) and reports nothing. With
+    keepRoute=3's route matching (before issue 13) it could not map the ego there, checked it at the end of
+    ring_WN_1 and reported a junction collision the footprints contradicted (World.unconfirmed)."""
     base = scenario.load(CROSS)
     tgt = replace(base.vehicle("target"), route=("ring_WN", "ring_NE", "ring_ES"), loop=False, depart_time=0.0,
                   depart_pos=0.0, lane=0)
@@ -205,8 +205,70 @@ def test_sumo_report_that_footprints_contradict_is_kept_apart() -> None:
     sc = replace(base, vehicles=(tgt, ego), episode=replace(base.episode, ego_laps=None, max_time=40.0))
     with World(sc, {"ego": LaneKeepOverride(speed=0.556)}) as world:
         world.reset()
+        lanes = []
         while world.time < 22.0:
             world.step()
-        assert world.collisions == []
-        assert [(c.a, c.b, c.source) for c in world.unconfirmed] == [("ego", "target", "sumo-unconfirmed")]
-        assert "junction" in world.unconfirmed[0].detail
+            st = world.states["ego"]
+            if st.present and (not lanes or lanes[-1] != st.lane_id):
+                lanes.append(st.lane_id)
+        assert lanes == ["ring_WN_1", ":N_4_0", ":N_6_0"]
+        assert world.states["ego"].sumo_offnet_steps == 0
+        assert world.collisions == [] and world.unconfirmed == []
+
+
+FOLLOW_THROUGH_JUNCTION = """
+name = "follow_through_junction"
+net = "crossroad"
+step_length = 0.02
+seed = 1
+
+[episode]
+max_time = 60.0
+
+[[vehicles]]
+id = "ego"
+role = "ego"
+route = ["ring_WN", "N_in", "W_out"]   # a right turn at N: lane 1 takes two junction lanes, :N_4_0 and :N_6_0
+loop = false
+depart_time = 0.0
+depart_speed = 0.2
+desired_speed = 0.2
+lane = 1
+
+[[vehicles]]
+id = "follower"
+role = "target"
+route = ["ring_WN", "N_in", "W_out"]
+loop = false
+depart_time = 18.0       # catches up (0.556 vs 0.2 m/s) while the ego is in the junction
+depart_speed = 0.556
+desired_speed = 0.556
+lane = 1
+"""
+
+
+def test_faster_sumo_follower_slows_behind_the_ego_in_lane_1_through_a_junction(tmp_path: Path) -> None:
+    """A SUMO vehicle at 0.556 m/s behind an overridden ego crawling at 0.2 m/s in lane 1 through junction N:
+    SUMO has the ego on the junction's lane-1 lanes every step, so the follower brakes for it there and stays
+    behind, with no collision (SUMO's nor ours). Before issue 13 SUMO had the ego off its network on those
+    lanes and the follower drove through it (a footprint collision at 28.2 s)."""
+    path = tmp_path / "follow.toml"
+    path.write_text(FOLLOW_THROUGH_JUNCTION)
+    sc = scenario.load(path)
+    with World(sc, {"ego": LaneKeepOverride(speed=0.2)}) as world:
+        world.reset()
+        ego, fol = world.states["ego"], world.states["follower"]
+        free, in_junction, gaps, lanes = [], [], [], set()
+        while world.time < 45.0:
+            world.step()
+            if ego.present:
+                lanes.add(ego.lane_id)
+            if ego.present and fol.present:
+                gaps.append(fol.geometry.frame.signed_gap(fol.s, ego.s))
+                (in_junction if ego.lane_id.startswith(":") else free).append(fol.speed)
+        assert {":N_4_0", ":N_6_0"} <= lanes, "the ego drives lane 1 through junction N"
+        assert ego.sumo_offnet_steps == 0
+        assert max(free) > 0.5, "the follower first drives at its own speed"
+        assert min(in_junction) < 0.25, f"the follower must slow behind the ego, got {min(in_junction):.3f} m/s"
+        assert min(gaps) > 0.5 * (ego.spec.length + fol.spec.length), "the follower stays behind the ego"
+        assert world.collisions == [] and world.unconfirmed == []

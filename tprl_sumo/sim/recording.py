@@ -18,7 +18,7 @@ from tprl_sumo.atomic import atomic_write_text
 from tprl_sumo.layout import RecordingDir
 from tprl_sumo.sim.world import World
 
-__all__ = ["Recorder", "STEP_COLUMNS", "read_steps", "prepare_record_dir"]
+__all__ = ["Recorder", "STEP_COLUMNS", "read_steps", "prepare_record_dir", "sumo_offnet_steps"]
 
 STEP_COLUMNS = ("step", "time", "id", "role", "x", "y", "psi", "speed", "accel", "lane_id", "s", "d", "lane",
                 "laps", "progress", "overridden")
@@ -33,6 +33,12 @@ def prepare_record_dir(path: str | Path) -> Path:
         raise UserError(f"--record {p}: directory exists and is not empty; choose a new directory")
     p.mkdir(parents=True, exist_ok=True)
     return p
+
+
+def sumo_offnet_steps(world: World) -> dict[str, int]:
+    """Per ego: the steps SUMO had it off its network (lane ID ''), where SUMO's car following and collision
+    check do not see it (0 is the expected value; our own state and footprint test do not depend on it)."""
+    return {st.id: st.sumo_offnet_steps for st in world.egos}
 
 
 class Recorder:
@@ -75,6 +81,7 @@ class Recorder:
             "vehicles": {v.id: {"role": v.role, "length": v.length, "width": v.width} for v in sc.vehicles},
             "collisions": [vars(c) for c in world.collisions],
             "sumo_unconfirmed_collisions": [vars(c) for c in world.unconfirmed],
+            "sumo_offnet_steps": sumo_offnet_steps(world),
             **(extra_meta or {}),
         }
         atomic_write_text(files.meta, json.dumps(meta, indent=2))

@@ -1,21 +1,24 @@
 """Lane geometry along a route, from the SUMO net: lane centre lines chained through junction internal lanes.
 
 `RouteGeometry` gives the route's Frenet frame (reference = centre line of lane 0), each lane's centre line,
-lane widths and the lap length; it maps any (x, y) to route coordinates (s, d) and lane index.
+lane widths and the lap length; it maps any (x, y) to route coordinates (s, d) and lane index, and a route
+position (s, lane) to the SUMO lane there (`sumo_lane`: the edge and lane hint the World gives moveToXY).
 """
 
 from __future__ import annotations
 
+import bisect
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from tprl_sumo.sim.frenet import FrenetFrame
 
-__all__ = ["RouteGeometry", "read_net", "route_geometry"]
+__all__ = ["RouteGeometry", "SumoLane", "read_net", "route_geometry"]
 
 
 @lru_cache(maxsize=8)
@@ -47,13 +50,59 @@ def _follow(net, lane, to_edge_id: str, to_index: int) -> list:
     return vias
 
 
+@dataclass(frozen=True)
+class SumoLane:
+    """One SUMO lane a route lane passes: moveToXY's edge + lane hint for it, and its end segments.
+
+    SUMO matches a point to a lane only where the point projects perpendicularly onto the lane's shape; at a
+    joint where two lanes meet at an angle, a point on the outer side of the bend projects onto neither, and
+    SUMO then picks another lane through the junction or none. `inside` moves such a point onto the lane's range.
+    """
+
+    lane_id: str
+    edge_id: str
+    index: int  # lane index within its edge
+    route_pos: int  # position in the route of the edge the lane is on, or leaves (a junction's internal lane)
+    first: tuple[float, float, float, float]  # first segment: start x, y [m] and unit direction
+    last: tuple[float, float, float, float]  # last segment: end x, y [m] and unit direction
+
+    def inside(self, x: float, y: float, margin: float = 1e-4) -> tuple[float, float]:
+        """(x, y) [m], moved along the lane by the least distance (+ `margin` [m]) that puts it between the
+        perpendiculars at the lane's two ends (unchanged when it already is)."""
+        ax, ay, ux, uy = self.first
+        along = (x - ax) * ux + (y - ay) * uy
+        if along < 0.0:
+            return x + (margin - along) * ux, y + (margin - along) * uy
+        bx, by, vx, vy = self.last
+        past = (x - bx) * vx + (y - by) * vy
+        if past > 0.0:
+            return x - (past + margin) * vx, y - (past + margin) * vy
+        return x, y
+
+
+def _sumo_lane(lane, route_pos: int) -> SumoLane:
+    shape = np.asarray(lane.getShape(), dtype=float)
+    u = shape[1] - shape[0]
+    v = shape[-1] - shape[-2]
+    u, v = u / np.linalg.norm(u), v / np.linalg.norm(v)
+    return SumoLane(lane.getID(), lane.getEdge().getID(), lane.getIndex(), route_pos,
+                    (float(shape[0][0]), float(shape[0][1]), float(u[0]), float(u[1])),
+                    (float(shape[-1][0]), float(shape[-1][1]), float(v[0]), float(v[1])))
+
+
 @dataclass
 class LaneChain:
-    """One lane index followed along the route: its lanes (normal + internal) and centre line."""
+    """One lane index followed along the route: its lanes (normal + internal) and centre line.
+
+    `starts[j]` is where SUMO lane `sumo_lanes[j]` (id `lane_ids[j]`) begins, as s on the route's reference line
+    (lane 0's centre) [m]: 0 for the first lane, non-decreasing.
+    """
 
     index: int
     lane_ids: list[str]
     frame: FrenetFrame
+    starts: list[float] = field(default_factory=list)
+    sumo_lanes: list[SumoLane] = field(default_factory=list)
 
 
 class RouteGeometry:
@@ -72,21 +121,26 @@ class RouteGeometry:
         self.n_lanes = min(net.getEdge(e).getLaneNumber() for e in edges)
         self.lane_width = float(np.mean([ln.getWidth() for e in edges for ln in net.getEdge(e).getLanes()]))
         self.chains: list[LaneChain] = []
-        edge_start: list[float] = []
+        n = len(edges)
+        #: per lane index: the chain offset where each route edge starts; each SUMO lane's (chain offset, x, y,
+        #: lane) at its first point
+        edge_offsets: list[list[float]] = []
+        lane_firsts: list[list[tuple[float, float, float, Any]]] = []
+        frames: list[FrenetFrame] = []
         for k in range(self.n_lanes):
             pts: list[np.ndarray] = []
-            ids: list[str] = []
-            starts: list[float] = []
+            offsets: list[float] = []
+            firsts: list[tuple[float, float, float, Any]] = []
             total = 0.0
-            n = len(edges)
             for i, e in enumerate(edges):
                 lane = net.getEdge(e).getLane(k)
                 seq = [lane]
                 if closed or i + 1 < n:
                     seq += _follow(net, lane, edges[(i + 1) % n], k)
-                starts.append(total)
+                offsets.append(total)
                 for ln in seq:
                     shape = np.asarray(ln.getShape(), dtype=float)
+                    firsts.append((total, float(shape[0][0]), float(shape[0][1]), (i, ln)))
                     if pts and np.linalg.norm(pts[-1][-1] - shape[0]) < 1e-6:
                         shape = shape[1:]
                     if len(shape):
@@ -94,11 +148,29 @@ class RouteGeometry:
                             total += float(np.linalg.norm(shape[0] - pts[-1][-1]))
                         total += float(np.sum(np.linalg.norm(np.diff(shape, axis=0), axis=1)))
                         pts.append(shape)
-                    ids.append(ln.getID())
-            xy = np.vstack(pts)
-            self.chains.append(LaneChain(index=k, lane_ids=ids, frame=FrenetFrame(xy, closed=closed)))
-            if k == 0:
-                edge_start = starts
+            frames.append(FrenetFrame(np.vstack(pts), closed=closed))
+            edge_offsets.append(offsets)
+            lane_firsts.append(firsts)
+        ref = frames[0]
+        edge_start = edge_offsets[0]
+        for k in range(self.n_lanes):
+            # where each SUMO lane begins on the reference line: lane 0's own offsets; another lane's first
+            # point projected near lane 0's position of the same edge (a route may pass a junction twice)
+            chain = LaneChain(index=k, lane_ids=[], frame=frames[k])
+            prev = 0.0
+            for j, (offset, x, y, (i, ln)) in enumerate(lane_firsts[k]):
+                if k == 0:
+                    s = offset
+                else:
+                    s, _ = ref.project_point(x, y, edge_start[i] + offset - edge_offsets[k][i])
+                    if closed and s < prev - 0.5 * ref.length:
+                        s += ref.length  # the lap's last lanes, projected across the lap's start
+                s = 0.0 if j == 0 else max(s, prev)
+                chain.lane_ids.append(ln.getID())
+                chain.starts.append(s)
+                chain.sumo_lanes.append(_sumo_lane(ln, i))
+                prev = s
+            self.chains.append(chain)
         self.frame = self.chains[0].frame
         self.length = self.frame.length
         #: start of each route edge (by position in `edges`) along the reference line [m]
@@ -122,6 +194,13 @@ class RouteGeometry:
         """A first guess of s from the position of the current edge in the route and the lane position [m]."""
         i = lap_pos % len(self.edges)
         return float(self.edge_start[i] + max(lane_pos, 0.0))
+
+    def sumo_lane(self, s: float, k: int) -> SumoLane:
+        """The SUMO lane of route lane `k` at reference position `s` [m] (wrapped on loops; before the start:
+        the first lane)."""
+        chain = self.chains[k]
+        j = bisect.bisect_right(chain.starts, s) - 1
+        return chain.sumo_lanes[j if j > 0 else 0]
 
     def lane_index(self, d: float) -> int:
         """Lane that contains lateral offset d, clipped to the route's lanes."""

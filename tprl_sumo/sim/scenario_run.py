@@ -82,6 +82,7 @@ def summarize(world: World, wall_s: float, driver_name: str) -> dict[str, Any]:
             "distance_m": round(st.progress, 3),
             "mean_speed_mps": round(st.progress / driven, 4) if driven > 0 else 0.0,
             "departed_at_s": st.departed_at,
+            "sumo_offnet_steps": st.sumo_offnet_steps,
         }
     return {
         "scenario": world.scenario.name,

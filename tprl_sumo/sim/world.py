@@ -1,9 +1,10 @@
 """The simulated world: a SUMO session, the scenario's vehicles in route coordinates, pluggable ego drivers.
 
 Each step: every departed ego's driver proposes its next pose (or lets SUMO drive); overridden poses go to SUMO
-with `moveToXY` (exact position, kept on the route) and `setPreviousSpeed`, so SUMO traffic reacts to them;
-SUMO steps; then every vehicle's state is read back and mapped to its route's Frenet frame (s, d), laps are
-counted from route progress, and collisions are checked by SUMO and by our own footprint overlap test.
+with `moveToXY` (exact position, on the SUMO lane our own route coordinates name) and `setPreviousSpeed`, so
+SUMO traffic reacts to them; SUMO steps; then every vehicle's state is read back and mapped to its route's
+Frenet frame (s, d), laps are counted from route progress, and collisions are checked by SUMO and by our own
+footprint overlap test.
 """
 
 from __future__ import annotations
@@ -21,7 +22,10 @@ from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
 
 __all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "BumperPose", "CollisionEvent", "boxes_overlap"]
 
-MOVE_EXACT_ON_ROUTE = 3  # moveToXY keepRoute bits: 1 = map onto the route, 2 = keep the exact position
+#: moveToXY keepRoute: keep the exact position (bit 2) and match freely (no bit 1), so SUMO takes the lane our
+#: edge + lane hint names. Route matching (bit 1) only looks at the junction lanes of lane 0's connection and,
+#: on a route that passes a junction twice, can pick the other pass: SUMO then had the ego off its network.
+MOVE_EXACT_HINTED = 2
 
 
 @dataclass
@@ -83,8 +87,9 @@ class VehicleState:
     progress: float = 0.0  # [m] route distance driven since departure
     laps: int = 0  # completed laps (loop routes)
     overridden: bool = False
-    window_index: int = -1  # SUMO route index at which the route window was last slid
+    window_pos: int = -1  # lap_pos at which the route window was last slid
     lap_pos: int = 0  # position of the current edge in the scenario route (one lap for loops)
+    sumo_offnet_steps: int = 0  # steps SUMO had this vehicle off its network (lane ID ''), since departure
     # `sim.observation.relative_to`'s last result per other vehicle, with the values it was computed from
     _relative: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -102,7 +107,7 @@ class _Track:
     """Per-vehicle constants of the step loop (the vehicle's spec and route geometry do not change in an episode)."""
 
     __slots__ = ("h", "radius", "closed", "lap", "half_lap", "lane_width", "n_lanes", "loop", "n_route", "project",
-                 "heading_at", "wrap")
+                 "heading_at", "wrap", "sumo_lane", "match_range")
 
     def __init__(self, st: VehicleState) -> None:
         g = st.geometry
@@ -118,6 +123,10 @@ class _Track:
         self.project = g.frame.project_point
         self.heading_at = g.frame.heading_at
         self.wrap = g.frame.wrap
+        self.sumo_lane = g.sumo_lane
+        # moveToXY's search radius [m]: SUMO scores every lane of every edge within it; the hinted lane is within
+        # half a lane width of an on-road front bumper, so a few lane widths and a body length suffice
+        self.match_range = 2.0 * g.n_lanes * g.lane_width + st.spec.length
 
 
 @dataclass(frozen=True)
@@ -184,6 +193,7 @@ class World:
         self._unconfirmed_pairs: set[tuple[str, str]] = set()  # unconfirmed last step (rising edges only)
         self._unconfirmed_now: set[tuple[str, str]] = set()
         self._pending: dict[str, BumperPose] = {}
+        self._route_pos: dict[str, int] = {}  # an overridden vehicle's route position (from our s) this step
         self._tracks: dict[str, _Track] = {}
         self._ego_ids: list[str] | None = None  # `egos`, for `_ego_scenario`
         self._ego_scenario: Scenario | None = None
@@ -208,6 +218,7 @@ class World:
         self._touching = set()
         self._unconfirmed_pairs, self._unconfirmed_now = set(), set()
         self._pending = {}
+        self._route_pos = {}
 
     def reset_until_departed(self, seed: int | None = None) -> None:
         """`reset`, then step until every vehicle has departed (the state benchmarks start from)."""
@@ -249,7 +260,20 @@ class World:
             st.overridden = pose is not None
             if pose is not None:
                 self._pending[vid] = pose
-                tv.moveToXY(vid, "", -1, pose.x, pose.y, sumo_angle(pose.psi), MOVE_EXACT_ON_ROUTE)
+                # our route coordinates of the front bumper (SUMO's reference point) name the SUMO lane: its
+                # edge and lane index are moveToXY's hint, so SUMO puts the ego on that lane (junction lanes
+                # included) and keeps it on its network. At a joint where two lanes meet at an angle, a bumper
+                # on the outside of the bend projects onto neither lane and SUMO would take another lane or none:
+                # SUMO then gets the point moved onto the lane's range (by less than a centimetre on the nets
+                # here, for a step or two); our own state keeps the pose.
+                c = self._tracks[vid]
+                s_front, d_front = c.project(pose.x, pose.y, st.s + c.h)
+                k = math.floor(d_front / c.lane_width + 0.5)
+                lane = c.sumo_lane(s_front, 0 if k < 0 else (c.n_lanes - 1 if k >= c.n_lanes else k))
+                self._route_pos[vid] = lane.route_pos
+                x, y = lane.inside(pose.x, pose.y)
+                tv.moveToXY(vid, lane.edge_id, lane.index, x, y, sumo_angle(pose.psi), MOVE_EXACT_HINTED,
+                            c.match_range)
                 tv.setPreviousSpeed(vid, max(pose.speed, 0.0))
         self.session.step()
         new = self._refresh()
@@ -288,10 +312,13 @@ class World:
         tv = self.traci.vehicle
         vid = st.id
         c = self._tracks[vid]
-        fx, fy = tv.getPosition(vid)
         h = c.h
         pose = self._pending.pop(vid, None)
+        # overridden: the pose we set (SUMO's may differ by the nudge onto a lane's range, see `step`)
+        fx, fy = (pose.x, pose.y) if pose is not None else tv.getPosition(vid)
         lane_id = st.lane_id = tv.getLaneID(vid)
+        if not lane_id:
+            st.sumo_offnet_steps += 1
         if pose is not None:  # overridden: heading and speed are ours (SUMO's speed is implied, in lane units)
             psi = st.psi = pose.psi
             st.accel = (pose.speed - st.speed) / self.scenario.step_length
@@ -313,19 +340,24 @@ class World:
             x = st.x = fx - h * math.cos(psi)
             y = st.y = fy - h * math.sin(psi)
         index = tv.getRouteIndex(vid)
-        if index != st.route_index:
+        if pose is not None:
+            # overridden: where it is on the route comes from our own s (SUMO's matching sets its route index
+            # to the first occurrence of the edge in the route it keeps, which on laps is an earlier one)
+            st.lap_pos = self._route_pos.pop(vid)
+            st.route_index = index
+        elif index != st.route_index:
             st.lap_pos = (st.lap_pos + index - st.route_index) % c.n_route if c.loop else index
             st.route_index = index
-        if c.loop and index != st.window_index and lane_id and not lane_id.startswith(":"):
-            # a loop's SUMO route is a short window of the edges ahead, slid at every new edge: moveToXY is
-            # restricted to the route, and on routes that pass an edge or junction more than once a longer
-            # route lets it snap to the wrong occurrence (and costs ~5 us per edge). SUMO keeps the passed
+        if c.loop and st.lap_pos != st.window_pos and lane_id and not lane_id.startswith(":"):
+            # a loop's SUMO route is a short window of the edges ahead, slid at every new edge: SUMO's own
+            # vehicles follow it, an overridden one needs the edges ahead on it (else SUMO replaces its route
+            # by the matched edge alone), and a short route costs SUMO little per step. SUMO keeps the passed
             # edges, so the route index keeps counting.
             try:
                 tv.setRoute(vid, self._window(st))
-                st.window_index = index
+                st.window_pos = st.lap_pos
             except TRACI_ERRORS:
-                pass  # mapped onto a junction-internal lane this step: slide at the next one
+                pass  # on a junction-internal lane this step: slide at the next one
         if s_sumo is not None:
             s, d = s_sumo, d_sumo
         elif first:

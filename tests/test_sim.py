@@ -212,7 +212,7 @@ def test_ego_in_lane_1_through_a_junction_is_on_sumo_lanes_beside_a_target() -> 
             if st.present and (not lanes or lanes[-1] != st.lane_id):
                 lanes.append(st.lane_id)
         assert lanes == ["ring_WN_1", ":N_4_0", ":N_6_0"]
-        assert world.states["ego"].sumo_offnet_steps == 0
+        assert world.states["ego"].sumo_offnet_steps == 0 and world.states["ego"].sumo_wrong_lane_steps == 0
         assert world.collisions == [] and world.unconfirmed == []
 
 
@@ -267,8 +267,50 @@ def test_faster_sumo_follower_slows_behind_the_ego_in_lane_1_through_a_junction(
                 gaps.append(fol.geometry.frame.signed_gap(fol.s, ego.s))
                 (in_junction if ego.lane_id.startswith(":") else free).append(fol.speed)
         assert {":N_4_0", ":N_6_0"} <= lanes, "the ego drives lane 1 through junction N"
-        assert ego.sumo_offnet_steps == 0
+        assert ego.sumo_offnet_steps == 0 and ego.sumo_wrong_lane_steps == 0
         assert max(free) > 0.5, "the follower first drives at its own speed"
         assert min(in_junction) < 0.25, f"the follower must slow behind the ego, got {min(in_junction):.3f} m/s"
         assert min(gaps) > 0.5 * (ego.spec.length + fol.spec.length), "the follower stays behind the ego"
         assert world.collisions == [] and world.unconfirmed == []
+
+
+@pytest.mark.parametrize("path", [OVAL, CROSS], ids=["oval", "crossroad"])
+def test_sumo_lane_of_a_route_position_contains_it(path: Path) -> None:
+    """Every point of every route lane's centre maps (RouteGeometry.sumo_lane) to a SUMO lane of that lane index
+    whose shape passes within a quarter lane width of it, through every junction lane of the lap; `inside` puts
+    a point just before a lane's start or past its end between the perpendiculars at its ends."""
+    from sumolib import geomhelper
+
+    sc = scenario.load(path)
+    net = read_net(str(sc.net_file))
+    g = world_geometry(sc)
+    seen = set()
+    for k in range(g.n_lanes):
+        for s in np.arange(0.0, g.length, 0.01):
+            x, y, _ = g.frame.pose_at(float(s), g.lane_centre_d(k))
+            lane = g.sumo_lane(float(s), k)
+            sumo = net.getLane(lane.lane_id)
+            assert (lane.edge_id, lane.index) == (sumo.getEdge().getID(), sumo.getIndex())
+            before = sumo
+            while before.getEdge().getFunction() == "internal":
+                before = before.getIncoming()[0]
+            assert g.edges[lane.route_pos] == before.getEdge().getID()  # the edge it is on or leaves
+            assert geomhelper.distancePointToPolygon((x, y), sumo.getShape()) < 0.25 * g.lane_width, (s, k, lane)
+            seen.add(lane.lane_id)
+    assert seen == {lid for ch in g.chains for lid in ch.lane_ids}
+    lane = g.chains[-1].sumo_lanes[1]
+    ax, ay, ux, uy = lane.first
+    bx, by, vx, vy = lane.last
+    for (x, y) in ((ax - 0.01 * ux - 0.05 * uy, ay - 0.01 * uy + 0.05 * ux), (bx + 0.01 * vx, by + 0.01 * vy)):
+        mx, my = lane.inside(x, y)
+        assert (mx - ax) * ux + (my - ay) * uy > 0 and (mx - bx) * vx + (my - by) * vy < 0
+        assert 0.01 < np.hypot(mx - x, my - y) < 0.0102
+    assert lane.inside(0.5 * (ax + bx), 0.5 * (ay + by)) == (0.5 * (ax + bx), 0.5 * (ay + by))
+
+
+def world_geometry(sc):
+    """The route geometry of the scenario's first ego."""
+    from tprl_sumo.sim.route import route_geometry
+
+    ego = sc.egos[0]
+    return route_geometry(str(sc.net_file), ego.route, ego.loop)

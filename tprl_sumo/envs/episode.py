@@ -11,7 +11,8 @@ epochs. OUT (an episode directory, `layout.EpisodeDir`) gets:
 - events.json: {"violations": [...], "commands": [...], "emergency_brakes": [...]};
 - plans.json: every accepted lane-change trajectory (rear axle, t/x/y);
 - metrics.json, eval.json (`evaluate_episode`): the test metrics (`envs.metrics`) and what was evaluated, with
-  per ego `sumo_offnet_steps` (steps SUMO had the ego off its network; see `sim.recording.sumo_offnet_steps`).
+  per ego `sumo_offnet_steps` (steps SUMO had the ego off its network) and `sumo_wrong_lane_steps` (on a SUMO
+  lane other than the one our own route position names), as in recording/meta.json (docs/cli.md).
 """
 
 from __future__ import annotations
@@ -161,6 +162,7 @@ def _write(out: Path, env: TPRLParallelEnv, tracer: StepTracer, book, recorder: 
         st = world.states[a]
         per_ego[a] = {"laps": st.laps, "departed_at_s": st.departed_at,
                       "finished_at_s": tracer.finish_time.get(a), "sumo_offnet_steps": st.sumo_offnet_steps,
+                      "sumo_wrong_lane_steps": st.sumo_wrong_lane_steps,
                       "driver": drv.stats() if hasattr(drv, "stats") else {"driver": "sumo"}}
     events = {
         "violations": [{"ego": e.ego, "rule": e.rule, "step": e.step, "time": round(e.time, 4)}
@@ -217,6 +219,7 @@ def _evaluate_into(ctl: Controller, sc: Scenario, tmp: Path, progress: bool) -> 
         "rule_compliance_by_ego": ep.compliance,
         "egos": ep.per_ego,
         "sumo_offnet_steps": {a: e["sumo_offnet_steps"] for a, e in ep.per_ego.items()},
+        "sumo_wrong_lane_steps": {a: e["sumo_wrong_lane_steps"] for a, e in ep.per_ego.items()},
         "notes": "emergency_brakes counts our planner's brake; with the sumo baseline there is none (0).",
     }
     files.info.write_text(json.dumps(info, indent=2))

@@ -18,7 +18,7 @@ from tprl_sumo.atomic import atomic_write_text
 from tprl_sumo.layout import RecordingDir
 from tprl_sumo.sim.world import World
 
-__all__ = ["Recorder", "STEP_COLUMNS", "read_steps", "prepare_record_dir", "sumo_offnet_steps"]
+__all__ = ["Recorder", "STEP_COLUMNS", "read_steps", "prepare_record_dir"]
 
 STEP_COLUMNS = ("step", "time", "id", "role", "x", "y", "psi", "speed", "accel", "lane_id", "s", "d", "lane",
                 "laps", "progress", "overridden")
@@ -33,12 +33,6 @@ def prepare_record_dir(path: str | Path) -> Path:
         raise UserError(f"--record {p}: directory exists and is not empty; choose a new directory")
     p.mkdir(parents=True, exist_ok=True)
     return p
-
-
-def sumo_offnet_steps(world: World) -> dict[str, int]:
-    """Per ego: the steps SUMO had it off its network (lane ID ''), where SUMO's car following and collision
-    check do not see it (0 is the expected value; our own state and footprint test do not depend on it)."""
-    return {st.id: st.sumo_offnet_steps for st in world.egos}
 
 
 class Recorder:
@@ -58,7 +52,7 @@ class Recorder:
                                   round(st.d, 5), st.lane, st.laps, round(st.progress, 5), int(st.overridden)))
 
     def write(self, world: World, extra_meta: dict[str, Any] | None = None) -> None:
-        """Write steps.csv, scenario.toml and meta.json atomically."""
+        """Write steps.csv, scenario.toml and meta.json atomically (the fields: docs/cli.md)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
         files = RecordingDir(self.out_dir)
         tmp = files.steps.with_name(files.steps.name + ".tmp")
@@ -81,7 +75,10 @@ class Recorder:
             "vehicles": {v.id: {"role": v.role, "length": v.length, "width": v.width} for v in sc.vehicles},
             "collisions": [vars(c) for c in world.collisions],
             "sumo_unconfirmed_collisions": [vars(c) for c in world.unconfirmed],
-            "sumo_offnet_steps": sumo_offnet_steps(world),
+            # per ego: steps SUMO had it off its network / on another lane than ours (SUMO's car following and
+            # collision check then miss it; expected 0, our own state and footprint test do not depend on it)
+            "sumo_offnet_steps": {st.id: st.sumo_offnet_steps for st in world.egos},
+            "sumo_wrong_lane_steps": {st.id: st.sumo_wrong_lane_steps for st in world.egos},
             **(extra_meta or {}),
         }
         atomic_write_text(files.meta, json.dumps(meta, indent=2))

@@ -65,6 +65,22 @@ class SumoLane:
     route_pos: int  # position in the route of the edge the lane is on, or leaves (a junction's internal lane)
     first: tuple[float, float, float, float]  # first segment: start x, y [m] and unit direction
     last: tuple[float, float, float, float]  # last segment: end x, y [m] and unit direction
+    shape: tuple[tuple[float, float], ...]  # the lane's centre line [m]
+
+    def distance(self, x: float, y: float) -> float:
+        """Distance [m] of (x, y) from the lane's centre line (SUMO takes a lane hint only within half a lane
+        width of it)."""
+        best = math.inf
+        ax, ay = self.shape[0]
+        for bx, by in self.shape[1:]:
+            ux, uy = bx - ax, by - ay
+            ln2 = ux * ux + uy * uy
+            t = ((x - ax) * ux + (y - ay) * uy) / ln2 if ln2 > 0.0 else 0.0
+            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+            ex, ey = x - ax - t * ux, y - ay - t * uy
+            best = min(best, ex * ex + ey * ey)
+            ax, ay = bx, by
+        return math.sqrt(best)
 
     def inside(self, x: float, y: float, margin: float = 1e-4) -> tuple[float, float]:
         """(x, y) [m], moved along the lane by the least distance (+ `margin` [m]) that puts it between the
@@ -87,7 +103,8 @@ def _sumo_lane(lane, route_pos: int) -> SumoLane:
     u, v = u / np.linalg.norm(u), v / np.linalg.norm(v)
     return SumoLane(lane.getID(), lane.getEdge().getID(), lane.getIndex(), route_pos,
                     (float(shape[0][0]), float(shape[0][1]), float(u[0]), float(u[1])),
-                    (float(shape[-1][0]), float(shape[-1][1]), float(v[0]), float(v[1])))
+                    (float(shape[-1][0]), float(shape[-1][1]), float(v[0]), float(v[1])),
+                    tuple((float(px), float(py)) for px, py in shape))
 
 
 @dataclass
@@ -122,15 +139,15 @@ class RouteGeometry:
         self.lane_width = float(np.mean([ln.getWidth() for e in edges for ln in net.getEdge(e).getLanes()]))
         self.chains: list[LaneChain] = []
         n = len(edges)
-        #: per lane index: the chain offset where each route edge starts; each SUMO lane's (chain offset, x, y,
-        #: lane) at its first point
+        # per lane index: the chain offset where each route edge starts; each SUMO lane's first point as
+        # (chain offset, x, y, route position of its edge, sumolib lane)
         edge_offsets: list[list[float]] = []
-        lane_firsts: list[list[tuple[float, float, float, Any]]] = []
+        lane_firsts: list[list[tuple[float, float, float, int, Any]]] = []
         frames: list[FrenetFrame] = []
         for k in range(self.n_lanes):
             pts: list[np.ndarray] = []
             offsets: list[float] = []
-            firsts: list[tuple[float, float, float, Any]] = []
+            firsts: list[tuple[float, float, float, int, Any]] = []
             total = 0.0
             for i, e in enumerate(edges):
                 lane = net.getEdge(e).getLane(k)
@@ -140,7 +157,7 @@ class RouteGeometry:
                 offsets.append(total)
                 for ln in seq:
                     shape = np.asarray(ln.getShape(), dtype=float)
-                    firsts.append((total, float(shape[0][0]), float(shape[0][1]), (i, ln)))
+                    firsts.append((total, float(shape[0][0]), float(shape[0][1]), i, ln))
                     if pts and np.linalg.norm(pts[-1][-1] - shape[0]) < 1e-6:
                         shape = shape[1:]
                     if len(shape):
@@ -158,7 +175,7 @@ class RouteGeometry:
             # point projected near lane 0's position of the same edge (a route may pass a junction twice)
             chain = LaneChain(index=k, lane_ids=[], frame=frames[k])
             prev = 0.0
-            for j, (offset, x, y, (i, ln)) in enumerate(lane_firsts[k]):
+            for j, (offset, x, y, i, ln) in enumerate(lane_firsts[k]):
                 if k == 0:
                     s = offset
                 else:
@@ -201,6 +218,23 @@ class RouteGeometry:
         chain = self.chains[k]
         j = bisect.bisect_right(chain.starts, s) - 1
         return chain.sumo_lanes[j if j > 0 else 0]
+
+    def sumo_lane_at(self, x: float, y: float, s: float, d: float) -> SumoLane:
+        """The SUMO lane that contains the point (x, y) [m] at route coordinates (s, d) [m]: the lane of the route
+        lane d falls in; near a lane boundary the nearer of the two lanes' centre lines (in a junction two route
+        lanes' junction lanes need not be one lane width apart, and SUMO takes a hint only within half a lane
+        width of the lane)."""
+        q = d / self.lane_width + 0.5
+        k = math.floor(q)
+        n = self.n_lanes
+        lane = self.sumo_lane(s, 0 if k < 0 else (n - 1 if k >= n else k))
+        frac = q - k
+        other = k - 1 if frac < 0.2 else (k + 1 if frac > 0.8 else -1)
+        if 0 <= k < n and 0 <= other < n:
+            alt = self.sumo_lane(s, other)
+            if alt.distance(x, y) < lane.distance(x, y):
+                return alt
+        return lane
 
     def lane_index(self, d: float) -> int:
         """Lane that contains lateral offset d, clipped to the route's lanes."""

@@ -83,6 +83,7 @@ def summarize(world: World, wall_s: float, driver_name: str) -> dict[str, Any]:
             "mean_speed_mps": round(st.progress / driven, 4) if driven > 0 else 0.0,
             "departed_at_s": st.departed_at,
             "sumo_offnet_steps": st.sumo_offnet_steps,
+            "sumo_wrong_lane_steps": st.sumo_wrong_lane_steps,
         }
     return {
         "scenario": world.scenario.name,

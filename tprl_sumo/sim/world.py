@@ -17,7 +17,7 @@ import numpy as np
 
 from tprl_sumo.geometry import box_corners, front_bumper, sumo_angle
 from tprl_sumo.scenario import Scenario, VehicleSpec
-from tprl_sumo.sim.route import RouteGeometry, route_geometry
+from tprl_sumo.sim.route import RouteGeometry, SumoLane, route_geometry
 from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
 
 __all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "BumperPose", "CollisionEvent", "boxes_overlap"]
@@ -89,7 +89,11 @@ class VehicleState:
     overridden: bool = False
     window_pos: int = -1  # lap_pos at which the route window was last slid
     lap_pos: int = 0  # position of the current edge in the scenario route (one lap for loops)
-    sumo_offnet_steps: int = 0  # steps SUMO had this vehicle off its network (lane ID ''), since departure
+    # SUMO's view, since departure: steps it had the vehicle off its network (lane ID ''), and overridden steps
+    # it had it on another lane than the one our own route position names (its car following and collision
+    # check then miss it; both expected 0)
+    sumo_offnet_steps: int = 0
+    sumo_wrong_lane_steps: int = 0
     # `sim.observation.relative_to`'s last result per other vehicle, with the values it was computed from
     _relative: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -107,7 +111,7 @@ class _Track:
     """Per-vehicle constants of the step loop (the vehicle's spec and route geometry do not change in an episode)."""
 
     __slots__ = ("h", "radius", "closed", "lap", "half_lap", "lane_width", "n_lanes", "loop", "n_route", "project",
-                 "heading_at", "wrap", "sumo_lane", "match_range")
+                 "heading_at", "wrap", "sumo_lane_at", "match_range")
 
     def __init__(self, st: VehicleState) -> None:
         g = st.geometry
@@ -123,10 +127,12 @@ class _Track:
         self.project = g.frame.project_point
         self.heading_at = g.frame.heading_at
         self.wrap = g.frame.wrap
-        self.sumo_lane = g.sumo_lane
-        # moveToXY's search radius [m]: SUMO scores every lane of every edge within it; the hinted lane is within
-        # half a lane width of an on-road front bumper, so a few lane widths and a body length suffice
-        self.match_range = 2.0 * g.n_lanes * g.lane_width + st.spec.length
+        self.sumo_lane_at = g.sumo_lane_at
+        # moveToXY's search radius [m]: SUMO scores every lane of every edge near the point (100 m by default:
+        # ~90 us a step on the crossroad, ~20 us with keepRoute=3). An on-road front bumper is within half a lane
+        # width of the hinted lane's centre line, but with a radius of one lane width SUMO missed the hinted
+        # junction lane now and then (160 steps of a crossroad rule episode); two lane widths: never seen
+        self.match_range = 2.0 * g.lane_width
 
 
 @dataclass(frozen=True)
@@ -135,8 +141,9 @@ class CollisionEvent:
 
     `source='sumo-unconfirmed'`: SUMO reported a pair with an overridden vehicle whose footprints do not touch
     (kept in `World.unconfirmed`, not in `World.collisions`). SUMO checks such a vehicle where its own lane
-    mapping of moveToXY put it during the move phase, which can be ~0.5 m from the pose we set (e.g. stuck at
-    the end of a lane whose junction lane is not on the route); `detail` has SUMO's type, lane and position.
+    mapping of moveToXY put it during the move phase; with keepRoute=3 (before issue 13) that could be ~0.5 m
+    from the pose we set (stuck at the end of a lane whose junction lane route matching could not reach).
+    `detail` has SUMO's type, lane and position.
     """
 
     time: float
@@ -193,7 +200,7 @@ class World:
         self._unconfirmed_pairs: set[tuple[str, str]] = set()  # unconfirmed last step (rising edges only)
         self._unconfirmed_now: set[tuple[str, str]] = set()
         self._pending: dict[str, BumperPose] = {}
-        self._route_pos: dict[str, int] = {}  # an overridden vehicle's route position (from our s) this step
+        self._hinted: dict[str, SumoLane] = {}  # the SUMO lane an overridden vehicle was placed on this step
         self._tracks: dict[str, _Track] = {}
         self._ego_ids: list[str] | None = None  # `egos`, for `_ego_scenario`
         self._ego_scenario: Scenario | None = None
@@ -218,7 +225,7 @@ class World:
         self._touching = set()
         self._unconfirmed_pairs, self._unconfirmed_now = set(), set()
         self._pending = {}
-        self._route_pos = {}
+        self._hinted = {}
 
     def reset_until_departed(self, seed: int | None = None) -> None:
         """`reset`, then step until every vehicle has departed (the state benchmarks start from)."""
@@ -268,9 +275,7 @@ class World:
                 # here, for a step or two); our own state keeps the pose.
                 c = self._tracks[vid]
                 s_front, d_front = c.project(pose.x, pose.y, st.s + c.h)
-                k = math.floor(d_front / c.lane_width + 0.5)
-                lane = c.sumo_lane(s_front, 0 if k < 0 else (c.n_lanes - 1 if k >= c.n_lanes else k))
-                self._route_pos[vid] = lane.route_pos
+                lane = self._hinted[vid] = c.sumo_lane_at(pose.x, pose.y, s_front, d_front)
                 x, y = lane.inside(pose.x, pose.y)
                 tv.moveToXY(vid, lane.edge_id, lane.index, x, y, sumo_angle(pose.psi), MOVE_EXACT_HINTED,
                             c.match_range)
@@ -343,8 +348,11 @@ class World:
         if pose is not None:
             # overridden: where it is on the route comes from our own s (SUMO's matching sets its route index
             # to the first occurrence of the edge in the route it keeps, which on laps is an earlier one)
-            st.lap_pos = self._route_pos.pop(vid)
+            hinted = self._hinted.pop(vid)
+            st.lap_pos = hinted.route_pos
             st.route_index = index
+            if lane_id != hinted.lane_id:
+                st.sumo_wrong_lane_steps += 1
         elif index != st.route_index:
             st.lap_pos = (st.lap_pos + index - st.route_index) % c.n_route if c.loop else index
             st.route_index = index

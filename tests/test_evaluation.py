@@ -60,6 +60,15 @@ def test_evaluate_rule_and_report(tmp_path: Path, capsys) -> None:
                             time_cost_s=metrics["time_cost_s"], collisions=metrics["collisions"],
                             sim_steps=metrics["sim_steps"])
     assert again == metrics
+    # SUMO had the ego on its network, on our lane, every step (1 crossroad lap, lane 1 through junctions);
+    # the count agrees with the recording's own lane IDs
+    info = json.loads((ev / "eval.json").read_text())
+    meta = json.loads((ev / "recording" / "meta.json").read_text())
+    with (ev / "recording" / "steps.csv").open() as fh:
+        empty = sum(1 for r in csv.DictReader(fh) if r["id"] == "ego" and r["lane_id"] == "")
+    assert info["sumo_offnet_steps"] == meta["sumo_offnet_steps"] == {"ego": empty} == {"ego": 0}
+    assert info["egos"]["ego"]["sumo_offnet_steps"] == 0
+    assert info["sumo_wrong_lane_steps"] == meta["sumo_wrong_lane_steps"] == {"ego": 0}
     rep = tmp_path / "report"
     assert main(["report", str(ev), "--out", str(rep)]) == 0
     assert (rep / "test_metrics.png").stat().st_size > 0

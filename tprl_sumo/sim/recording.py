@@ -52,7 +52,7 @@ class Recorder:
                                   round(st.d, 5), st.lane, st.laps, round(st.progress, 5), int(st.overridden)))
 
     def write(self, world: World, extra_meta: dict[str, Any] | None = None) -> None:
-        """Write steps.csv, scenario.toml and meta.json atomically."""
+        """Write steps.csv, scenario.toml and meta.json atomically (the fields: docs/cli.md)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
         files = RecordingDir(self.out_dir)
         tmp = files.steps.with_name(files.steps.name + ".tmp")
@@ -75,6 +75,10 @@ class Recorder:
             "vehicles": {v.id: {"role": v.role, "length": v.length, "width": v.width} for v in sc.vehicles},
             "collisions": [vars(c) for c in world.collisions],
             "sumo_unconfirmed_collisions": [vars(c) for c in world.unconfirmed],
+            # per ego: steps SUMO had it off its network / on another lane than ours (SUMO's car following and
+            # collision check then miss it; expected 0, our own state and footprint test do not depend on it)
+            "sumo_offnet_steps": {st.id: st.sumo_offnet_steps for st in world.egos},
+            "sumo_wrong_lane_steps": {st.id: st.sumo_wrong_lane_steps for st in world.egos},
             **(extra_meta or {}),
         }
         atomic_write_text(files.meta, json.dumps(meta, indent=2))

@@ -1,9 +1,10 @@
 """The simulated world: a SUMO session, the scenario's vehicles in route coordinates, pluggable ego drivers.
 
 Each step: every departed ego's driver proposes its next pose (or lets SUMO drive); overridden poses go to SUMO
-with `moveToXY` (exact position, kept on the route) and `setPreviousSpeed`, so SUMO traffic reacts to them;
-SUMO steps; then every vehicle's state is read back and mapped to its route's Frenet frame (s, d), laps are
-counted from route progress, and collisions are checked by SUMO and by our own footprint overlap test.
+with `moveToXY` (exact position, on the SUMO lane our own route coordinates name) and `setPreviousSpeed`, so
+SUMO traffic reacts to them; SUMO steps; then every vehicle's state is read back and mapped to its route's
+Frenet frame (s, d), laps are counted from route progress, and collisions are checked by SUMO and by our own
+footprint overlap test.
 """
 
 from __future__ import annotations
@@ -16,12 +17,15 @@ import numpy as np
 
 from tprl_sumo.geometry import box_corners, front_bumper, sumo_angle
 from tprl_sumo.scenario import Scenario, VehicleSpec
-from tprl_sumo.sim.route import RouteGeometry, route_geometry
+from tprl_sumo.sim.route import RouteGeometry, SumoLane, route_geometry
 from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
 
 __all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "BumperPose", "CollisionEvent", "boxes_overlap"]
 
-MOVE_EXACT_ON_ROUTE = 3  # moveToXY keepRoute bits: 1 = map onto the route, 2 = keep the exact position
+#: moveToXY keepRoute: keep the exact position (bit 2) and match freely (no bit 1), so SUMO takes the lane our
+#: edge + lane hint names. Route matching (bit 1) only looks at the junction lanes of lane 0's connection and,
+#: on a route that passes a junction twice, can pick the other pass: SUMO then had the ego off its network.
+MOVE_EXACT_HINTED = 2
 
 
 @dataclass
@@ -83,8 +87,13 @@ class VehicleState:
     progress: float = 0.0  # [m] route distance driven since departure
     laps: int = 0  # completed laps (loop routes)
     overridden: bool = False
-    window_index: int = -1  # SUMO route index at which the route window was last slid
+    window_pos: int = -1  # lap_pos at which the route window was last slid
     lap_pos: int = 0  # position of the current edge in the scenario route (one lap for loops)
+    # SUMO's view, since departure: steps it had the vehicle off its network (lane ID ''), and overridden steps
+    # it had it on another lane than the one our own route position names (its car following and collision
+    # check then miss it; both expected 0)
+    sumo_offnet_steps: int = 0
+    sumo_wrong_lane_steps: int = 0
     # `sim.observation.relative_to`'s last result per other vehicle, with the values it was computed from
     _relative: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -102,7 +111,7 @@ class _Track:
     """Per-vehicle constants of the step loop (the vehicle's spec and route geometry do not change in an episode)."""
 
     __slots__ = ("h", "radius", "closed", "lap", "half_lap", "lane_width", "n_lanes", "loop", "n_route", "project",
-                 "heading_at", "wrap")
+                 "heading_at", "wrap", "sumo_lane_at", "match_range")
 
     def __init__(self, st: VehicleState) -> None:
         g = st.geometry
@@ -118,6 +127,12 @@ class _Track:
         self.project = g.frame.project_point
         self.heading_at = g.frame.heading_at
         self.wrap = g.frame.wrap
+        self.sumo_lane_at = g.sumo_lane_at
+        # moveToXY's search radius [m]: SUMO scores every lane of every edge near the point (100 m by default:
+        # ~90 us a step on the crossroad, ~20 us with keepRoute=3). An on-road front bumper is within half a lane
+        # width of the hinted lane's centre line, but with a radius of one lane width SUMO missed the hinted
+        # junction lane now and then (160 steps of a crossroad rule episode); two lane widths: never seen
+        self.match_range = 2.0 * g.lane_width
 
 
 @dataclass(frozen=True)
@@ -126,8 +141,9 @@ class CollisionEvent:
 
     `source='sumo-unconfirmed'`: SUMO reported a pair with an overridden vehicle whose footprints do not touch
     (kept in `World.unconfirmed`, not in `World.collisions`). SUMO checks such a vehicle where its own lane
-    mapping of moveToXY put it during the move phase, which can be ~0.5 m from the pose we set (e.g. stuck at
-    the end of a lane whose junction lane is not on the route); `detail` has SUMO's type, lane and position.
+    mapping of moveToXY put it during the move phase; with keepRoute=3 (before issue 13) that could be ~0.5 m
+    from the pose we set (stuck at the end of a lane whose junction lane route matching could not reach).
+    `detail` has SUMO's type, lane and position.
     """
 
     time: float
@@ -184,6 +200,7 @@ class World:
         self._unconfirmed_pairs: set[tuple[str, str]] = set()  # unconfirmed last step (rising edges only)
         self._unconfirmed_now: set[tuple[str, str]] = set()
         self._pending: dict[str, BumperPose] = {}
+        self._hinted: dict[str, SumoLane] = {}  # the SUMO lane an overridden vehicle was placed on this step
         self._tracks: dict[str, _Track] = {}
         self._ego_ids: list[str] | None = None  # `egos`, for `_ego_scenario`
         self._ego_scenario: Scenario | None = None
@@ -208,6 +225,7 @@ class World:
         self._touching = set()
         self._unconfirmed_pairs, self._unconfirmed_now = set(), set()
         self._pending = {}
+        self._hinted = {}
 
     def reset_until_departed(self, seed: int | None = None) -> None:
         """`reset`, then step until every vehicle has departed (the state benchmarks start from)."""
@@ -249,7 +267,18 @@ class World:
             st.overridden = pose is not None
             if pose is not None:
                 self._pending[vid] = pose
-                tv.moveToXY(vid, "", -1, pose.x, pose.y, sumo_angle(pose.psi), MOVE_EXACT_ON_ROUTE)
+                # our route coordinates of the front bumper (SUMO's reference point) name the SUMO lane: its
+                # edge and lane index are moveToXY's hint, so SUMO puts the ego on that lane (junction lanes
+                # included) and keeps it on its network. At a joint where two lanes meet at an angle, a bumper
+                # on the outside of the bend projects onto neither lane and SUMO would take another lane or none:
+                # SUMO then gets the point moved onto the lane's range (by less than a centimetre on the nets
+                # here, for a step or two); our own state keeps the pose.
+                c = self._tracks[vid]
+                s_front, d_front = c.project(pose.x, pose.y, st.s + c.h)
+                lane = self._hinted[vid] = c.sumo_lane_at(pose.x, pose.y, s_front, d_front)
+                x, y = lane.inside(pose.x, pose.y)
+                tv.moveToXY(vid, lane.edge_id, lane.index, x, y, sumo_angle(pose.psi), MOVE_EXACT_HINTED,
+                            c.match_range)
                 tv.setPreviousSpeed(vid, max(pose.speed, 0.0))
         self.session.step()
         new = self._refresh()
@@ -288,10 +317,13 @@ class World:
         tv = self.traci.vehicle
         vid = st.id
         c = self._tracks[vid]
-        fx, fy = tv.getPosition(vid)
         h = c.h
         pose = self._pending.pop(vid, None)
+        # overridden: the pose we set (SUMO's may differ by the nudge onto a lane's range, see `step`)
+        fx, fy = (pose.x, pose.y) if pose is not None else tv.getPosition(vid)
         lane_id = st.lane_id = tv.getLaneID(vid)
+        if not lane_id:
+            st.sumo_offnet_steps += 1
         if pose is not None:  # overridden: heading and speed are ours (SUMO's speed is implied, in lane units)
             psi = st.psi = pose.psi
             st.accel = (pose.speed - st.speed) / self.scenario.step_length
@@ -313,19 +345,27 @@ class World:
             x = st.x = fx - h * math.cos(psi)
             y = st.y = fy - h * math.sin(psi)
         index = tv.getRouteIndex(vid)
-        if index != st.route_index:
+        if pose is not None:
+            # overridden: where it is on the route comes from our own s (SUMO's matching sets its route index
+            # to the first occurrence of the edge in the route it keeps, which on laps is an earlier one)
+            hinted = self._hinted.pop(vid)
+            st.lap_pos = hinted.route_pos
+            st.route_index = index
+            if lane_id != hinted.lane_id:
+                st.sumo_wrong_lane_steps += 1
+        elif index != st.route_index:
             st.lap_pos = (st.lap_pos + index - st.route_index) % c.n_route if c.loop else index
             st.route_index = index
-        if c.loop and index != st.window_index and lane_id and not lane_id.startswith(":"):
-            # a loop's SUMO route is a short window of the edges ahead, slid at every new edge: moveToXY is
-            # restricted to the route, and on routes that pass an edge or junction more than once a longer
-            # route lets it snap to the wrong occurrence (and costs ~5 us per edge). SUMO keeps the passed
+        if c.loop and st.lap_pos != st.window_pos and lane_id and not lane_id.startswith(":"):
+            # a loop's SUMO route is a short window of the edges ahead, slid at every new edge: SUMO's own
+            # vehicles follow it, an overridden one needs the edges ahead on it (else SUMO replaces its route
+            # by the matched edge alone), and a short route costs SUMO little per step. SUMO keeps the passed
             # edges, so the route index keeps counting.
             try:
                 tv.setRoute(vid, self._window(st))
-                st.window_index = index
+                st.window_pos = st.lap_pos
             except TRACI_ERRORS:
-                pass  # mapped onto a junction-internal lane this step: slide at the next one
+                pass  # on a junction-internal lane this step: slide at the next one
         if s_sumo is not None:
             s, d = s_sumo, d_sumo
         elif first:

@@ -62,3 +62,20 @@ def _display_for_marked_tests(request: pytest.FixtureRequest, monkeypatch: pytes
     if request.node.get_closest_marker("display") is None:
         return
     monkeypatch.setenv("DISPLAY", request.getfixturevalue("x_display"))
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """A real 2-node Ray cluster on this machine (1 CPU per node); skips where Ray is not installed."""
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[test,ray]')")
+    from ray.cluster_utils import Cluster
+
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        c.add_node(num_cpus=1)
+        c.wait_for_nodes()
+        yield c
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        c.shutdown()

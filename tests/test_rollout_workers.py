@@ -110,25 +110,8 @@ def test_a_worker_killed_mid_epoch_is_replaced_and_the_metrics_do_not_change(tmp
     assert metrics(out) == metrics(ref)
 
 
-ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[ray]')")
-
-
-@pytest.fixture(scope="module")
-def cluster():
-    from ray.cluster_utils import Cluster
-
-    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
-    try:
-        c.add_node(num_cpus=1)
-        c.wait_for_nodes()
-        yield c
-    finally:
-        if ray.is_initialized():
-            ray.shutdown()
-        c.shutdown()
-
-
-def test_on_a_two_node_ray_cluster_the_metrics_equal_the_local_run(cluster, local_run, tmp_path):
+def test_on_a_two_node_ray_cluster_the_metrics_equal_the_local_run(ray_cluster, local_run, tmp_path):
+    cluster = ray_cluster
     out = tmp_path / "ray"
     train(config(**{"run.ray": cluster.address}), out)
     assert metrics(out) == metrics(local_run)
@@ -136,3 +119,48 @@ def test_on_a_two_node_ray_cluster_the_metrics_equal_the_local_run(cluster, loca
         assert len(row_nodes.split(";")) == 2 and "local" not in row_nodes  # both nodes took part
     info = json.loads(RunDir(out).collectors.read_text())
     assert info["ray"] is True and len({w["node"] for w in info["workers"]}) == 2
+
+
+def _wait_for(path: Path, timeout: float = 600.0) -> None:
+    t0 = time.monotonic()
+    while not path.exists():
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError(path)
+        time.sleep(0.2)
+
+
+def test_reproduce_on_ray_is_resumable_after_the_driver_is_killed(ray_cluster, tmp_path):
+    """A tiny grid (2 trainings + their evaluations, and the references) as Ray tasks; the driver is killed
+    after the first job; the same command finishes the rest and gives the local run's numbers."""
+    import subprocess
+    import sys
+
+    from tprl_sumo.evaluation.reproduce import reproduce
+
+    sel = {"algos": ["ppo"], "variants": ["tprl", "tprl-mean"]}
+    local = reproduce("tiny", tmp_path / "local", workers=2, progress=False, **sel)
+    out = tmp_path / "ray"
+    cmd = [sys.executable, "-m", "tprl_sumo.cli", "reproduce", "--budget", "tiny", "--out", str(out), "--algos",
+           "ppo", "--variants", "tprl", "tprl-mean", "--ray", ray_cluster.address]
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_for(out / "evals" / "rule" / "metrics.json")  # one job done: kill the driver mid-grid
+    finally:
+        driver.kill()
+        driver.wait()
+    assert not (out / "summary.json").exists()
+    summary = reproduce("tiny", out, progress=False, ray_address=ray_cluster.address, **sel)
+    assert summary["finished"] == summary["jobs"] == local["jobs"] and not summary["failed"]
+    assert len(summary["job_s"]) < summary["jobs"]  # the finished job was not run again
+    for ev in sorted((tmp_path / "local" / "evals").iterdir()):
+        assert json.loads((out / "evals" / ev.name / "metrics.json").read_text()) == \
+            json.loads((ev / "metrics.json").read_text()), ev.name
+
+
+def test_bench_scale_reports_throughput_and_efficiency():
+    from tprl_sumo.bench.scale import bench_scale
+
+    res = bench_scale(max_collectors=2, steps_per_worker=300, batches=1)
+    assert [r["collectors"] for r in res["rows"]] == [1, 2]
+    assert res["rows"][0]["efficiency"] == 1.0 and all(r["sim_steps_per_s"] > 0 for r in res["rows"])
+    assert res["rows"][1]["nodes"] == "local"

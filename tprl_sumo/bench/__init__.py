@@ -7,6 +7,7 @@
 - `mpc`: MPC solve time and tracking error in closed loop.
 - `rules`: labels + LTL monitors (`bench_monitors`, `bench_rules`).
 - `train`: one PPO epoch of the oval TPRL setup, collection vs update.
+- `scale`: collection throughput with 1..K rollout workers, local or on Ray, and the scaling efficiency.
 
 Nothing is imported here: `import tprl_sumo.bench.mpc` loads neither SUMO nor torch.
 """

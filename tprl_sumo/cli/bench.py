@@ -1,4 +1,4 @@
-"""`tprl bench sim|env|mpc|planner|rules|train`: the benchmarks behind every speed figure in docs/performance.md
+"""`tprl bench sim|env|mpc|planner|rules|train|scale`: the benchmarks behind every speed figure in docs/performance.md
 (one module each in `tprl_sumo.bench`)."""
 
 from __future__ import annotations
@@ -72,6 +72,20 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_scale(args: argparse.Namespace) -> int:
+    from tprl_sumo.bench.scale import bench_scale
+
+    res = bench_scale(max_collectors=args.max_collectors, ray_address=args.ray, steps_per_worker=args.steps,
+                      batches=args.batches)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for r in res["rows"]:
+            print(f"{r['collectors']} collector(s): {r['sim_steps_per_s']:.0f} sim steps/s, efficiency "
+                  f"{r['efficiency']:.2f} ({r['nodes']})")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `bench` with its benchmarks to the `tprl` subparsers."""
     bench = sub.add_parser("bench", help="benchmarks")
@@ -113,6 +127,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="run.collector: direct (default) or TorchRL's Collector, for a side-by-side figure")
     bt.add_argument("--json", action="store_true", help="print one JSON object")
     bt.set_defaults(func=cmd_bench_train)
+    bsc = bench_sub.add_parser("scale", help="collection throughput with 1..K rollout workers, local or on Ray")
+    bsc.add_argument("--max-collectors", type=int, default=None, dest="max_collectors",
+                     help="largest K (default: the number of cores)")
+    bsc.add_argument("--ray", metavar="ADDRESS", default=None, help="Ray actors at auto | local | HOST:PORT")
+    bsc.add_argument("--steps", type=int, default=2000, help="simulation steps per worker per batch")
+    bsc.add_argument("--batches", type=int, default=2, help="timed batches per K")
+    bsc.add_argument("--json", action="store_true")
+    bsc.set_defaults(func=cmd_bench_scale)
     br = bench_sub.add_parser("rules", help="labels + LTL monitors per simulation step")
     br.add_argument("--scenario", default=TRAIN_SCENARIO)
     br.add_argument("--steps", type=int, default=5000)

@@ -49,7 +49,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from tprl_sumo.evaluation.reproduce import reproduce
 
     res = reproduce(args.budget, args.out, workers=args.workers, algos=args.algos, variants=args.variants,
-                    train_scenario=args.train_scenario, epochs=args.epochs)
+                    train_scenario=args.train_scenario, epochs=args.epochs, ray_address=args.ray,
+                    cpus_per_job=args.cpus_per_job)
     print(f"reproduction ({args.budget}): {res['finished']}/{res['jobs']} jobs done in {res['wall_s']:.0f} s; "
           f"report in {Path(args.out) / 'report'}")
     return 0
@@ -86,4 +87,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     rr.add_argument("--train-scenario", default=None,
                     help=f"train on this scenario instead of {TRAIN_SCENARIO} (e.g. oval_train_progress)")
     rr.add_argument("--epochs", type=int_at_least(1), default=None, help="override the budget's epochs")
+    rr.add_argument("--ray", metavar="ADDRESS", help="run every job as a Ray task on a cluster: auto (the running "
+                    "one), local (start one here) or HOST:PORT; --out must be on a file system every node sees")
+    rr.add_argument("--cpus-per-job", type=float, default=1.0, dest="cpus_per_job",
+                    help="CPUs Ray reserves per job (default 1)")
     rr.set_defaults(func=cmd_reproduce)

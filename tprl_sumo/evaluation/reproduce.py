@@ -141,14 +141,54 @@ def _run_job(job: Job, logs: Path) -> tuple[str, int, float]:
     return job.name, rc, time.perf_counter() - t0
 
 
+def _ray_run_job(job: Job, logs: Path) -> tuple[str, int, float]:
+    """`_run_job` as a Ray task: the job still runs in its own child process (one SUMO per process) on the node
+    Ray chose; the output directory must be on a file system every node sees."""
+    return _run_job(job, logs)
+
+
+class _Executor:
+    """Runs jobs locally (threads, each waiting on its child process) or as Ray tasks; `submit` gives a
+    `concurrent.futures.Future` either way."""
+
+    def __init__(self, workers: int, ray_address: str | None, cpus_per_job: float) -> None:
+        self.ray = ray_address is not None
+        if self.ray:
+            import ray
+
+            from tprl_sumo.agents.rollout_workers import connect_ray
+
+            connect_ray(ray_address)  # type: ignore[arg-type]
+            self._task = ray.remote(num_cpus=cpus_per_job, max_retries=0)(_ray_run_job)
+            self.slots = workers or max(1, int(ray.cluster_resources().get("CPU", 1) // cpus_per_job))
+            self._pool = None
+        else:
+            self.slots = workers or max(1, min(os.cpu_count() or 1, 8))
+            self._pool = ThreadPoolExecutor(max_workers=self.slots)
+
+    def submit(self, job: Job, logs: Path) -> Future:
+        if self._pool is not None:
+            return self._pool.submit(_run_job, job, logs)
+        return self._task.remote(job, logs).future()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+
 def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None, progress: bool = True,
               algos=ALGOS, variants=VARIANTS, train_scenario: str | Path | None = None,
-              epochs: int | None = None) -> dict[str, Any]:
+              epochs: int | None = None, ray_address: str | None = None,
+              cpus_per_job: float = 1.0) -> dict[str, Any]:
     """Run (or continue) a reproduction; returns the job summary and the report's files.
 
     `algos` / `variants` select a part of the comparison; `train_scenario` (e.g. the progress-reward oval) and
-    `epochs` override the budget's. A resumed directory must be asked for with the same selection.
+    `epochs` override the budget's. A resumed directory must be asked for with the same selection. With
+    `ray_address` every job is a Ray task of `cpus_per_job` CPUs (evaluations after their training). A job
+    that fails is retried once; then it is reported by name with its log, and the others go on.
     """
+    if not cpus_per_job > 0:
+        raise UserError(f"--cpus-per-job: must be > 0 (got {cpus_per_job})")
     if budget_name not in BUDGETS:
         raise UserError(f"--budget: must be one of {', '.join(BUDGETS)} (got {budget_name!r})")
     bad = [a for a in algos if a not in ALGOS] + [v for v in variants if v not in VARIANTS]
@@ -183,44 +223,57 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
                             f"{was}); resume it with the same options or choose another directory")
     (out / "logs").mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(spec, indent=1))
-    workers = workers or max(1, min(os.cpu_count() or 1, 8))
     jobs = plan_jobs(budget, out, algos, variants)
     todo = [j for j in jobs if not j.done(budget)]
     finished = {j.name for j in jobs if j not in todo}
     failed: dict[str, int] = {}
+    retried: set[str] = set()
     times: dict[str, float] = {}
     t_start = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(jobs), initial=len(finished),
-                                                                 unit="job", disable=not progress) as bar:
-        running: dict[Future, Job] = {}
-        pending = list(todo)
-        while pending or running:
-            ready = [j for j in pending if j.needs is None or j.needs in finished]
-            blocked = [j for j in pending if j.needs in failed]
-            for j in blocked:
-                pending.remove(j)
-                failed[j.name] = -1
-                bar.update(1)
-            while ready and len(running) < workers:
-                j = ready.pop(0)
-                pending.remove(j)
-                running[pool.submit(_run_job, j, out / "logs")] = j
-            if not running:
-                break
-            done, _ = wait(list(running), return_when=FIRST_COMPLETED)
-            for fut in done:
-                running.pop(fut)
-                name, rc, dt = fut.result()
-                times[name] = round(dt, 1)
-                if rc == 0:
-                    finished.add(name)
-                else:
-                    failed[name] = rc
-                bar.update(1)
-                bar.set_postfix_str(f"{name}: {'ok' if rc == 0 else f'exit {rc}'}")
+    ex = _Executor(workers or 0, ray_address, cpus_per_job)
+    try:
+        with tqdm(total=len(jobs), initial=len(finished), unit="job", disable=not progress) as bar:
+            running: dict[Future, Job] = {}
+            pending = list(todo)
+            while pending or running:
+                ready = [j for j in pending if j.needs is None or j.needs in finished]
+                blocked = [j for j in pending if j.needs in failed]
+                for j in blocked:
+                    pending.remove(j)
+                    failed[j.name] = -1
+                    bar.update(1)
+                while ready and len(running) < ex.slots:
+                    j = ready.pop(0)
+                    pending.remove(j)
+                    running[ex.submit(j, out / "logs")] = j
+                if not running:
+                    break
+                done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+                for fut in done:
+                    job = running.pop(fut)
+                    try:
+                        name, rc, dt = fut.result()
+                    except Exception as exc:  # a Ray task lost with its node: like a failed job
+                        name, rc, dt = job.name, 1, 0.0
+                        with (out / "logs" / f"{job.name}.log").open("a") as fh:
+                            fh.write(f"job lost: {exc}\n")
+                    times[name] = round(times.get(name, 0.0) + dt, 1)
+                    if rc == 0:
+                        finished.add(name)
+                        bar.update(1)
+                    elif name not in retried:  # once more: a killed node or a transient failure
+                        retried.add(name)
+                        pending.insert(0, job)
+                    else:
+                        failed[name] = rc
+                        bar.update(1)
+                    bar.set_postfix_str(f"{name}: {'ok' if rc == 0 else f'exit {rc}'}")
+    finally:
+        ex.close()
     wall = time.perf_counter() - t_start
     summary: dict[str, Any] = {"budget": budget_name, "jobs": len(jobs), "finished": len(finished),
-                               "failed": failed, "wall_s": round(wall, 1), "job_s": times}
+                               "failed": failed, "retried": sorted(retried), "wall_s": round(wall, 1),
+                               "job_s": times, "ray": ray_address}
     if (out / "evals").is_dir():
         from tprl_sumo.evaluation.report import report
 
@@ -228,6 +281,7 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
         summary["report"] = report(dirs + [str(out / "evals")], out / "report")
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     if failed:
-        raise UserError(f"{len(failed)} job(s) failed: {', '.join(sorted(failed))}; logs in {out / 'logs'}; "
-                        "run the same command again to retry them")
+        logs = ", ".join(f"{n} ({out / 'logs' / (n + '.log')})" for n in sorted(failed))
+        raise UserError(f"{len(failed)} job(s) failed after a retry: {logs}; run the same command again to retry "
+                        "them")
     return summary

@@ -33,8 +33,12 @@ __all__ = [
     "RuleSpec",
     "LabelParams",
     "RewardSpec",
+    "RandomizeSpec",
+    "VCLASS",
     "load",
     "loads",
+    "dumps",
+    "departure_problems",
     "resolve_path",
     "builtin_names",
     "SCENARIOS_DIR",
@@ -48,6 +52,9 @@ TRAIN_SCENARIO = "oval_train"
 TEST_SCENARIO = "crossroad_test"
 ROLES = ("target", "ego")
 REWARD_PRESETS = ("paper", "progress")
+#: SUMO's vehicle class of every scenario vehicle: the route file sets none, so SUMO's default (passenger)
+#: decides which lanes a vehicle may use and which connections it may drive
+VCLASS = "passenger"
 
 
 @dataclass(frozen=True)
@@ -127,6 +134,25 @@ class RewardSpec:
 
 
 @dataclass(frozen=True)
+class RandomizeSpec:
+    """Ranges a soak (`tprl soak`) draws each episode from, so that many episodes cover many situations.
+
+    Unset ranges are not drawn; a scenario without a `[randomize]` table runs unchanged everywhere (training and
+    evaluation never read this table). Drawn per vehicle, in file order, from (soak seed, episode index).
+    """
+
+    depart_time: tuple[float, float] | None = None  # [s] shift added to each vehicle's depart_time (floored at 0)
+    speed_factor: tuple[float, float] | None = None  # [-] factor on each vehicle's desired and depart speed
+    lanes: tuple[int, ...] | None = None  # depart lane of each vehicle, drawn from these indices
+    targets: tuple[int, int] | None = None  # [min, max] targets kept (the first ones of the file, in order)
+
+    @property
+    def active(self) -> bool:
+        """True when at least one range is set."""
+        return any(v is not None for v in (self.depart_time, self.speed_factor, self.lanes, self.targets))
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario. Paths are absolute; routes are resolved to edge lists."""
 
@@ -145,6 +171,7 @@ class Scenario:
     routes: dict[str, tuple[str, ...]] = field(default_factory=dict)
     description: str = ""
     sumo_args: tuple[str, ...] = ()
+    randomize: RandomizeSpec = field(default_factory=RandomizeSpec)
 
     @property
     def egos(self) -> tuple[VehicleSpec, ...]:
@@ -274,6 +301,8 @@ def _resolve_net(ck: _Checker, raw: Any, base: Path) -> tuple[str, Path | None]:
 
 
 def _check_route(ck: _Checker, where: str, edges: list[str], net, loop: bool) -> bool:
+    """Every edge a normal edge of the net with a lane open to `VCLASS`, and each edge leading to the next (and
+    the last to the first for a loop) through a connection between lanes open to it."""
     ok = True
     for k, e in enumerate(edges):
         if not net.hasEdge(e):
@@ -282,19 +311,57 @@ def _check_route(ck: _Checker, where: str, edges: list[str], net, loop: bool) ->
         elif net.getEdge(e).getFunction() == "internal":
             ck.err(f"{where}[{k}]", f"edge {e!r} is a junction-internal edge; list normal edges only")
             ok = False
+        elif not any(ln.allows(VCLASS) for ln in net.getEdge(e).getLanes()):
+            allowed = sorted({c for ln in net.getEdge(e).getLanes() for c in ln.getPermissions()})
+            ck.err(f"{where}[{k}]", f"edge {e!r} has no lane open to vClass {VCLASS!r} (SUMO's class of scenario "
+                                    f"vehicles); its lanes allow: {', '.join(allowed) or 'nothing'}")
+            ok = False
     if not ok:
         return False
     pairs = list(zip(edges, edges[1:]))
     if loop:
         pairs.append((edges[-1], edges[0]))
     for k, (a, b) in enumerate(pairs):
-        if b not in {x.getID() for x in net.getEdge(a).getOutgoing()}:
-            what = "the last edge does not lead back to the first (loop = true)" if k == len(edges) - 1 else (
-                "route is disconnected"
-            )
+        conns = net.getEdge(a).getOutgoing().get(net.getEdge(b), [])
+        what = "the last edge does not lead back to the first (loop = true)" if loop and k == len(edges) - 1 else (
+            "route is disconnected"
+        )
+        if not conns:
             ck.err(where, f"{what}: no connection {a!r} -> {b!r}")
             ok = False
+        elif not any(c.getFromLane().allows(VCLASS) and c.getToLane().allows(VCLASS) for c in conns):
+            ck.err(where, f"{what} for vClass {VCLASS!r}: the connections {a!r} -> {b!r} join lanes closed to it")
+            ok = False
     return ok
+
+
+def _usable_lanes(net, edges: list[str]) -> list:
+    """The lanes of the route's edges open to `VCLASS` (the lanes its vehicle may drive in)."""
+    return [ln for e in edges for ln in net.getEdge(e).getLanes() if ln.allows(VCLASS)]
+
+
+def _check_widths(ck: _Checker, net, vehicles: list[tuple[int, VehicleSpec]]) -> None:
+    """A vehicle must fit its lanes: one problem for the net when its lanes are all narrower than every vehicle
+    (a net at another scale), else one per vehicle wider than a lane of its route."""
+    if not vehicles:
+        return
+    lanes = [ln for e in net.getEdges() if e.getFunction() != "internal" for ln in e.getLanes() if ln.allows(VCLASS)]
+    if not lanes:
+        ck.err("net", f"no lane of the net is open to vClass {VCLASS!r} (SUMO's class of scenario vehicles)")
+        return
+    widest = max(ln.getWidth() for ln in lanes)
+    narrowest_vehicle = min(v.width for _, v in vehicles)
+    if widest < narrowest_vehicle:
+        ck.err("net", f"its lanes are narrower than every vehicle: widest lane {widest:g} m, narrowest vehicle "
+                      f"{narrowest_vehicle:g} m (a net at another scale? `tprl nets build --scale K` builds the "
+                      f"built-in nets at another size)")
+        return
+    for i, v in vehicles:
+        tight = [ln for ln in _usable_lanes(net, list(v.route)) if ln.getWidth() < v.width]
+        if tight:
+            ln = min(tight, key=lambda x: x.getWidth())
+            ck.err(f"vehicles[{i}].width", f"wider than lane {ln.getID()!r} of its route ({ln.getWidth():g} m; "
+                                           f"{len(tight)} lane(s) of the route are narrower) (got {v.width:g})")
 
 
 def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None) -> Scenario:
@@ -357,6 +424,7 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
 
     # vehicles
     vehicles: list[VehicleSpec] = []
+    routed: list[tuple[int, VehicleSpec]] = []  # vehicles whose route is drivable (index in the file)
     vlist = ck.take(raw, "vehicles", "", "a list")
     if vlist is not None and not vlist:
         ck.err("vehicles", "needs at least one vehicle (got an empty list)")
@@ -399,12 +467,16 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
                 ck.err(f"{where}route", "must not be empty (got [])")
             edges = list(route_raw)
         ck.unknown(vt, where, ["id", "role", "route", "loop", "lane", "sumo_lane_changes", "color", *_VEHICLE_NUMBERS])
+        route_ok = False
         if net is not None and edges and loop is not None:
             route_ok = _check_route(ck, f"{where}route", edges, net, bool(loop))
             if route_ok:
                 first = net.getEdge(edges[0])
                 if lane is not None and lane >= first.getLaneNumber():
                     ck.err(f"{where}lane", f"edge {edges[0]!r} has lanes 0..{first.getLaneNumber() - 1} (got {lane})")
+                elif lane is not None and not first.getLane(lane).allows(VCLASS):
+                    ck.err(f"{where}lane", f"lane {lane} of edge {edges[0]!r} is closed to vClass {VCLASS!r} "
+                                           f"(got {lane})")
                 if nums["depart_pos"] is not None and nums["depart_pos"] > first.getLength():
                     ck.err(
                         f"{where}depart_pos",
@@ -426,10 +498,15 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
                 sumo_lane_changes=sumo_lc, color=color, **nums,
             )
         )
+        if route_ok:
+            routed.append((i, vehicles[-1]))
+    if net is not None:
+        _check_widths(ck, net, routed)
     if vlist and all(isinstance(v, dict) for v in vlist) and len(vehicles) == len(vlist):
         if not any(v.is_ego for v in vehicles):
             ck.err("vehicles", "needs at least one vehicle with role = 'ego'")
         _check_departures(ck, vehicles)
+    randomize = _parse_randomize(ck, ck.take(raw, "randomize", "", "a table", default={}), vehicles, net)
 
     # rules
     rules: list[RuleSpec] = []
@@ -490,7 +567,7 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
     ck.unknown(
         raw, "",
         ["name", "description", "net", "step_length", "seed", "decision_period", "episode", "vehicles", "rules",
-         "labels", "reward", "routes", "sumo"],
+         "labels", "reward", "routes", "sumo", "randomize"],
     )
     if ck.problems:
         raise ScenarioError(shown, ck.problems)
@@ -499,8 +576,62 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         name=name, path=Path(path).resolve() if path != "<string>" else None, net=net_name, net_file=net_file,
         step_length=step_length, seed=seed, episode=episode, decision_period=period, vehicles=tuple(vehicles),
         rules=tuple(rules), labels=labels, reward=reward, routes=routes, description=description,
-        sumo_args=sumo_args,
+        sumo_args=sumo_args, randomize=randomize,
     )
+
+
+def _range(ck: _Checker, tbl: dict, key: str, kind: str, **bounds: Any) -> tuple | None:
+    """`[randomize]` KEY = [lo, hi]: two numbers (or integers) with lo <= hi, each within `bounds`."""
+    where = f"randomize.{key}"
+    if key not in tbl:
+        return None
+    value = tbl.pop(key)
+    pair = [_coerce(x, kind) for x in value] if isinstance(value, list) else []
+    if len(pair) != 2 or not all(ok for ok, _ in pair):
+        ck.err(where, f"must be [lo, hi], two {'integers' if kind == 'an integer' else 'numbers'} (got {value!r})")
+        return None
+    lo, hi = pair[0][1], pair[1][1]
+    for op, bound in bounds.items():
+        good = {"gt": operator.gt, "ge": operator.ge}[op]
+        if not (good(lo, bound) and good(hi, bound)):
+            ck.err(where, f"both ends must be {'>' if op == 'gt' else '>='} {bound} (got {value!r})")
+            return None
+    if lo > hi:
+        ck.err(where, f"lo must be <= hi (got {value!r})")
+        return None
+    return (lo, hi)
+
+
+def _parse_randomize(ck: _Checker, tbl: Any, vehicles: list[VehicleSpec], net) -> RandomizeSpec:
+    """The `[randomize]` table: ranges checked against the vehicles and the net (docs/scenarios.md)."""
+    if not tbl:
+        return RandomizeSpec()
+    tbl = dict(tbl)
+    depart = _range(ck, tbl, "depart_time", "a number")
+    speed = _range(ck, tbl, "speed_factor", "a number", gt=0.0)
+    targets = _range(ck, tbl, "targets", "an integer", ge=0)
+    lanes: tuple[int, ...] | None = None
+    if "lanes" in tbl:
+        raw = tbl.pop("lanes")
+        if not (isinstance(raw, list) and raw and all(_coerce(x, "an integer")[0] and x >= 0 for x in raw)):
+            ck.err("randomize.lanes", f"must be a non-empty list of lane indices >= 0 (got {raw!r})")
+        else:
+            lanes = tuple(sorted(set(raw)))
+            if net is not None:
+                for v in vehicles:
+                    first = net.getEdge(v.route[0])
+                    bad = [k for k in lanes if k >= first.getLaneNumber() or not first.getLane(k).allows(VCLASS)]
+                    if bad:
+                        ck.err("randomize.lanes", f"lane(s) {bad} are not lanes of edge {v.route[0]!r} open to "
+                                                  f"vClass {VCLASS!r}, where vehicle {v.id!r} departs (got {raw!r})")
+                        lanes = None
+                        break
+    n_targets = sum(1 for v in vehicles if not v.is_ego)
+    if targets is not None and targets[1] > n_targets:
+        ck.err("randomize.targets", f"at most the {n_targets} target(s) the file declares (got {list(targets)!r})")
+        targets = None
+    ck.unknown(tbl, "randomize.", ["depart_time", "speed_factor", "lanes", "targets"])
+    return RandomizeSpec(depart_time=depart, speed_factor=speed, lanes=lanes, targets=targets)
 
 
 def _formula_problem(text: str) -> str | None:
@@ -531,6 +662,45 @@ def _check_departures(ck: _Checker, vehicles: list[VehicleSpec]) -> None:
                     f"departs on top of {first.id!r}: bumper gap {gap:.3f} m at t={second.depart_time:g} s "
                     f"is less than length + min_gap = {need:.3f} m (got {second.depart_pos})",
                 )
+
+
+def departure_problems(vehicles: list[VehicleSpec]) -> list[tuple[str, str]]:
+    """(field, message) of every vehicle departing on top of another one (the check `loads` makes), for
+    scenarios built in code (a soak's drawn episodes)."""
+    ck = _Checker("")
+    _check_departures(ck, vehicles)
+    return ck.problems
+
+
+def dumps(sc: Scenario) -> str:
+    """TOML text of a scenario as `loads` reads it back (routes as edge lists, the net as an absolute path for a
+    user net): the record of a scenario built in code, e.g. one drawn soak episode."""
+    import tomli_w
+
+    def table(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+        out = {}
+        for f in fields(obj):
+            v = getattr(obj, f.name)
+            if f.name in skip or v is None:
+                continue
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    doc: dict[str, Any] = {
+        "name": sc.name, "description": sc.description,
+        "net": sc.net if sc.net in nets.builtin_names() else str(sc.net_file),
+        "step_length": sc.step_length, "seed": sc.seed, "decision_period": sc.decision_period,
+        "episode": table(sc.episode),
+        "vehicles": [table(v, skip=("route_name",)) for v in sc.vehicles],
+        "rules": [table(r) for r in sc.rules],
+        "labels": table(sc.labels),
+        "reward": table(sc.reward),
+    }
+    if sc.sumo_args:
+        doc["sumo"] = {"extra_args": list(sc.sumo_args)}
+    if sc.randomize.active:
+        doc["randomize"] = table(sc.randomize)
+    return tomli_w.dumps(doc)
 
 
 def builtin_names() -> list[str]:

@@ -1,4 +1,4 @@
-"""`tprl scenario check|run` and `tprl nets build`: author and try scenarios and maps."""
+"""`tprl scenario check|run|new|list|show` and `tprl nets build`: author and try scenarios and maps."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from tprl_sumo.cli.argtypes import positive_float, seed
+from tprl_sumo.cli.argtypes import int_at_least, positive_float, seed
 from tprl_sumo.cli.output import print_json
 from tprl_sumo.errors import UserError
 
@@ -47,6 +47,45 @@ def cmd_scenario_check(args: argparse.Namespace) -> int:
             continue
         print(f"{f}: ok ({sc.name}: net {sc.net}, {len(sc.vehicles)} vehicles, {len(sc.rules)} rules)")
     return 2 if bad else 0
+
+
+def cmd_scenario_new(args: argparse.Namespace) -> int:
+    from tprl_sumo.authoring.new import new_scenario
+
+    path = new_scenario(args.net, args.out, egos=args.egos, targets=args.targets, force=args.force)
+    print(f"{path}: written; `tprl scenario check {path}` accepts it, `tprl scenario show {path} --png P.png` "
+          f"draws it")
+    return 0
+
+
+def cmd_scenario_list(args: argparse.Namespace) -> int:
+    from tprl_sumo.authoring.catalogue import catalogue
+
+    cat = catalogue()
+    if args.json:
+        print_json(cat)
+        return 0
+    print("built-in scenarios (a name works wherever a scenario file does):")
+    for s in cat["scenarios"]:
+        extra = ", [randomize]" if s["randomize"] else ""
+        print(f"  {s['name']:<22} net {s['net']:<10} {s['targets']} target(s), {s['egos']} ego(s), "
+              f"{s['ego_laps']} laps{extra}: {s['description']}")
+    print("built-in nets (`tprl scenario new --net NAME`):")
+    for n in cat["nets"]:
+        print(f"  {n['name']:<10} {n['edges']} edges, lanes {n['lanes_per_edge']} x {n['lane_width_m']} m, "
+              f"limit {n['speed_limit_mps']} m/s, routes {', '.join(n['routes']) or '-'}")
+    return 0
+
+
+def cmd_scenario_show(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.authoring.show import draw_scenario
+
+    if args.png.suffix.lower() != ".png":
+        raise UserError(f"--png {args.png}: must end in .png")
+    sc = scenario.load(args.file)
+    print(draw_scenario(sc, args.png))
+    return 0
 
 
 def _driver_factory(name: str, policy: str | None) -> Callable | None:
@@ -147,3 +186,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=cmd_scenario_run)
+    n = sc_sub.add_parser("new", help="write a commented scenario for a net (routes found in it, sizes from its lanes)")
+    n.add_argument("--net", required=True, help="a built-in net (oval, crossroad) or a .net.xml file")
+    n.add_argument("--out", type=Path, required=True, help="the scenario file to write (FILE.toml)")
+    n.add_argument("--egos", type=int_at_least(1), default=1, help="number of egos (default 1)")
+    n.add_argument("--targets", type=int_at_least(0), default=1, help="number of SUMO-driven targets (default 1)")
+    n.add_argument("--force", action="store_true", help="overwrite an existing file")
+    n.set_defaults(func=cmd_scenario_new)
+    ls = sc_sub.add_parser("list", help="the built-in scenarios and nets")
+    ls.add_argument("--json", action="store_true", help="print one JSON object")
+    ls.set_defaults(func=cmd_scenario_list)
+    sh = sc_sub.add_parser("show", help="draw a scenario: lanes, routes, departures, a scale bar (PNG)")
+    sh.add_argument("file", help="a scenario file or a built-in scenario name")
+    sh.add_argument("--png", type=Path, required=True, help="output image (OUT.png)")
+    sh.set_defaults(func=cmd_scenario_show)

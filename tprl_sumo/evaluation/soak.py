@@ -1,0 +1,261 @@
+"""`tprl soak`: many seeded, randomised episodes of one policy on one scenario, each checked for anything unsafe.
+
+Episode k of a soak seeded S runs the scenario drawn from its `[randomize]` ranges with `draw_episode(sc, S, k)`
+(seed `episode_seed(S, k)`), driven by the policy exactly as `tprl evaluate` drives it (`evaluate_episode`).
+Each episode is then checked three ways: the World's collisions (ours: SUMO's reports confirmed by our
+footprints, and our footprint test), SUMO's own FCD output rebuilt into footprints on the net
+(`fcd_check`: collisions and off-road steps), and SUMO's statistics output (its collisions and teleports).
+
+DIR layout (every file written atomically; a killed soak resumes where it stopped)::
+
+    soak.json              the configuration, per-episode results, totals, the unsafe episodes (rewritten as
+                           episodes finish)
+    episodes/<k>.json      one finished episode's result (what resuming skips)
+    episodes/<k>/          an unsafe episode, kept whole: `tprl replay export DIR/episodes/<k> --out BUNDLE`;
+                           its scenario.toml is the drawn scenario (`tprl evaluate POLICY --scenario` reruns it)
+    logs/worker_<w>.log    the output of each worker process (with --workers > 1)
+
+Safe episodes keep only their result: a 1,000-episode soak would otherwise write gigabytes of traces.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from tprl_sumo import scenario as scenario_mod
+from tprl_sumo.atomic import atomic_write_text
+from tprl_sumo.envs.controllers import BASELINES
+from tprl_sumo.envs.episode import evaluate_episode
+from tprl_sumo.errors import UserError
+from tprl_sumo.evaluation.evaluate import make_controller
+from tprl_sumo.evaluation.fcd_check import check_fcd
+from tprl_sumo.evaluation.randomize import draw_episode
+from tprl_sumo.layout import EpisodeDir, read_json
+from tprl_sumo.scenario import Scenario
+
+__all__ = ["SoakConfig", "SoakWorkerError", "soak", "run_soak_episode", "UNSAFE_KEYS", "COUNT_KEYS", "SOAK_FILE"]
+
+SOAK_FILE = "soak.json"
+FORMAT = "tprl-soak/1"
+#: per-episode counts that make an episode unsafe when > 0
+UNSAFE_KEYS = ("collisions", "fcd_collisions", "sumo_collisions", "offroad_steps", "teleports")
+#: per-episode counts summed in the totals (`sumo_offnet_steps` is summed where reported, else null)
+COUNT_KEYS = (*UNSAFE_KEYS, "fcd_overlap_steps", "emergency_brakes", "laps_completed", "sim_steps")
+
+
+class SoakWorkerError(RuntimeError):
+    """A worker process of a soak failed (its log says why); the finished episodes are kept for a resume."""
+
+
+@dataclass(frozen=True)
+class SoakConfig:
+    """What a soak runs; a resumed soak must match it field by field (`workers` is not part of it)."""
+
+    scenario: str  # resolved path of the scenario file
+    scenario_sha256: str  # of its text: an edited file is another soak
+    episodes: int
+    seed: int
+    policy: str  # a baseline name, or the resolved path of a run directory / checkpoint
+    laps: int | None  # override of the scenario's ego_laps (None: the scenario's)
+
+    @classmethod
+    def make(cls, scenario: str | Path, episodes: int, seed: int, policy: str, laps: int | None) -> SoakConfig:
+        """Resolve the arguments of `tprl soak` (a built-in name or a path; a baseline or a run directory)."""
+        path = scenario_mod.resolve_path(scenario)
+        sc = scenario_mod.load(path)  # validates (ScenarioError, exit 2)
+        assert sc.path is not None
+        if episodes < 1:
+            raise UserError(f"--episodes: must be >= 1 (got {episodes})")
+        if laps is not None and laps < 1:
+            raise UserError(f"--laps: must be >= 1 (got {laps})")
+        if policy not in BASELINES:
+            p = Path(policy)
+            if not p.exists():
+                raise UserError(f"--policy {policy!r}: no such run directory or checkpoint file, and not one of "
+                                f"{', '.join(BASELINES)}")
+            policy = str(p.resolve())
+        digest = hashlib.sha256(sc.path.read_bytes()).hexdigest()
+        return cls(scenario=str(sc.path), scenario_sha256=digest, episodes=int(episodes), seed=int(seed),
+                   policy=policy, laps=laps)
+
+    def load_scenario(self) -> Scenario:
+        """The scenario file with the laps override applied."""
+        sc = scenario_mod.load(self.scenario)
+        if self.laps is not None:
+            sc = replace(sc, episode=replace(sc.episode, ego_laps=self.laps))
+        return sc
+
+
+def _name(index: int) -> str:
+    return f"{index:05d}"
+
+
+def _statistics(path: Path) -> dict[str, int]:
+    """SUMO's statistic output: its own collision and teleport counts. (Its `emergencyBraking` count is left out:
+    on the oval it counted about one step in three of rule-policy episodes without a brake of ours or a
+    collision, so it says nothing about safety here.)"""
+    root = ET.parse(path).getroot()
+    tele = root.find("teleports")
+    safety = root.find("safety")
+    return {"sumo_collisions": int(safety.get("collisions", 0)) if safety is not None else 0,
+            "teleports": int(tele.get("total", 0)) if tele is not None else 0}
+
+
+def _offnet_steps(ep: EpisodeDir, metrics: dict[str, Any]) -> int | None:
+    """`sumo_offnet_steps` where the episode reports it (metrics, eval.json, the recording's meta.json)."""
+    for source in (metrics, ep.info, ep.recording.meta):
+        data = source if isinstance(source, dict) else (read_json(source) if source.is_file() else {})
+        value = data.get("sumo_offnet_steps")
+        if value is not None:
+            return int(value)
+    return None
+
+
+def run_soak_episode(cfg: SoakConfig, out: str | Path, index: int) -> dict[str, Any]:
+    """Run, check and record episode `index` of the soak `cfg` in DIR `out`; returns its result (also written
+    to `out/episodes/<index>.json`). An unsafe episode keeps its episode directory for a replay."""
+    episodes = Path(out) / "episodes"
+    episodes.mkdir(parents=True, exist_ok=True)
+    name = _name(index)
+    ep_dir = episodes / name
+    for stale in [ep_dir, *episodes.glob(f".{name}.*")]:  # a run killed in this episode
+        shutil.rmtree(stale, ignore_errors=True)
+    drawn, draw = draw_episode(cfg.load_scenario(), cfg.seed, index)
+    stats = episodes / f"{name}.statistics.xml"
+    run_sc = replace(drawn, sumo_args=(*drawn.sumo_args, "--statistic-output", str(stats)))
+    t0 = time.perf_counter()
+    metrics = evaluate_episode(make_controller(cfg.policy, run_sc, "greedy", run_sc.seed), run_sc, ep_dir)
+    wall = time.perf_counter() - t0
+    ep = EpisodeDir(ep_dir)
+    fcd = check_fcd(ep.recording.fcd, drawn.net_file, {v.id: (v.length, v.width) for v in drawn.vehicles})
+    result: dict[str, Any] = {
+        "episode": index, "seed": drawn.seed, "draw": draw, "ego_laps": drawn.episode.ego_laps,
+        "collisions": int(metrics["collisions"]),
+        **{k: v for k, v in fcd.as_dict().items() if k != "fcd_steps"},
+        **_statistics(stats),
+        "emergency_brakes": int(metrics["emergency_brakes"]),
+        "sumo_offnet_steps": _offnet_steps(ep, metrics),
+        "laps_completed": int(metrics["laps_completed"]), "sim_steps": int(metrics["sim_steps"]),
+        "rule_compliance": metrics["rule_compliance"], "commands": metrics["commands"],
+        "world_collision_events": read_json(ep.recording.meta).get("collisions", []),
+        "wall_time_s": round(wall, 3),
+    }
+    result["unsafe"] = [k for k in UNSAFE_KEYS if result[k]]
+    stats.unlink(missing_ok=True)
+    if result["unsafe"]:
+        text = scenario_mod.dumps(drawn)
+        atomic_write_text(ep_dir / "scenario.toml", text)
+        atomic_write_text(ep.recording.scenario, text)  # the bundle carries what was run, not the file's ranges
+        result["dir"] = f"episodes/{name}"
+    else:
+        shutil.rmtree(ep_dir, ignore_errors=True)
+        result["dir"] = None
+    atomic_write_text(episodes / f"{name}.json", json.dumps(result, indent=1))
+    return result
+
+
+def _worker(cfg: dict[str, Any], out: str, indices: list[int]) -> None:
+    """A worker process: run its share of the episodes (module level: spawned children pickle it)."""
+    config = SoakConfig(**cfg)
+    for k in indices:
+        run_soak_episode(config, out, k)
+
+
+def _results(out: Path, n: int) -> dict[int, dict[str, Any]]:
+    found = {}
+    for k in range(n):
+        p = out / "episodes" / f"{_name(k)}.json"
+        if p.is_file():
+            found[k] = read_json(p)
+    return found
+
+
+def summarize(cfg: SoakConfig, results: dict[int, dict[str, Any]], out: Path) -> dict[str, Any]:
+    """soak.json's content: configuration, totals, unsafe episodes (with how to replay them), every episode."""
+    eps = [results[k] for k in sorted(results)]
+    totals: dict[str, Any] = {k: sum(int(e[k]) for e in eps) for k in COUNT_KEYS}
+    offnet = [e["sumo_offnet_steps"] for e in eps if e.get("sumo_offnet_steps") is not None]
+    totals["sumo_offnet_steps"] = sum(offnet) if offnet and len(offnet) == len(eps) else None
+    unsafe = [{"episode": e["episode"], "seed": e["seed"], "unsafe": e["unsafe"], "dir": e["dir"],
+               "replay": f"tprl replay export {out / e['dir']} --out BUNDLE",
+               "rerun": f"tprl evaluate {cfg.policy} --scenario {out / e['dir'] / 'scenario.toml'} "
+                        f"--laps {e['ego_laps']} --out EVAL_DIR"}
+              for e in eps if e["unsafe"]]
+    return {
+        "format": FORMAT,
+        "config": asdict(cfg),
+        "complete": len(eps) == cfg.episodes,
+        "episodes_done": len(eps),
+        "episodes_unsafe": len(unsafe),
+        "totals": totals,
+        "unsafe_episodes": unsafe,
+        "episode_wall_time_s": round(sum(e["wall_time_s"] for e in eps), 3),
+        "episodes": eps,
+    }
+
+
+def _open(out: Path, cfg: SoakConfig) -> None:
+    """Start DIR, or check that it holds this same soak (a resume)."""
+    f = out / SOAK_FILE
+    if f.is_file():
+        old = read_json(f).get("config", {})
+        new = asdict(cfg)
+        differ = [k for k in new if old.get(k) != new[k]]
+        if differ:
+            shown = "; ".join(f"{k}: {old.get(k)!r} there, {new[k]!r} now" for k in differ)
+            raise UserError(f"--out {out}: holds a soak with other arguments ({shown}); re-run it with the same "
+                            f"arguments to resume, or choose a new directory")
+        return
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"--out {out}: exists and is not a soak directory (no {SOAK_FILE}); choose a new directory")
+    atomic_write_text(f, json.dumps(summarize(cfg, {}, out), indent=1))
+
+
+def soak(scenario: str | Path, out: str | Path, episodes: int, seed: int, policy: str = "rule", workers: int = 1,
+         laps: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) a soak into DIR `out`; returns soak.json's content. `workers` > 1 runs the episodes in
+    that many spawned processes (one SUMO each). Raises `SoakWorkerError` when a worker fails."""
+    from tqdm import tqdm
+
+    from tprl_sumo.child_process import start_child
+
+    cfg = SoakConfig.make(scenario, episodes, seed, policy, laps)
+    out = Path(out)
+    _open(out, cfg)
+    done = _results(out, cfg.episodes)
+    pending = [k for k in range(cfg.episodes) if k not in done]
+    write = lambda: atomic_write_text(out / SOAK_FILE, json.dumps(summarize(cfg, done, out), indent=1))  # noqa: E731
+    with tqdm(total=cfg.episodes, initial=len(done), unit="episode", desc="soak", disable=not progress) as bar:
+        if workers <= 1 or len(pending) <= 1:
+            for k in pending:
+                done[k] = run_soak_episode(cfg, out, k)
+                write()
+                bar.update(1)
+        else:
+            jobs = [start_child(_worker, asdict(cfg), str(out), pending[w::workers],
+                                log=out / "logs" / f"worker_{w}.log") for w in range(min(workers, len(pending)))]
+            while True:
+                running = [j for j in jobs if j.poll() is None]
+                now = _results(out, cfg.episodes)
+                if len(now) != len(done):
+                    bar.update(len(now) - len(done))
+                    done = now
+                    write()
+                if not running:
+                    break
+                time.sleep(0.5)
+            failed = [(j.log, j.wait()) for j in jobs if j.wait() != 0]
+            if failed:
+                write()
+                raise SoakWorkerError("; ".join(f"a soak worker exited with status {code} (log: {log})"
+                                                for log, code in failed)
+                                      + "; the finished episodes are kept: re-run the same command to resume")
+    write()
+    return read_json(out / SOAK_FILE)

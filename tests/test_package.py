@@ -19,7 +19,7 @@ from tprl_sumo.data import NETS_DIR, SCENARIOS_DIR
 from tprl_sumo.errors import ScenarioError, UserError
 from tprl_sumo.layout import RunDir
 
-SUBPACKAGES = ("agents", "envs", "evaluation", "planning", "replay", "rules", "sim")
+SUBPACKAGES = ("agents", "authoring", "envs", "evaluation", "planning", "replay", "rules", "sim")
 
 
 def test_version_comes_from_the_installed_metadata():

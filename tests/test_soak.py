@@ -101,6 +101,14 @@ def test_randomize_table_is_validated(table: str, field: str, message: str) -> N
     assert f"soak.toml: {field}: " in text and message in text, text
 
 
+def test_randomize_lanes_beside_a_broken_route() -> None:
+    # the lanes are checked on the first edge of drivable routes only: a bad route is its own problem
+    text = OVAL.replace('route = "loop"', 'route = ["south", "no_such_edge"]', 1)
+    with pytest.raises(ScenarioError) as exc:
+        scenario.loads(text, path="soak.toml", base_dir=ROOT / "scenarios")
+    assert exc.value.lines() == ["soak.toml: vehicles[0].route[1]: edge 'no_such_edge' is not in the net"]
+
+
 def test_draws_that_depart_on_top_of_each_other_are_redrawn() -> None:
     # the ego starts 0.5..3.5 s after the target: on the same lane often less than a car length behind it
     text = OVAL[:OVAL.index("[randomize]")].replace("depart_time = 8.0", "depart_time = 2.5")

@@ -506,7 +506,8 @@ def loads(text: str, path: str | Path = "<string>", base_dir: Path | None = None
         if not any(v.is_ego for v in vehicles):
             ck.err("vehicles", "needs at least one vehicle with role = 'ego'")
         _check_departures(ck, vehicles)
-    randomize = _parse_randomize(ck, ck.take(raw, "randomize", "", "a table", default={}), vehicles, net)
+    randomize = _parse_randomize(ck, ck.take(raw, "randomize", "", "a table", default={}), vehicles,
+                                 [v for _, v in routed], net)
 
     # rules
     rules: list[RuleSpec] = []
@@ -602,8 +603,10 @@ def _range(ck: _Checker, tbl: dict, key: str, kind: str, **bounds: Any) -> tuple
     return (lo, hi)
 
 
-def _parse_randomize(ck: _Checker, tbl: Any, vehicles: list[VehicleSpec], net) -> RandomizeSpec:
-    """The `[randomize]` table: ranges checked against the vehicles and the net (docs/scenarios.md)."""
+def _parse_randomize(ck: _Checker, tbl: Any, vehicles: list[VehicleSpec], routed: list[VehicleSpec],
+                     net) -> RandomizeSpec:
+    """The `[randomize]` table: ranges checked against the vehicles (`routed`: those with a drivable route, whose
+    first edge the lanes are checked on) and the net (docs/scenarios.md)."""
     if not tbl:
         return RandomizeSpec()
     tbl = dict(tbl)
@@ -618,7 +621,7 @@ def _parse_randomize(ck: _Checker, tbl: Any, vehicles: list[VehicleSpec], net) -
         else:
             lanes = tuple(sorted(set(raw)))
             if net is not None:
-                for v in vehicles:
+                for v in routed:
                     first = net.getEdge(v.route[0])
                     bad = [k for k in lanes if k >= first.getLaneNumber() or not first.getLane(k).allows(VCLASS)]
                     if bad:

@@ -110,7 +110,7 @@ def draw_scenario(sc: Scenario, out: str | Path, dpi: int = 130) -> Path:
                 ax.add_patch(MplPolygon(corners, closed=True, fc=ROLE_COLOURS.get(v.role, "k"), ec="black",
                                         lw=0.6, alpha=0.8, zorder=5))
             nx, ny = -math.sin(psi), math.cos(psi)
-            off = 1.5 * lane_w * (lane + 1)
+            off = max(1.5 * lane_w, 0.05 * max(x1 - x0, y1 - y0)) * (lane + 1.5)
             text = "\n".join(f"{v.id}: t={v.depart_time:g} s, lane {v.lane}" for v in group)
             ax.annotate(text, xy=(fx, fy), xytext=(fx + nx * off, fy + ny * off), fontsize=7, ha="center",
                         va="center", zorder=6, arrowprops=dict(arrowstyle="-", color="black", lw=0.5),

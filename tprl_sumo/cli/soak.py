@@ -30,10 +30,11 @@ def cmd_soak(args: argparse.Namespace) -> int:
               f"(seed {res['config']['seed']}), {res['episodes_unsafe']} unsafe; episode wall time "
               f"{res['episode_wall_time_s']:.1f} s")
         for k in ("collisions", "fcd_collisions", "sumo_collisions", "offroad_steps", "teleports",
-                  "emergency_brakes", "sumo_offnet_steps", "laps_completed", "sim_steps"):
+                  "errors", "emergency_brakes", "sumo_offnet_steps", "laps_completed", "sim_steps"):
             print(f"  {k:<24} {t[k] if t[k] is not None else 'not reported'}")
         for e in res["unsafe_episodes"]:
-            print(f"  unsafe episode {e['episode']} (seed {e['seed']}): {', '.join(e['unsafe'])}; {e['replay']}")
+            how = e["replay"] or f"error {e['error']}; rerun: {e['rerun']}"
+            print(f"  unsafe episode {e['episode']} (seed {e['seed']}): {', '.join(e['unsafe'])}; {how}")
         print(f"results: {Path(args.out) / 'soak.json'}")
     return 1 if res["episodes_unsafe"] else 0
 

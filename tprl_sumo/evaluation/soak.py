@@ -12,7 +12,8 @@ DIR layout (every file written atomically; a killed soak resumes where it stoppe
                            episodes finish)
     episodes/<k>.json      one finished episode's result (what resuming skips)
     episodes/<k>/          an unsafe episode, kept whole: `tprl replay export DIR/episodes/<k> --out BUNDLE`;
-                           its scenario.toml is the drawn scenario (`tprl evaluate POLICY --scenario` reruns it)
+                           its scenario.toml is the drawn scenario (`tprl evaluate POLICY --scenario` reruns it);
+                           an episode that raised keeps only that (its error is in the result)
     logs/worker_<w>.log    the output of each worker process (with --workers > 1)
 
 Safe episodes keep only their result: a 1,000-episode soak would otherwise write gigabytes of traces.
@@ -43,6 +44,7 @@ from tprl_sumo.scenario import Scenario
 __all__ = ["SoakConfig", "SoakWorkerError", "soak", "run_soak_episode", "UNSAFE_KEYS", "COUNT_KEYS", "SOAK_FILE"]
 
 SOAK_FILE = "soak.json"
+WRITE_EVERY_S = 5.0  # [s] of wall time between rewrites of soak.json while episodes finish
 FORMAT = "tprl-soak/1"
 #: per-episode counts that make an episode unsafe when > 0
 UNSAFE_KEYS = ("collisions", "fcd_collisions", "sumo_collisions", "offroad_steps", "teleports")
@@ -131,12 +133,25 @@ def run_soak_episode(cfg: SoakConfig, out: str | Path, index: int) -> dict[str, 
     stats = episodes / f"{name}.statistics.xml"
     run_sc = replace(drawn, sumo_args=(*drawn.sumo_args, "--statistic-output", str(stats)))
     t0 = time.perf_counter()
-    metrics = evaluate_episode(make_controller(cfg.policy, run_sc, "greedy", run_sc.seed), run_sc, ep_dir)
+    head = {"episode": index, "seed": drawn.seed, "draw": draw, "ego_laps": drawn.episode.ego_laps}
+    try:
+        metrics = evaluate_episode(make_controller(cfg.policy, run_sc, "greedy", run_sc.seed), run_sc, ep_dir)
+        ep = EpisodeDir(ep_dir)
+        fcd = check_fcd(ep.recording.fcd, drawn.net_file, {v.id: (v.length, v.width) for v in drawn.vehicles})
+    except UserError:
+        raise
+    except Exception as exc:  # an episode that crashes is a finding of the soak, not its end
+        failure: dict[str, Any] = {
+            **head, **dict.fromkeys(COUNT_KEYS, 0), "sumo_offnet_steps": None,
+            "error": f"{type(exc).__name__}: {exc}", "unsafe": ["error"], "dir": f"episodes/{name}",
+            "wall_time_s": round(time.perf_counter() - t0, 3)}
+        stats.unlink(missing_ok=True)
+        atomic_write_text(ep_dir / "scenario.toml", scenario_mod.dumps(drawn))
+        atomic_write_text(episodes / f"{name}.json", json.dumps(failure, indent=1))
+        return failure
     wall = time.perf_counter() - t0
-    ep = EpisodeDir(ep_dir)
-    fcd = check_fcd(ep.recording.fcd, drawn.net_file, {v.id: (v.length, v.width) for v in drawn.vehicles})
     result: dict[str, Any] = {
-        "episode": index, "seed": drawn.seed, "draw": draw, "ego_laps": drawn.episode.ego_laps,
+        **head,
         "collisions": int(metrics["collisions"]),
         **{k: v for k, v in fcd.as_dict().items() if k != "fcd_steps"},
         **_statistics(stats),
@@ -146,6 +161,7 @@ def run_soak_episode(cfg: SoakConfig, out: str | Path, index: int) -> dict[str, 
         "rule_compliance": metrics["rule_compliance"], "commands": metrics["commands"],
         "world_collision_events": read_json(ep.recording.meta).get("collisions", []),
         "wall_time_s": round(wall, 3),
+        "error": None,
     }
     result["unsafe"] = [k for k in UNSAFE_KEYS if result[k]]
     stats.unlink(missing_ok=True)
@@ -168,11 +184,12 @@ def _worker(cfg: dict[str, Any], out: str, indices: list[int]) -> None:
         run_soak_episode(config, out, k)
 
 
-def _results(out: Path, n: int) -> dict[int, dict[str, Any]]:
-    found = {}
-    for k in range(n):
-        p = out / "episodes" / f"{_name(k)}.json"
-        if p.is_file():
+def _results(out: Path, n: int, known: dict[int, dict[str, Any]] | None = None) -> dict[int, dict[str, Any]]:
+    """The finished episodes' results in DIR (reading only the files not in `known`)."""
+    found = dict(known or {})
+    for p in (out / "episodes").glob("*.json"):
+        k = int(p.stem) if p.stem.isdigit() else -1
+        if 0 <= k < n and k not in found:
             found[k] = read_json(p)
     return found
 
@@ -183,10 +200,15 @@ def summarize(cfg: SoakConfig, results: dict[int, dict[str, Any]], out: Path) ->
     totals: dict[str, Any] = {k: sum(int(e[k]) for e in eps) for k in COUNT_KEYS}
     offnet = [e["sumo_offnet_steps"] for e in eps if e.get("sumo_offnet_steps") is not None]
     totals["sumo_offnet_steps"] = sum(offnet) if offnet and len(offnet) == len(eps) else None
+    totals["errors"] = sum(1 for e in eps if e.get("error"))
+    rules = sorted({r for e in eps for r in e.get("rule_compliance", {})})
+    totals["rule_compliance_min"] = {r: min(e["rule_compliance"][r] for e in eps if r in e.get("rule_compliance", {}))
+                                     for r in rules}
     unsafe = [{"episode": e["episode"], "seed": e["seed"], "unsafe": e["unsafe"], "dir": e["dir"],
-               "replay": f"tprl replay export {out / e['dir']} --out BUNDLE",
+               "replay": None if e.get("error") else f"tprl replay export {out / e['dir']} --out BUNDLE",
+               "error": e.get("error"),
                "rerun": f"tprl evaluate {cfg.policy} --scenario {out / e['dir'] / 'scenario.toml'} "
-                        f"--laps {e['ego_laps']} --out EVAL_DIR"}
+                        + (f"--laps {e['ego_laps']} " if e.get("ego_laps") else "") + "--out EVAL_DIR"}
               for e in eps if e["unsafe"]]
     return {
         "format": FORMAT,
@@ -231,31 +253,39 @@ def soak(scenario: str | Path, out: str | Path, episodes: int, seed: int, policy
     _open(out, cfg)
     done = _results(out, cfg.episodes)
     pending = [k for k in range(cfg.episodes) if k not in done]
-    write = lambda: atomic_write_text(out / SOAK_FILE, json.dumps(summarize(cfg, done, out), indent=1))  # noqa: E731
+    last_write = [0.0]
+
+    def write(force: bool = False) -> None:  # soak.json at most every WRITE_EVERY_S: the episode files are the truth
+        if force or time.monotonic() - last_write[0] >= WRITE_EVERY_S:
+            atomic_write_text(out / SOAK_FILE, json.dumps(summarize(cfg, done, out), indent=1))
+            last_write[0] = time.monotonic()
+
+    failed: list[tuple[Path, int]] = []
     with tqdm(total=cfg.episodes, initial=len(done), unit="episode", desc="soak", disable=not progress) as bar:
-        if workers <= 1 or len(pending) <= 1:
-            for k in pending:
-                done[k] = run_soak_episode(cfg, out, k)
-                write()
-                bar.update(1)
-        else:
-            jobs = [start_child(_worker, asdict(cfg), str(out), pending[w::workers],
-                                log=out / "logs" / f"worker_{w}.log") for w in range(min(workers, len(pending)))]
-            while True:
-                running = [j for j in jobs if j.poll() is None]
-                now = _results(out, cfg.episodes)
-                if len(now) != len(done):
-                    bar.update(len(now) - len(done))
-                    done = now
+        try:
+            if workers <= 1 or len(pending) <= 1:
+                for k in pending:
+                    done[k] = run_soak_episode(cfg, out, k)
                     write()
-                if not running:
-                    break
-                time.sleep(0.5)
-            failed = [(j.log, j.wait()) for j in jobs if j.wait() != 0]
-            if failed:
-                write()
-                raise SoakWorkerError("; ".join(f"a soak worker exited with status {code} (log: {log})"
-                                                for log, code in failed)
-                                      + "; the finished episodes are kept: re-run the same command to resume")
-    write()
+                    bar.update(1)
+            else:
+                jobs = [start_child(_worker, asdict(cfg), str(out), pending[w::workers],
+                                    log=out / "logs" / f"worker_{w}.log") for w in range(min(workers, len(pending)))]
+                while True:
+                    running = [j for j in jobs if j.poll() is None]
+                    now = _results(out, cfg.episodes, done)
+                    if len(now) != len(done):
+                        bar.update(len(now) - len(done))
+                        done = now
+                        write()
+                    if not running:
+                        break
+                    time.sleep(0.5)
+                failed = [(j.log, code) for j in jobs if (code := j.wait()) != 0]
+        finally:
+            done = _results(out, cfg.episodes, done)
+            write(force=True)
+    if failed:
+        raise SoakWorkerError("; ".join(f"a soak worker exited with status {code} (log: {log})" for log, code in failed)
+                              + "; the finished episodes are kept: re-run the same command to resume")
     return read_json(out / SOAK_FILE)

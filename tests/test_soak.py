@@ -207,8 +207,8 @@ def test_soak_resumes_and_refuses_other_arguments(tmp_path: Path, capsys) -> Non
     assert res["complete"] and res["episodes_done"] == 2 and res["episodes_unsafe"] == 0
     assert [e["seed"] for e in res["episodes"]] == [episode_seed(4, 0), episode_seed(4, 1)]
     for key in ("collisions", "fcd_collisions", "offroad_steps", "teleports", "sumo_collisions",
-                "emergency_brakes", "sumo_offnet_steps"):
-        assert key in res["totals"] and all(key in e for e in res["episodes"])
+                "sumo_unconfirmed_collisions", "emergency_brakes", "sumo_offnet_steps", "rule_compliance_min"):
+        assert key in res["totals"] and (key == "rule_compliance_min" or all(key in e for e in res["episodes"]))
     assert res["totals"]["laps_completed"] == 2
     assert not (out / "episodes" / "00000").exists()  # safe episodes keep only their result
     stamp = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}

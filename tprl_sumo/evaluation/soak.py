@@ -46,10 +46,14 @@ __all__ = ["SoakConfig", "SoakWorkerError", "soak", "run_soak_episode", "UNSAFE_
 SOAK_FILE = "soak.json"
 WRITE_EVERY_S = 5.0  # [s] of wall time between rewrites of soak.json while episodes finish
 FORMAT = "tprl-soak/1"
-#: per-episode counts that make an episode unsafe when > 0
-UNSAFE_KEYS = ("collisions", "fcd_collisions", "sumo_collisions", "offroad_steps", "teleports")
-#: per-episode counts summed in the totals (`sumo_offnet_steps` is summed where reported, else null)
-COUNT_KEYS = (*UNSAFE_KEYS, "fcd_overlap_steps", "emergency_brakes", "laps_completed", "sim_steps")
+#: per-episode counts that make an episode unsafe when > 0 (an episode that raised is unsafe too)
+UNSAFE_KEYS = ("collisions", "fcd_collisions", "offroad_steps", "teleports")
+#: per-episode counts summed in the totals (`sumo_offnet_steps` is summed where reported, else null).
+#: `sumo_collisions` is SUMO's own count; `sumo_unconfirmed_collisions` the part of SUMO's reports that neither
+#: our footprints nor SUMO's FCD footprints confirm (SUMO checking an overridden ego where its lane mapping put
+#: it: docs/architecture.md, "Known limit"). A confirmed SUMO report is in `collisions`.
+COUNT_KEYS = (*UNSAFE_KEYS, "sumo_collisions", "sumo_unconfirmed_collisions", "fcd_overlap_steps",
+              "emergency_brakes", "laps_completed", "sim_steps")
 
 
 class SoakWorkerError(RuntimeError):
@@ -150,6 +154,7 @@ def run_soak_episode(cfg: SoakConfig, out: str | Path, index: int) -> dict[str, 
         atomic_write_text(episodes / f"{name}.json", json.dumps(failure, indent=1))
         return failure
     wall = time.perf_counter() - t0
+    meta = read_json(ep.recording.meta)
     result: dict[str, Any] = {
         **head,
         "collisions": int(metrics["collisions"]),
@@ -159,11 +164,13 @@ def run_soak_episode(cfg: SoakConfig, out: str | Path, index: int) -> dict[str, 
         "sumo_offnet_steps": _offnet_steps(ep, metrics),
         "laps_completed": int(metrics["laps_completed"]), "sim_steps": int(metrics["sim_steps"]),
         "rule_compliance": metrics["rule_compliance"], "commands": metrics["commands"],
-        "world_collision_events": read_json(ep.recording.meta).get("collisions", []),
+        "world_collision_events": meta.get("collisions", []),
+        "sumo_unconfirmed_collisions": len(meta.get("sumo_unconfirmed_collisions", [])),
+        "sumo_unconfirmed_events": meta.get("sumo_unconfirmed_collisions", []),
         "wall_time_s": round(wall, 3),
         "error": None,
     }
-    result["unsafe"] = [k for k in UNSAFE_KEYS if result[k]]
+    result["unsafe"] = _unsafe(result)
     stats.unlink(missing_ok=True)
     if result["unsafe"]:
         text = scenario_mod.dumps(drawn)
@@ -175,6 +182,11 @@ def run_soak_episode(cfg: SoakConfig, out: str | Path, index: int) -> dict[str, 
         result["dir"] = None
     atomic_write_text(episodes / f"{name}.json", json.dumps(result, indent=1))
     return result
+
+
+def _unsafe(result: dict[str, Any]) -> list[str]:
+    """Why an episode result is unsafe (empty: it is safe)."""
+    return [k for k in UNSAFE_KEYS if result.get(k)] + (["error"] if result.get("error") else [])
 
 
 def _worker(cfg: dict[str, Any], out: str, indices: list[int]) -> None:
@@ -196,8 +208,8 @@ def _results(out: Path, n: int, known: dict[int, dict[str, Any]] | None = None) 
 
 def summarize(cfg: SoakConfig, results: dict[int, dict[str, Any]], out: Path) -> dict[str, Any]:
     """soak.json's content: configuration, totals, unsafe episodes (with how to replay them), every episode."""
-    eps = [results[k] for k in sorted(results)]
-    totals: dict[str, Any] = {k: sum(int(e[k]) for e in eps) for k in COUNT_KEYS}
+    eps = [{**results[k], "unsafe": _unsafe(results[k])} for k in sorted(results)]
+    totals: dict[str, Any] = {k: sum(int(e.get(k) or 0) for e in eps) for k in COUNT_KEYS}
     offnet = [e["sumo_offnet_steps"] for e in eps if e.get("sumo_offnet_steps") is not None]
     totals["sumo_offnet_steps"] = sum(offnet) if offnet and len(offnet) == len(eps) else None
     totals["errors"] = sum(1 for e in eps if e.get("error"))

@@ -267,9 +267,13 @@ def test_unsafe_episode_is_kept_for_replay_and_exit_1(tmp_path: Path, capsys) ->
     drawn = scenario.load(kept / "scenario.toml")  # the drawn scenario, loadable to rerun the episode
     assert drawn.seed == ep["seed"] == res["unsafe_episodes"][0]["seed"]
     assert [v.length for v in drawn.vehicles] == [2.0, 2.0]
-    # the kept episode exports as a replay bundle
+    # the kept episode exports as a replay bundle, and its rerun command drives it again step for step
     assert main(["replay", "export", str(kept), "--out", str(tmp_path / "bundle")]) == 0
     assert (tmp_path / "bundle" / "bundle.json").is_file()
+    rerun = res["unsafe_episodes"][0]["rerun"].split()
+    assert rerun[:2] == ["tprl", "evaluate"] and rerun[-2:] == ["--out", "EVAL_DIR"]
+    assert main([*rerun[1:-1], str(tmp_path / "again"), "--json"]) == 0
+    assert (tmp_path / "again" / "trace.csv").read_bytes() == (kept / "trace.csv").read_bytes()
 
 
 @pytest.mark.slow
@@ -295,3 +299,17 @@ def test_soak_config_rejects_bad_numbers() -> None:
         SoakConfig.make("oval_train", 0, 1, "rule", None)
     with pytest.raises(UserError, match="--laps"):
         SoakConfig.make("oval_train", 1, 1, "rule", 0)
+
+
+def test_soak_with_a_trained_run_directory(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    assert main(["train", "--scenario", "oval_train", "--algo", "ppo", "--variant", "tprl", "--seed", "0",
+                 "--epochs", "1", "--steps-per-epoch", "1500", "--out", str(run), "--no-progress"]) == 0
+    out = tmp_path / "soak"
+    code = main(["soak", "oval_train", "--episodes", "1", "--seed", "2", "--out", str(out), "--laps", "1",
+                 "--policy", str(run), "--no-progress"])
+    res = json.loads((out / "soak.json").read_text())
+    assert res["config"]["policy"] == str(run.resolve()) and res["episodes_done"] == 1
+    assert code == (1 if res["episodes_unsafe"] else 0)
+    ep = res["episodes"][0]
+    assert ep["error"] is None and ep["sim_steps"] > 0 and ep["laps_completed"] == 1

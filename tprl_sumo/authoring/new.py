@@ -162,13 +162,14 @@ def _render(net_value: str, net_path: Path, route: FoundRoute, lane_w: float, v_
         t.kv("id", f"target_{j}", "unique vehicle id")
         t.kv("role", "target", "SUMO drives it")
         _vehicle(t, route, t_depart[j], depart_lanes[j % len(depart_lanes)], v_target, length, width, k, dyn,
-                 first=j == 0)
+                 speed_rule="0.278 x the route's speed limit")
     for i in range(egos):
         t.raw("")
         t.raw("[[vehicles]]")
         t.kv("id", "ego" if egos == 1 else f"ego_{i}", "unique vehicle id; one agent per ego")
         t.kv("role", "ego", "our driver: planner + MPC + emergency brake, a policy picks lane changes")
-        _vehicle(t, route, e_depart[i], depart_lanes[0], v_ego, length, width, k, dyn, first=False)
+        _vehicle(t, route, e_depart[i], depart_lanes[0], v_ego, length, width, k, dyn,
+                 speed_rule="0.556 x the route's speed limit")
     t.raw("")
     t.raw("[[rules]]")
     t.kv("name", "R1", "rule name (reported per rule)")
@@ -201,19 +202,18 @@ def _render(net_value: str, net_path: Path, route: FoundRoute, lane_w: float, v_
 
 
 def _vehicle(t: _Toml, route: FoundRoute, depart: float, lane: int, speed: float, length: float, width: float,
-             k: float, dyn: dict[str, float], first: bool) -> None:
-    hint = " (x k for the sizes, the speed limit for speeds)" if first else ""
+             k: float, dyn: dict[str, float], speed_rule: str) -> None:
     t.kv("route", "main", "a named route or a list of edge ids")
     t.kv("loop", route.loop, "drive the route again and again" if route.loop else "one trip")
     t.kv("depart_time", float(depart), "[s]")
     t.kv("depart_speed", speed, "[m/s], <= desired_speed")
-    t.kv("desired_speed", speed, f"[m/s] cruise speed{hint}")
+    t.kv("desired_speed", speed, f"[m/s] cruise speed: {speed_rule}")
     t.kv("lane", lane, "depart lane, 0 = rightmost")
     t.kv("depart_pos", 0.0, "[m] front bumper along the first edge")
-    t.kv("length", length, "[m]")
-    t.kv("width", width, "[m], <= the lane width")
-    t.kv("wheelbase", round(0.33 * k, 4), "[m], < length")
-    t.kv("min_gap", round(0.1 * k, 4), "[m] SUMO standstill gap")
+    t.kv("length", length, "[m] 0.5 x k")
+    t.kv("width", width, "[m] 0.25 x k, <= the lane width")
+    t.kv("wheelbase", round(0.33 * k, 4), "[m] 0.33 x k, < length")
+    t.kv("min_gap", round(0.1 * k, 4), "[m] SUMO standstill gap, 0.1 x k")
     t.kv("max_steer", 0.5, "[rad]")
     t.kv("max_steer_rate", 1.5, "[rad/s]")
     t.kv("max_accel", dyn["max_accel"], "[m/s^2]")

@@ -167,7 +167,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--check", action="store_true", help="only check that a fresh build equals the committed nets")
     b.set_defaults(func=cmd_nets_build)
 
-    sc_p = sub.add_parser("scenario", help="check and run scenario files")
+    sc_p = sub.add_parser("scenario", help="check, run, write, list and draw scenario files")
     sc_sub = sc_p.add_subparsers(dest="scenario_command", metavar="ACTION")
     sc_sub.required = True
     c = sc_sub.add_parser("check", help="validate scenario files (all problems in one pass)")

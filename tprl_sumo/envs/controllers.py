@@ -40,7 +40,8 @@ class BaselineController(Controller):
         if name not in BASELINES:
             raise UserError(f"baseline {name!r}: must be one of {', '.join(BASELINES)}")
         self.name = name
-        self.policy = {"rule": RulePolicy(), "keep": KeepPolicy()}.get(name)
+        self.policy: RulePolicy | KeepPolicy | None = (RulePolicy() if name == "rule" else KeepPolicy()
+                                                       if name == "keep" else None)
         if name == "sumo":
             self.ego_driver = "sumo"
         self.info = {"kind": "baseline", "policy": name}
@@ -49,6 +50,7 @@ class BaselineController(Controller):
         if self.policy is None:
             return int(Command.STAY)
         drv = env.driver(agent)
-        if not isinstance(drv, PlannerDriver) or drv.world is None:
+        world = env.world
+        if not isinstance(drv, PlannerDriver) or drv.world is None or world is None:
             return int(Command.STAY)
-        return int(self.policy.act(env.world, agent, drv))
+        return int(self.policy.act(world, agent, drv))

@@ -291,7 +291,7 @@ class TPRLParallelEnv(ParallelEnv):
         if hit is None:
             st = self._world.states[a]  # type: ignore[union-attr]
             scale = Scale.of(st.spec.length, st.geometry.lane_width, st.spec.desired_speed)
-            hit = self._sensing[a] = scale.apply(EnvConfig.SCALING["sensing_range"], self.config.sensing_range)
+            hit = self._sensing[a] = scale.apply("travel", self.config.sensing_range)  # (EnvConfig.SCALING)
         return hit
 
     def _scales(self, a: str) -> np.ndarray:

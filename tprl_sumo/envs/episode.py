@@ -166,7 +166,9 @@ def _write(out: Path, env: TPRLParallelEnv, tracer: StepTracer, book, recorder: 
             w = csv.writer(fh)
             w.writerow(cols)
             w.writerows([r[c] for c in cols] for r in tracer.rows)
-    commands, brakes, plans = [], [], []
+    commands: list[dict[str, Any]] = []
+    brakes: list[dict[str, Any]] = []
+    plans: list[Any] = []
     per_ego = {}
     for a in env.possible_agents:
         drv = env.driver(a)

@@ -98,9 +98,13 @@ class SumoLane:
 
 def _sumo_lane(lane, route_pos: int) -> SumoLane:
     shape = np.asarray(lane.getShape(), dtype=float)
-    u = shape[1] - shape[0]
-    v = shape[-1] - shape[-2]
-    u, v = u / np.linalg.norm(u), v / np.linalg.norm(v)
+    steps = np.diff(shape, axis=0)
+    lengths = np.hypot(steps[:, 0], steps[:, 1])
+    nonzero = np.flatnonzero(lengths > 1e-12)  # (a lane shape may repeat a point: its direction is the next one)
+    if len(nonzero):
+        u, v = steps[nonzero[0]] / lengths[nonzero[0]], steps[nonzero[-1]] / lengths[nonzero[-1]]
+    else:  # a lane of no length: no direction to move along
+        u = v = np.zeros(2)
     return SumoLane(lane.getID(), lane.getEdge().getID(), lane.getIndex(), route_pos,
                     (float(shape[0][0]), float(shape[0][1]), float(u[0]), float(u[1])),
                     (float(shape[-1][0]), float(shape[-1][1]), float(v[0]), float(v[1])),

@@ -94,8 +94,12 @@ def _kill_a_worker_mid_epoch(out: Path, after_s: float) -> dict:
     return seen
 
 
-def test_a_worker_killed_mid_epoch_is_replaced_and_the_metrics_do_not_change(tmp_path):
-    cfg = config(**{"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1})
+@pytest.mark.parametrize("on_ray", [False, True], ids=["local", "ray"])
+def test_a_worker_killed_mid_epoch_is_replaced_and_the_metrics_do_not_change(on_ray, request, tmp_path):
+    over = {"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1}
+    if on_ray:
+        over["run.ray"] = request.getfixturevalue("ray_cluster").address
+    cfg = config(**over)
     ref = tmp_path / "ref"
     train(cfg, ref)
     out = tmp_path / "killed"
@@ -164,19 +168,3 @@ def test_bench_scale_reports_throughput_and_efficiency():
     assert [r["collectors"] for r in res["rows"]] == [1, 2]
     assert res["rows"][0]["efficiency"] == 1.0 and all(r["sim_steps_per_s"] > 0 for r in res["rows"])
     assert res["rows"][1]["nodes"] == "local"
-
-
-def test_a_ray_actor_killed_mid_epoch_is_replaced_and_the_metrics_do_not_change(ray_cluster, tmp_path):
-    cfg = config(**{"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1,
-                    "run.ray": ray_cluster.address})
-    ref = tmp_path / "ref"
-    train(cfg, ref)
-    out = tmp_path / "killed"
-    result: dict = {}
-    killer = threading.Thread(target=lambda: result.update(_kill_a_worker_mid_epoch(out, 1.0)))
-    killer.start()
-    train(cfg, out)
-    killer.join()
-    assert "killed" in result
-    assert json.loads(RunDir(out).collectors.read_text())["workers"][1]["pid"] != result["killed"]
-    assert metrics(out) == metrics(ref)

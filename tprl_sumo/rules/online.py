@@ -82,38 +82,41 @@ class _Op:
         raise NotImplementedError
 
 
-class _AtomOp(_Op):
-    __slots__ = ("name",)
+class _Leaf(_Op):
+    """An operator without state or delay: a label or a constant."""
 
-    def __init__(self, name: str) -> None:
+    __slots__ = ()
+
+    def __init__(self) -> None:
         super().__init__(0)
-        self.name = name
 
     def reset(self) -> None:
         pass
+
+    def tail(self) -> list[Any]:
+        return []
+
+
+class _AtomOp(_Leaf):
+    __slots__ = ("name",)
+
+    def __init__(self, name: str) -> None:
+        super().__init__()
+        self.name = name
 
     def push(self, labels: Mapping[str, Any]) -> Any:
         return labels[self.name]
 
-    def tail(self) -> list[Any]:
-        return []
 
-
-class _ConstOp(_Op):
+class _ConstOp(_Leaf):
     __slots__ = ("value",)
 
     def __init__(self, value: Any) -> None:
-        super().__init__(0)
+        super().__init__()
         self.value = value
-
-    def reset(self) -> None:
-        pass
 
     def push(self, labels: Mapping[str, Any]) -> Any:
         return self.value
-
-    def tail(self) -> list[Any]:
-        return []
 
 
 class _Delayed(_Op):

@@ -33,6 +33,7 @@ import torch
 from tensordict import TensorDictBase
 
 from tprl_sumo.agents.config import TrainConfig
+from tprl_sumo.agents.direct_collector import make_collector
 from tprl_sumo.agents.env_handle import EnvHandle
 from tprl_sumo.agents.seeding import worker_seed
 from tprl_sumo.atomic import atomic_write_text
@@ -58,7 +59,6 @@ class RolloutWorker:
     """One rollout worker's state, inside its own process: the env, the policy copy, the collector."""
 
     def __init__(self, config: dict[str, Any], index: int, policy_factory: PolicyFactory, on_ray: bool = False) -> None:
-        from tprl_sumo.agents.direct_collector import make_collector
         from tprl_sumo.agents.env_handle import build_env
         from tprl_sumo.agents.training_run import PolicyTimer
 
@@ -70,7 +70,6 @@ class RolloutWorker:
         self.policy = policy_factory(self.envh, cfg)
         self.timer = PolicyTimer(self.policy)
         self.collector: Any = None
-        self._make_collector = make_collector
         self.batches: Iterator[TensorDictBase] | None = None
         self.node = _ray_node_id() if on_ray else LOCAL_NODE
 
@@ -84,7 +83,7 @@ class RolloutWorker:
         `rng_seed` first. Returns the batch and the worker's env and policy seconds."""
         self.policy.load_state_dict(torch.load(io.BytesIO(weights), weights_only=True))
         if self.collector is None:
-            self.collector = self._make_collector(self.envh, self.policy, frames, self.cfg.run.collector)
+            self.collector = make_collector(self.envh, self.policy, frames, self.cfg.run.collector)
             self.batches = iter(self.collector)
         torch.manual_seed(rng_seed)
         meter = self.envh.meter
@@ -346,8 +345,6 @@ def build_collector(cfg: TrainConfig, envh: EnvHandle, policy: torch.nn.Module, 
                     run: RunDir | None = None, policy_factory: PolicyFactory | None = None):
     """The trainers' collector: K rollout workers (`run.collectors`, on Ray with `run.ray`; where they run is
     written to RUN_DIR/collectors.json), else `make_collector` in the trainer's process."""
-    from tprl_sumo.agents.direct_collector import make_collector
-
     if cfg.run.collectors:
         if policy_factory is None:
             raise ValueError("rollout workers need the policy factory (they build their own copy)")

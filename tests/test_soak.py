@@ -14,7 +14,7 @@ from tprl_sumo import scenario
 from tprl_sumo.cli import main
 from tprl_sumo.errors import ScenarioError, UserError
 from tprl_sumo.evaluation.fcd_check import check_fcd
-from tprl_sumo.evaluation.randomize import draw_episode, episode_seed
+from tprl_sumo.randomize import draw_episode, episode_seed
 from tprl_sumo.sim.world import BumperPose, World
 
 if sys.version_info >= (3, 11):

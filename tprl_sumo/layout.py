@@ -145,6 +145,11 @@ class RunDir:
         return self.root / "policy.pt"
 
     @property
+    def summary(self) -> Path:
+        """The finished run in one JSON: epochs, simulation steps, wall time [s] and the processes it used."""
+        return self.root / "summary.json"
+
+    @property
     def tb(self) -> Path:
         return self.root / "tb"
 

@@ -158,10 +158,11 @@ class RewardSpec:
 
 @dataclass(frozen=True)
 class RandomizeSpec:
-    """Ranges a soak (`tprl soak`) draws each episode from, so that many episodes cover many situations.
+    """Ranges a soak (`tprl soak`) or a training with `env.randomize` draws each episode from, so that many
+    episodes cover many situations.
 
-    Unset ranges are not drawn; a scenario without a `[randomize]` table runs unchanged everywhere (training and
-    evaluation never read this table). Drawn per vehicle, in file order, from (soak seed, episode index).
+    Unset ranges are not drawn; a scenario without a `[randomize]` table runs unchanged everywhere (evaluation
+    never reads this table). Drawn per vehicle, in file order, from (soak seed, episode index).
     """
 
     depart_time: tuple[float, float] | None = None  # [s] shift added to each vehicle's depart_time (floored at 0)

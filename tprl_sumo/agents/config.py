@@ -39,6 +39,8 @@ __all__ = [
     "DDQNSection",
     "TrainConfig",
     "load_config",
+    "resolve_config",
+    "builtin_configs",
     "config_reference",
     "field_docs",
     "RESUME_MUTABLE",
@@ -121,7 +123,8 @@ class EnvSection:
     observation: str = "paper"
     """observation: paper = {r_s, r_d, d_l, d_r, v}; extended = + the k nearest vehicles"""
     randomize: bool = False
-    """jitter depart times and target speeds per episode (seeded)"""
+    """draw each episode from the scenario's [randomize] table (depart times, speeds, lanes, number of targets;
+    seeded from the episode's reset seed, so runs repeat); the scenario must have the table"""
     max_episode_time: float = 0.0
     """[s] end episodes earlier than the scenario's max_time (0 = the scenario's); for short tests"""
     workers: int = 1
@@ -336,9 +339,31 @@ class TrainConfig:
         return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
 
 
-def load_config(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
-    """`base` (defaults) updated from a TOML file with sections [run], [env], [ppo], [ddqn]."""
+def builtin_configs() -> list[str]:
+    """Names of the shipped training presets (`tprl_sumo/data/configs/*.toml`: paper, tuned)."""
+    from tprl_sumo.data import CONFIGS_DIR
+
+    return sorted(f.stem for f in CONFIGS_DIR.glob("*.toml"))
+
+
+def resolve_config(path: str | Path) -> Path:
+    """The file a `--config` argument names: an existing path as given, else a built-in preset by name."""
     p = Path(path)
+    if p.exists() or p.suffix or len(p.parts) != 1:
+        return p
+    from tprl_sumo.data import CONFIGS_DIR
+
+    builtin = CONFIGS_DIR / f"{p.name}.toml"
+    if builtin.is_file():
+        return builtin
+    raise UserError(f"--config {path}: no such file and no built-in preset of that name (built-in: "
+                    f"{', '.join(builtin_configs())})")
+
+
+def load_config(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
+    """`base` (defaults) updated from a TOML file with sections [run], [env], [ppo], [ddqn]; `path` may name a
+    built-in preset (`paper`, `tuned`: tprl_sumo/data/configs/)."""
+    p = resolve_config(path)
     try:
         raw = tomllib.loads(p.read_text())
     except FileNotFoundError:

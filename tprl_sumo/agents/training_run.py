@@ -16,7 +16,9 @@ A trainer builds its env, models, collector, loss and optimiser, then::
 from __future__ import annotations
 
 import contextlib
+import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,9 +34,16 @@ from tprl_sumo.agents.progress import Progress, summary_line
 from tprl_sumo.agents.recording import EpisodeRecorder
 from tprl_sumo.agents.seeding import restore_rng
 from tprl_sumo.agents.signals import deferred_interrupts
+from tprl_sumo.atomic import atomic_write_text
 from tprl_sumo.layout import RunDir
 
 __all__ = ["Counters", "PolicyTimer", "TrainingRun"]
+
+
+def _version() -> str:
+    from tprl_sumo import __version__
+
+    return __version__
 
 
 @dataclass
@@ -165,9 +174,19 @@ class TrainingRun:
         return row
 
     def finish(self, policy_record: dict[str, Any]) -> dict[str, Any]:
-        """Write the final policy (for `load_policy`) and return the trainer's summary."""
-        c = self.counters
+        """Write the final policy (for `load_policy`) and RUN_DIR/summary.json; return the trainer's summary."""
+        c, r = self.counters, self.cfg.run
         atomic_torch_save(policy_record, self.run.policy)
-        return {"run_dir": str(self.run.root), "epochs": c.epoch, "sim_steps": c.sim_steps,
-                "best_return": c.best_return, "policy": str(self.run.policy),
-                "last": self.log.read()[-1] if c.epoch else {}}
+        workers = r.collectors or (self.cfg.env.workers if self.cfg.env.workers > 1 else 0)
+        summary = {"run_dir": str(self.run.root), "algo": r.algo, "variant": self.cfg.env.variant,
+                   "scenario": self.envh.scenario_name, "seed": r.seed,
+                   "epochs": c.epoch, "sim_steps": c.sim_steps, "env_steps": c.env_steps, "episodes": c.episodes,
+                   "best_return": c.best_return,
+                   # the epochs' wall time summed over every session of the run (resumes included) [s]
+                   "train_wall_s": round(c.wall_s, 1),
+                   # busy processes: the trainer plus its rollout / env worker processes (one SUMO each, one
+                   # thread each), i.e. the cores one training keeps busy
+                   "processes": 1 + workers, "torch_threads": r.torch_threads, "cpus_on_machine": os.cpu_count(),
+                   "version": _version(), "policy": str(self.run.policy)}
+        atomic_write_text(self.run.summary, json.dumps(summary, indent=1))
+        return summary | {"last": self.log.read()[-1] if c.epoch else {}}

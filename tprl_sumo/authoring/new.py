@@ -192,7 +192,7 @@ def _render(net_value: str, net_path: Path, route: FoundRoute, lane_w: float, v_
     t.raw("[reward]")
     t.kv("preset", "paper", "rules only; `progress` adds a reward per metre driven")
     t.raw("")
-    t.raw("[randomize]             # drawn per episode by `tprl soak` only (other commands run the file as is)")
+    t.raw("[randomize]             # drawn per episode by `tprl soak` and training with env.randomize")
     t.kv("depart_time", [-1.0, 2.0], "[s] added to each vehicle's depart_time (floored at 0)")
     t.kv("speed_factor", [0.8, 1.2], "[-] factor on each vehicle's desired and depart speed")
     t.kv("lanes", depart_lanes, "each vehicle's depart lane is drawn from these")

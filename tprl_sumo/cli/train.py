@@ -51,7 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    "cluster), local (start one here) or HOST:PORT (run.ray; needs --collectors)")
     p.add_argument("--max-episode-time", type=float, dest="max_episode_time",
                    help="[s] shorter episodes than the scenario's max_time (env.max_episode_time)")
-    p.add_argument("--config", type=Path, help="TOML file with [run] [env] [ppo] [ddqn] tables")
+    p.add_argument("--config", help="TOML file with [run] [env] [ppo] [ddqn] tables, or a built-in preset: paper "
+                   "(the paper's setup) | tuned (docs/results.md)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="any config key, TOML value syntax (e.g. --set ppo.clip=0.1 --set ppo.hidden=[64,64])")
     p.add_argument("--resume", action="store_true",

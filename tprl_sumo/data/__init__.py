@@ -1,5 +1,5 @@
 """Files shipped inside the package: the built-in nets (plain-XML sources + built ``*.net.xml``), scenarios and
-the rule catalogue.
+the rule catalogue and the training presets.
 
 Read through :mod:`importlib.resources`, so an installed wheel needs no checkout. SUMO reads files by path, so
 the package must be installed as files on disk (what pip does), not zipped.
@@ -10,7 +10,7 @@ from __future__ import annotations
 from importlib.resources import files
 from pathlib import Path
 
-__all__ = ["NETS_DIR", "SCENARIOS_DIR", "RULES_DIR"]
+__all__ = ["NETS_DIR", "SCENARIOS_DIR", "RULES_DIR", "CONFIGS_DIR"]
 
 
 def _directory(name: str) -> Path:
@@ -26,3 +26,5 @@ NETS_DIR: Path = _directory("sumo_nets")
 SCENARIOS_DIR: Path = _directory("scenarios")
 #: the rule catalogue: ``catalogue.toml`` (`tprl_sumo.catalogue`)
 RULES_DIR: Path = _directory("rules")
+#: built-in training configs (presets): ``<name>.toml``, loadable by name (``tprl train --config tuned``)
+CONFIGS_DIR: Path = _directory("configs")

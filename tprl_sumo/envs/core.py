@@ -36,6 +36,7 @@ from tprl_sumo.planning.hybrid_astar import PlannerConfig
 from tprl_sumo.planning.mpc import MPCConfig
 from tprl_sumo.planning.policies import RulePolicy
 from tprl_sumo.planning.safety import EmergencyBrakeConfig
+from tprl_sumo.randomize import draw_episode
 from tprl_sumo.rules.reward import RuleBook
 from tprl_sumo.scaling import Scale, scaling_table
 from tprl_sumo.scenario import LabelParams, Scenario
@@ -58,7 +59,8 @@ class EnvConfig:
     k_nearest: int = 2  # vehicles in the extended observation
     sensing_range: float = 10.0  # [m] r_s is clipped to +-this; no vehicle in range -> r_s = +range; a model-car
                                  # value scaled to each ego as a distance driven (x desired speed / 0.556 m/s)
-    randomize: bool = False  # jitter depart times and target speeds per episode (seeded) for training
+    randomize: bool = False  # draw each episode from the scenario's [randomize] table (tprl_sumo.randomize),
+                             # seeded from the env's reset seed; the scenario must have one
     max_time: float | None = None  # [s] override of the scenario's episode max_time
     record_step_rewards: bool = False  # keep every simulation step's reward per agent in `env.step_rewards`
     sumo_backend: str = "libsumo"  # or "traci" (slower; several simulations in one process)
@@ -119,6 +121,9 @@ class TPRLParallelEnv(ParallelEnv):
         self._book: RuleBook | None = None
         self._rng = np.random.default_rng(scenario.seed)
         self._episode = 0
+        if self.config.randomize and not scenario.randomize.active:
+            raise UserError(f"scenario {scenario.name!r}: randomize (env.randomize) needs a [randomize] table in "
+                            "the scenario file (docs/scenarios.md, 'Randomised episodes')")
         self._sim_steps = 0
         n = observation_size(self.config)
         self._obs_space = spaces.Box(low=-np.inf, high=np.inf, shape=(n,), dtype=np.float32)
@@ -131,29 +136,20 @@ class TPRLParallelEnv(ParallelEnv):
         return self._act_space
 
     # --------------------------------------------------------------------------------------------- episode
-    def _episode_scenario(self) -> Scenario:
+    def _episode_scenario(self, seed: int) -> Scenario:
+        """This episode's scenario: the file's, or (env.randomize) a draw from its `[randomize]` table."""
         sc = self.scenario
         if self.config.max_time is not None:
             sc = replace(sc, episode=replace(sc.episode, max_time=self.config.max_time))
         if not self.config.randomize:
             return sc
-        rng = self._rng
-        vehicles = []
-        for v in sc.vehicles:
-            if v.is_ego:
-                vehicles.append(replace(v, depart_time=v.depart_time + float(rng.uniform(-2.0, 4.0)) if
-                                        v.depart_time > 2.0 else v.depart_time))
-            else:
-                f = float(rng.uniform(0.8, 1.2))
-                vehicles.append(replace(v, desired_speed=v.desired_speed * f,
-                                        depart_speed=min(v.depart_speed * f, v.desired_speed * f)))
-        return replace(sc, vehicles=tuple(vehicles))
+        return draw_episode(sc, seed, 0)[0]  # a function of the reset seed alone
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         sumo_seed = int(self._rng.integers(0, 2**31 - 1))
-        sc = self._episode_scenario()
+        sc = self._episode_scenario(sumo_seed)
         if self._world is not None and self._world.scenario != sc:
             self._world.close()
             self._world = None

@@ -7,9 +7,9 @@ first use.
 
 from tprl_sumo.lazy import lazy_exports
 
-__all__ = ["evaluate", "make_controller", "report", "reproduce", "BUDGETS", "soak", "check_fcd", "draw_episode"]
+__all__ = ["evaluate", "make_controller", "report", "reproduce", "BUDGETS", "soak", "check_fcd"]
 
 __getattr__ = lazy_exports(__name__, {
     "evaluate": "evaluate", "make_controller": "evaluate", "report": "report", "reproduce": "reproduce",
-    "BUDGETS": "reproduce", "soak": "soak", "check_fcd": "fcd_check", "draw_episode": "randomize",
+    "BUDGETS": "reproduce", "soak": "soak", "check_fcd": "fcd_check",
 })

@@ -37,8 +37,8 @@ from tprl_sumo.envs.episode import evaluate_episode
 from tprl_sumo.errors import UserError
 from tprl_sumo.evaluation.evaluate import make_controller
 from tprl_sumo.evaluation.fcd_check import check_fcd
-from tprl_sumo.evaluation.randomize import draw_episode
 from tprl_sumo.layout import EpisodeDir, read_json
+from tprl_sumo.randomize import draw_episode
 from tprl_sumo.scenario import Scenario
 
 __all__ = ["SoakConfig", "SoakWorkerError", "soak", "run_soak_episode", "UNSAFE_KEYS", "COUNT_KEYS", "SOAK_FILE"]

@@ -169,3 +169,30 @@ def test_bad_overrides_and_single_agent_with_two_egos() -> None:
         make_parallel_env(OVAL, variant="skip")
     with pytest.raises(UserError, match="needs exactly one"):
         TPRLSingleAgentEnv(TWO)
+
+
+def test_randomize_draws_each_episode_from_the_scenario_table() -> None:
+    """env.randomize: every reset draws a scenario from its [randomize] table, as a function of the reset seed."""
+    def episode(env, seed: int):
+        env.reset(seed=seed)
+        sc = env._world.scenario
+        return tuple((v.id, v.depart_time, v.desired_speed) for v in sc.vehicles)
+
+    env = make_parallel_env("oval_train_tuned", variant="tprl", randomize=True, decision_period=25, max_time=20.0)
+    try:
+        drawn = [episode(env, s) for s in range(1, 7)]
+        again = episode(env, 1)
+    finally:
+        env.close()
+    assert again == drawn[0] and len(set(drawn)) == len(drawn)  # a function of the reset seed, new each seed
+    assert len({len(d) for d in drawn}) > 1  # the number of targets is drawn too (1-3, plus the ego)
+    base = {v.id: v for v in env.scenario.vehicles}
+    lo, hi = env.scenario.randomize.speed_factor
+    for vid, depart, speed in (x for d in drawn for x in d):
+        assert lo * base[vid].desired_speed <= speed <= hi * base[vid].desired_speed
+        assert base[vid].depart_time <= depart <= base[vid].depart_time + 4.0
+
+
+def test_randomize_needs_a_randomize_table() -> None:
+    with pytest.raises(UserError, match=r"needs a \[randomize\] table"):
+        make_parallel_env(ROOT / "scenarios" / "oval_two_egos.toml", variant="tprl", randomize=True)

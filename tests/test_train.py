@@ -216,6 +216,27 @@ def test_bad_config_files_exit_2(tmp_path, capsys):
     assert exc.value.code == 2
 
 
+def test_built_in_presets(tmp_path, capsys):
+    """`--config paper` is the paper's table (= the defaults but for its 100 epochs); `--config tuned` loads and
+    validates; an unknown name lists the presets (exit 2)."""
+    from tprl_sumo.agents.config import builtin_configs
+
+    assert builtin_configs() == ["paper", "tuned"]
+    paper = load_config("paper")
+    assert paper == TrainConfig().with_overrides({"run.epochs": 100})
+    assert (paper.ppo.policy_lr, paper.ppo.value_lr, paper.ppo.train_iters, paper.ppo.minibatch, paper.ppo.clip,
+            paper.ppo.gamma, paper.ppo.gae_lambda, paper.ppo.hidden, paper.ppo.activation) == \
+        (1e-3, 3e-4, 80, 46, 0.2, 0.99, 0.97, [64, 32], "tanh")  # the paper's table
+    tuned = load_config("tuned")
+    assert (tuned.run.algo, tuned.env.variant, tuned.env.randomize) == ("ddqn", "tprl", True)
+    assert scenario_mod.load(tuned.env.scenario).reward.preset == "progress"
+    assert main(["train", "--out", str(tmp_path / "r"), "--config", "tuned", "--seed", "3", "--print-config"]) == 0
+    assert 'algo = "ddqn"' in capsys.readouterr().out
+    assert main(["train", "--out", str(tmp_path / "r"), "--config", "tunde"]) == 2
+    assert "no built-in preset of that name (built-in: paper, tuned)" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 def test_config_precedence_and_round_trip(tmp_path):
     (tmp_path / "c.toml").write_text("[ppo]\nclip = 0.1\nhidden = [32, 16]\n[run]\nseed = 5\nepochs = 9\n")
     p = argparse.ArgumentParser()

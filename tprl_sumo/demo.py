@@ -1,10 +1,12 @@
 """`tprl demo`: the main job on defaults, in minutes.
 
-1. a short TPRL PPO training on the oval (progress bar),
-2. its evaluation on the crossroad, beside the rule-based reference,
+1. a short TPRL training on the oval with the `tuned` preset (docs/results.md: Double DQN, a progress reward,
+   randomised episodes with up to three slow targets), with a progress bar,
+2. its greedy evaluation on the crossroad, beside the rule-based reference,
 3. the report (figures + table),
 4. a sumo-gui replay bundle of the evaluation,
-then a summary of what each file is. Everything goes to ./tprl-demo/ (or --out). Running it again continues:
+then a summary of what each file is and how the trained agent compares (its time cost over the rule-based
+policy's). Everything goes to ./tprl-demo/ (or --out). Running it again continues:
 finished steps are kept, an interrupted training resumes.
 """
 
@@ -12,13 +14,13 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from tprl_sumo.errors import UserError
 from tprl_sumo.layout import EpisodeDir, RunDir, read_json
-from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
+from tprl_sumo.scenario import TEST_SCENARIO
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -26,9 +28,10 @@ __all__ = ["DemoConfig", "run_demo"]
 @dataclass(frozen=True)
 class DemoConfig:
     out: Path = Path("tprl-demo")
-    train_scenario: str = TRAIN_SCENARIO
+    preset: str = "tuned"  # training config: a built-in preset (tprl_sumo/data/configs) or a TOML file
+    train_scenario: str | None = None  # None = the preset's
     test_scenario: str = TEST_SCENARIO
-    epochs: int = 4
+    epochs: int = 30  # the preset's epsilon schedule ends after 15
     steps_per_epoch: int = 20000  # simulation steps (the paper's epoch)
     eval_laps: int = 2
     seed: int = 0
@@ -41,7 +44,8 @@ def _step(title: str) -> float:
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run (or continue) the demo; returns the paths written."""
-    from tprl_sumo.agents import TrainConfig, train
+    from tprl_sumo.agents import train
+    from tprl_sumo.agents.config import load_config
     from tprl_sumo.evaluation.evaluate import evaluate
     from tprl_sumo.evaluation.report import report
 
@@ -54,11 +58,13 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     run_dir, ev_dir, ref_dir = out / "run", out / "eval", out / "eval_rule"
     rep_dir, bundle = out / "report", out / "replay"
 
-    t = _step(f"1/4 training TPRL PPO on the oval: {cfg.epochs} epochs x {cfg.steps_per_epoch} simulation steps")
-    base = TrainConfig()
-    config = replace(base, run=replace(base.run, algo="ppo", seed=cfg.seed, epochs=cfg.epochs,
-                                       steps_per_epoch=cfg.steps_per_epoch),
-                     env=replace(base.env, scenario=cfg.train_scenario, variant="tprl"))
+    base = load_config(cfg.preset)
+    over = {"run.seed": cfg.seed, "run.epochs": cfg.epochs, "run.steps_per_epoch": cfg.steps_per_epoch}
+    if cfg.train_scenario is not None:
+        over["env.scenario"] = cfg.train_scenario
+    config = base.with_overrides(over)
+    t = _step(f"1/4 training {config.run.algo.upper()} {config.env.variant} ({cfg.preset} preset) on "
+              f"{config.env.scenario}: {cfg.epochs} epochs x {cfg.steps_per_epoch} simulation steps")
     run = RunDir(run_dir)
     resume = run.latest.is_file()
     if not run.is_finished(cfg.epochs):
@@ -93,7 +99,10 @@ def _summary(out: Path, results: dict[str, dict], rep: dict) -> str:
         m = results[name]
         comp = ", ".join(f"{k} {v:.3f}" for k, v in m["rule_compliance"].items())
         return (f"compliance {comp}; emergency brakes {m['emergency_brakes']}; time cost {m['time_cost_s']:.0f} s; "
-                f"laps {m['laps_completed']}; collisions {m['collisions']}")
+                f"laps {m['laps_completed']}; lane changes {m['commands']['accepted']}; "
+                f"collisions {m['collisions']}")
+
+    ratio = results["eval"]["time_cost_s"] / results["eval_rule"]["time_cost_s"]
 
     return "\n".join([
         f"tprl demo finished. In {out}/:",
@@ -109,5 +118,7 @@ def _summary(out: Path, results: dict[str, dict], rep: dict) -> str:
         f"--out demo.mp4`",
         f"  trained policy:      {line('eval')}",
         f"  rule-based policy:   {line('eval_rule')}",
-        "  (a demo-length training; `tprl reproduce --budget small` runs the paper's comparison)",
+        f"  time cost, trained / rule-based: {ratio:.2f} (1.00 = as fast as the hand-written policy)",
+        "  (a demo-length training; `tprl train --config tuned` trains the full preset, `tprl reproduce --budget "
+        "paper` runs the paper's comparison)",
     ])

@@ -114,9 +114,16 @@ def tiny_run(tmp_path_factory) -> Path:
     return run
 
 
-def test_train_evaluate_report_pipeline(tiny_run: Path, tmp_path: Path) -> None:
-    ev = tmp_path / "eval"
+@pytest.fixture(scope="module")
+def tiny_eval(tiny_run: Path, tmp_path_factory) -> Path:
+    """`tiny_run`'s policy evaluated for one lap on the oval."""
+    ev = tmp_path_factory.mktemp("tiny_eval") / "eval"
     assert main(["evaluate", str(tiny_run), "--scenario", str(OVAL), "--laps", "1", "--out", str(ev)]) == 0
+    return ev
+
+
+def test_train_evaluate_report_pipeline(tiny_run: Path, tiny_eval: Path, tmp_path: Path) -> None:
+    ev = tiny_eval
     m = json.loads((ev / "metrics.json").read_text())
     info = json.loads((ev / "eval.json").read_text())
     assert m["laps_completed"] == 1 and info["policy"]["kind"] == "learned" and info["variant"] == "tprl"
@@ -133,6 +140,90 @@ def test_train_evaluate_report_pipeline(tiny_run: Path, tmp_path: Path) -> None:
     for f in ("training_return.png", "training_rules.png", "test_metrics.png", "results.md"):
         assert (rep / f).is_file(), f
     assert "| ppo | tprl | 1 |" in (rep / "results.md").read_text()
+
+
+def _md_table(text: str, heading: str) -> list[dict[str, str]]:
+    """The rows of the markdown table under `heading` in results.md, by column header."""
+    lines = text.split(heading + "\n\n", 1)[1].split("\n\n", 1)[0].splitlines()
+    head = [c.strip() for c in lines[0].strip("|").split("|")]
+    return [dict(zip(head, (c.strip() for c in line.strip("|").split("|")))) for line in lines[2:]]
+
+
+def _copy_eval(src: Path, dst: Path, metrics: dict | None = None, policy: dict | None = None) -> None:
+    """An evaluation directory (metrics.json + eval.json) from a real one, with some values replaced."""
+    dst.mkdir()
+    m = json.loads((src / "metrics.json").read_text()) | (metrics or {})
+    info = json.loads((src / "eval.json").read_text())
+    info["policy"] |= policy or {}
+    (dst / "metrics.json").write_text(json.dumps(m))
+    (dst / "eval.json").write_text(json.dumps(info))
+
+
+def test_report_steps_wall_time_and_per_evaluation_table(tiny_run: Path, tiny_eval: Path, tmp_path: Path) -> None:
+    """Curves against simulation steps and wall time; the per-evaluation table with the time cost over the
+    rule-based reference's of the same laps (the mean of two) and lane changes per lap; wall time and processes
+    per run. A run from before sim_steps / wall_s: curves per epoch, no wall-time figure."""
+    rule = tmp_path / "rule"
+    assert main(["evaluate", "rule", "--scenario", str(OVAL), "--laps", "1", "--out", str(rule)]) == 0
+    rule_t = json.loads((rule / "metrics.json").read_text())["time_cost_s"]
+    _copy_eval(rule, tmp_path / "rule_slow", {"time_cost_s": 2 * rule_t})
+    _copy_eval(tiny_eval, tmp_path / "two_laps", {"laps_completed": 2}, {"seed": 1})  # no rule run of 2 laps
+    rep = tmp_path / "report"
+    assert main(["report", str(tiny_run), str(tiny_eval), str(rule), str(tmp_path / "rule_slow"),
+                 str(tmp_path / "two_laps"), "--out", str(rep)]) == 0
+    for f in ("training_return.png", "training_return_wall.png", "training_rules.png", "test_metrics.png"):
+        assert (rep / f).stat().st_size > 0, f
+    text = (rep / "results.md").read_text()
+    assert "training_return.png, training_rules.png: against simulation steps" in text
+
+    per_eval = _md_table(text, "## Test on the crossroad, per evaluation")
+    assert [(r["policy"], r["seed"], r["evaluation"]) for r in per_eval] == [
+        ("ppo", "0", "eval"), ("ppo", "1", "two_laps"), ("rule", "–", "rule"), ("rule", "–", "rule_slow")]
+    m = json.loads((tiny_eval / "metrics.json").read_text())
+    learned = per_eval[0]
+    assert learned["time cost / rule-based's"] == f"{m['time_cost_s'] / (1.5 * rule_t):.2f}"
+    assert learned["accepted lane changes / lap"] == f"{m['commands']['accepted']:.1f}"  # 1 lap
+    assert learned["collisions"] == str(m["collisions"]) and learned["laps"] == "1"
+    assert per_eval[1]["time cost / rule-based's"] == "–"
+    assert per_eval[1]["accepted lane changes / lap"] == f"{m['commands']['accepted'] / 2:.1f}"
+    assert [r["time cost / rule-based's"] for r in per_eval[2:]] == [f"{1 / 1.5:.2f}", f"{2 / 1.5:.2f}"]
+    mean = _md_table(text, "## Test on the crossroad (mean ± std over seeds; min in brackets)")
+    assert [r["policy"] for r in mean] == ["ppo", "rule"]
+    assert mean[1]["time cost / rule-based's"] == f"{1.0:.2f} ± {0.5 / 1.5:.2f}"
+    assert "accepted lane changes / lap" in mean[0]
+
+    summary = json.loads((tiny_run / "summary.json").read_text())
+    (wall,) = _md_table(text, "## Training wall time (per run; processes: the trainer and its worker processes, "
+                              "from summary.json)")
+    last = (tiny_run / "metrics.csv").read_text().splitlines()
+    wall_s = float(dict(zip(last[0].split(","), last[-1].split(",")))["wall_s"])
+    assert wall == {"algorithm": "ppo", "variant": "tprl", "seed": "0", "epochs": "1",
+                    "simulation steps": str(summary["sim_steps"]), "wall time [min]": f"{wall_s / 60:.1f}",
+                    "processes": str(summary["processes"]), "run": "run"}
+
+    # a run from before sim_steps and wall_s were logged (and summary.json written): every curve per epoch
+    old = tmp_path / "old_run"
+    old.mkdir()
+    (old / "config.toml").write_text((tiny_run / "config.toml").read_text())
+    import csv
+
+    with (tiny_run / "metrics.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    with (old / "metrics.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, [c for c in rows[0] if c not in ("sim_steps", "wall_s")], extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    rep_old = tmp_path / "report_old"
+    assert main(["report", str(tiny_run), str(old), "--out", str(rep_old)]) == 0
+    assert (rep_old / "training_return.png").is_file() and (rep_old / "training_rules.png").is_file()
+    assert not (rep_old / "training_return_wall.png").exists()
+    text = (rep_old / "results.md").read_text()
+    assert ("training_return.png, training_rules.png: per epoch (a run without sim_steps); "
+            "no training_return_wall.png (a run without wall_s)") in text
+    runs = _md_table(text, "## Training wall time (per run; processes: the trainer and its worker processes, "
+                           "from summary.json)")
+    assert [(r["run"], r["wall time [min]"], r["processes"]) for r in runs] == [
+        ("old_run", "–", "–"), ("run", f"{wall_s / 60:.1f}", str(summary["processes"]))]
 
 
 def test_checkpoint_with_another_observation_size(tiny_run: Path, tmp_path: Path, capsys) -> None:

@@ -102,7 +102,8 @@ def _summary(out: Path, results: dict[str, dict], rep: dict) -> str:
         "  eval/                the trained policy on the crossroad: metrics.json, trace.csv (every step: labels,",
         "                       rule verdicts, commands, emergency brakes), events.json, recording/",
         "  eval_rule/           the same for the rule-based reference policy",
-        "  report/              training_return.png, training_rules.png, test_metrics.png, results.md",
+        "  report/              training_return.png, training_return_wall.png, training_rules.png, "
+        "test_metrics.png, results.md",
         f"  replay/              sumo-gui bundle: `tprl replay play {out}/replay` (under xvfb-run without a "
         f"display),",
         f"                       or `python {out}/replay/play.py`; a video: `tprl replay video {out}/replay "

@@ -36,17 +36,18 @@ from tprl_sumo.agents.env_handle import EnvHandle, build_env
 from tprl_sumo.agents.policy import build_mlp, policy_record
 from tprl_sumo.agents.rollout_workers import build_collector, collector_nodes
 from tprl_sumo.agents.seeding import epoch_seed, seed_everything
-from tprl_sumo.agents.training_run import TrainingRun
+from tprl_sumo.agents.training_run import EpochHook, TrainingRun
 from tprl_sumo.layout import RunDir
 from tprl_sumo.planning.commands import N_COMMANDS
 
 __all__ = ["train_ddqn"]
 
 
-def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any]:
+def train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
+               on_epoch: EpochHook | None = None) -> dict[str, Any]:
     """Train Double DQN into `run` (fresh when `ckpt` is None, else continuing after `ckpt["epoch"]`)."""
     with contextlib.ExitStack() as cleanup:  # closes what was opened, also on errors and Ctrl-C
-        return _train_ddqn(cfg, run, ckpt, cleanup)
+        return _train_ddqn(cfg, run, ckpt, cleanup, on_epoch)
 
 
 def acting_policy(envh: EnvHandle, cfg: TrainConfig) -> TensorDictSequential:
@@ -66,8 +67,8 @@ def acting_policy(envh: EnvHandle, cfg: TrainConfig) -> TensorDictSequential:
     return policy
 
 
-def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
-                cleanup: contextlib.ExitStack) -> dict[str, Any]:
+def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None, cleanup: contextlib.ExitStack,
+                on_epoch: EpochHook | None) -> dict[str, Any]:
     d, r = cfg.ddqn, cfg.run
     seed_everything(r.seed)
 
@@ -105,7 +106,8 @@ def _train_ddqn(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     # ---- logger and run state: counters, metrics, checkpoints, recordings, progress (resume: weights, target,
     #      optimiser, epsilon, buffer here, the RNG states last in book.start)
     book = TrainingRun(cfg, run, envh, ckpt, acting=policy,
-                       total_sim_steps=r.epochs * n_chunks * chunk * envh.sim_per_env_step, cleanup=cleanup)
+                       total_sim_steps=r.epochs * n_chunks * chunk * envh.sim_per_env_step, cleanup=cleanup,
+                       on_epoch=on_epoch)
     counters = book.counters
     if ckpt is not None:
         m = ckpt["modules"]

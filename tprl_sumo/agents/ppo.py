@@ -40,7 +40,7 @@ from tprl_sumo.agents.env_handle import EnvHandle, build_env
 from tprl_sumo.agents.policy import build_mlp, mlp_inference, policy_record
 from tprl_sumo.agents.rollout_workers import build_collector, collector_nodes
 from tprl_sumo.agents.seeding import epoch_seed, seed_everything
-from tprl_sumo.agents.training_run import TrainingRun
+from tprl_sumo.agents.training_run import EpochHook, TrainingRun
 from tprl_sumo.layout import RunDir
 from tprl_sumo.planning.commands import N_COMMANDS
 
@@ -102,14 +102,15 @@ def approx_kl(policy_net: torch.nn.Module, batch) -> float:
         return float((batch["action_log_prob"] - dist.log_prob(batch["action"])).mean())
 
 
-def train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None) -> dict[str, Any]:
+def train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
+              on_epoch: EpochHook | None = None) -> dict[str, Any]:
     """Train PPO into `run` (fresh when `ckpt` is None, else continuing after `ckpt["epoch"]`)."""
     with contextlib.ExitStack() as cleanup:  # closes what was opened, also on errors and Ctrl-C
-        return _train_ppo(cfg, run, ckpt, cleanup)
+        return _train_ppo(cfg, run, ckpt, cleanup, on_epoch)
 
 
-def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
-               cleanup: contextlib.ExitStack) -> dict[str, Any]:
+def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None, cleanup: contextlib.ExitStack,
+               on_epoch: EpochHook | None) -> dict[str, Any]:
     c, r = cfg.ppo, cfg.run
     seed_everything(r.seed)
 
@@ -148,7 +149,7 @@ def _train_ppo(cfg: TrainConfig, run: RunDir, ckpt: dict | None,
     # ---- logger and run state: counters, metrics, checkpoints, recordings, progress (resume: weights and
     #      optimiser here, the RNG states last in book.start)
     book = TrainingRun(cfg, run, envh, ckpt, acting=actor, total_sim_steps=r.epochs * frames * envh.sim_per_env_step,
-                       cleanup=cleanup)
+                       cleanup=cleanup, on_epoch=on_epoch)
     counters = book.counters
     if ckpt is not None:
         policy_net.load_state_dict(ckpt["modules"]["policy"])

@@ -17,16 +17,19 @@ from tprl_sumo.agents.env_handle import load_trainable_scenario
 from tprl_sumo.agents.ppo import train_ppo
 from tprl_sumo.agents.run_dir import open_run_dir, remove_unstarted
 from tprl_sumo.agents.signals import termination_as_interrupt
+from tprl_sumo.agents.training_run import EpochHook
 
 __all__ = ["train", "TRAINERS"]
 
 TRAINERS = {"ppo": train_ppo, "ddqn": train_ddqn}
 
 
-def train(config: TrainConfig, out: str | Path, resume: bool = False) -> dict[str, Any]:
+def train(config: TrainConfig, out: str | Path, resume: bool = False,
+          on_epoch: EpochHook | None = None) -> dict[str, Any]:
     """Train a policy as `config` says into run directory `out` (layout: `tprl_sumo.layout.RunDir`).
 
-    Returns a summary: run dir, epochs done, last metrics row, best return, policy path."""
+    `on_epoch(row)` is called after each epoch's checkpoint; True stops the run there (`training_run`).
+    Returns a summary: run dir, epochs done, last metrics row, best return, policy path, stopped_early."""
     config.validate()
     load_trainable_scenario(config)  # before the run dir is created: a bad scenario leaves nothing behind
     existed = Path(out).exists()
@@ -34,7 +37,7 @@ def train(config: TrainConfig, out: str | Path, resume: bool = False) -> dict[st
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its per-buffer INFO lines would drown the bar
     try:
         with termination_as_interrupt():
-            return TRAINERS[config.run.algo](config, run, ckpt)
+            return TRAINERS[config.run.algo](config, run, ckpt, on_epoch)
     except BaseException:
         if ckpt is None and not run.latest.exists():
             remove_unstarted(run, existed)  # failed before the first checkpoint: leave no half-made run behind

@@ -11,6 +11,10 @@ A trainer builds its env, models, collector, loss and optimiser, then::
         ... collect (time it into t_collect), update (t_update), book.counters.grad_steps += ...
         book.end_epoch(stats, env_steps, t_collect, t_update, algo_columns)
     return book.finish(record())
+
+`on_epoch` (optional, `train(..., on_epoch=...)`) is called with each epoch's metrics row once that epoch is
+checkpointed; returning True ends the run there, as if it were the last epoch (the final policy is written,
+the run dir is complete and resumable). `tprl sweep` reports its trials' epochs to Optuna and prunes this way.
 """
 
 from __future__ import annotations
@@ -34,7 +38,10 @@ from tprl_sumo.agents.seeding import restore_rng
 from tprl_sumo.agents.signals import deferred_interrupts
 from tprl_sumo.layout import RunDir
 
-__all__ = ["Counters", "PolicyTimer", "TrainingRun"]
+__all__ = ["Counters", "EpochHook", "PolicyTimer", "TrainingRun"]
+
+#: called with each finished epoch's metrics row; True = stop the run after this epoch
+EpochHook = Callable[[dict[str, Any]], bool]
 
 
 @dataclass
@@ -85,11 +92,15 @@ class TrainingRun:
     """Counters, metrics log, checkpoints, recorder and progress of one run (see the module docstring).
 
     `cleanup` (the trainer's ExitStack) closes the log, the bar and the recorder, also on errors and Ctrl-C.
+    `on_epoch`: see the module docstring.
     """
 
     def __init__(self, cfg: TrainConfig, run: RunDir, envh: EnvHandle, ckpt: dict[str, Any] | None, *,
-                 acting: torch.nn.Module, total_sim_steps: int, cleanup: contextlib.ExitStack) -> None:
+                 acting: torch.nn.Module, total_sim_steps: int, cleanup: contextlib.ExitStack,
+                 on_epoch: EpochHook | None = None) -> None:
         self.cfg, self.run, self.envh, self._ckpt = cfg, run, envh, ckpt
+        self._on_epoch = on_epoch
+        self.stopped_early = False
         self.counters = Counters.from_state(ckpt["counters"]) if ckpt is not None else Counters()
         self.log = MetricsLog(run, envh.rule_names, cfg.run.tensorboard)
         cleanup.callback(self.log.close)
@@ -121,7 +132,7 @@ class TrainingRun:
             restore_rng(self._ckpt["rng"])
 
     def epochs_left(self) -> bool:
-        return self.counters.epoch < self.cfg.run.epochs
+        return not self.stopped_early and self.counters.epoch < self.cfg.run.epochs
 
     def begin_epoch(self) -> int:
         """Start the next epoch's clock and meters; its 1-based index."""
@@ -162,6 +173,8 @@ class TrainingRun:
         self.recorder(c.epoch)
         if self.progress.bar is not None:
             self.progress.bar.write(summary_line(row, envh.rule_names))
+        if self._on_epoch is not None and self._on_epoch(row) and self.epochs_left():
+            self.stopped_early = True
         return row
 
     def finish(self, policy_record: dict[str, Any]) -> dict[str, Any]:
@@ -169,5 +182,5 @@ class TrainingRun:
         c = self.counters
         atomic_torch_save(policy_record, self.run.policy)
         return {"run_dir": str(self.run.root), "epochs": c.epoch, "sim_steps": c.sim_steps,
-                "best_return": c.best_return, "policy": str(self.run.policy),
+                "best_return": c.best_return, "policy": str(self.run.policy), "stopped_early": self.stopped_early,
                 "last": self.log.read()[-1] if c.epoch else {}}

@@ -16,10 +16,9 @@ OUT/report/                          figures + results.md
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,9 +26,9 @@ from typing import Any
 from tqdm import tqdm
 
 from tprl_sumo.agents.config import ALGOS
-from tprl_sumo.child_process import start_child
 from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
+from tprl_sumo.evaluation.executor import JobExecutor, run_logged
 from tprl_sumo.layout import EpisodeDir, RunDir
 from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
 
@@ -73,10 +72,6 @@ class Job:
         if self.kind == "evaluate":
             return EpisodeDir(self.out).metrics.is_file()
         return RunDir(self.out).is_finished(budget.epochs)
-
-    def describe(self) -> str:
-        """The job as one log line (what ran, with which arguments)."""
-        return f"{self.kind} " + " ".join(f"{k}={v}" for k, v in self.kwargs.items())
 
 
 def plan_jobs(budget: Budget, out: Path, algos=ALGOS, variants=VARIANTS) -> list[Job]:
@@ -133,47 +128,8 @@ _RUNNERS = {"train": run_train_job, "evaluate": run_evaluate_job}
 def _run_job(job: Job, logs: Path) -> tuple[str, int, float]:
     if job.kind == "evaluate" and job.out.exists():
         shutil.rmtree(job.out)  # an evaluation cut short leaves nothing worth keeping (it writes atomically)
-    t0 = time.perf_counter()
-    log = logs / f"{job.name}.log"
-    with log.open("a") as fh:
-        fh.write(f"$ {job.describe()}\n")
-    rc = start_child(_RUNNERS[job.kind], log=log, **job.kwargs).wait()
-    return job.name, rc, time.perf_counter() - t0
-
-
-def _ray_run_job(job: Job, logs: Path) -> tuple[str, int, float]:
-    """`_run_job` as a Ray task: the job still runs in its own child process (one SUMO per process) on the node
-    Ray chose; the output directory must be on a file system every node sees."""
-    return _run_job(job, logs)
-
-
-class _Executor:
-    """Runs jobs locally (threads, each waiting on its child process) or as Ray tasks; `submit` gives a
-    `concurrent.futures.Future` either way."""
-
-    def __init__(self, workers: int, ray_address: str | None, cpus_per_job: float) -> None:
-        self.ray = ray_address is not None
-        if self.ray:
-            import ray
-
-            from tprl_sumo.agents.rollout_workers import connect_ray
-
-            connect_ray(ray_address)  # type: ignore[arg-type]
-            self._task = ray.remote(num_cpus=cpus_per_job, max_retries=0)(_ray_run_job)
-            self.slots = workers or max(1, int(ray.cluster_resources().get("CPU", 1) // cpus_per_job))
-            self._pool = None
-        else:
-            self.slots = workers or max(1, min(os.cpu_count() or 1, 8))
-            self._pool = ThreadPoolExecutor(max_workers=self.slots)
-
-    def submit(self, job: Job, logs: Path) -> Future:
-        if self._pool is not None:
-            return self._pool.submit(_run_job, job, logs)
-        return self._task.remote(job, logs).future()
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
+    rc, dt = run_logged(_RUNNERS[job.kind], logs / f"{job.name}.log", **job.kwargs)
+    return job.name, rc, dt
 
 
 def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None, progress: bool = True,
@@ -230,7 +186,7 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
     retried: set[str] = set()
     times: dict[str, float] = {}
     t_start = time.perf_counter()
-    ex = _Executor(workers or 0, ray_address, cpus_per_job)
+    ex = JobExecutor(workers or 0, ray_address, cpus_per_job)
     try:
         with tqdm(total=len(jobs), initial=len(finished), unit="job", disable=not progress) as bar:
             running: dict[Future, Job] = {}
@@ -245,7 +201,7 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
                 while ready and len(running) < ex.slots:
                     j = ready.pop(0)
                     pending.remove(j)
-                    running[ex.submit(j, out / "logs")] = j
+                    running[ex.submit(_run_job, j, out / "logs")] = j
                 if not running:
                     break
                 done, _ = wait(list(running), return_when=FIRST_COMPLETED)

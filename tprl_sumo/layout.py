@@ -20,6 +20,14 @@ Recording (`tprl scenario run --record DIR`, and `recording/` above)::
 
     steps.csv  one row per present vehicle per step   fcd.xml       SUMO's floating car data
     meta.json  scenario, net, seed, vehicles, collisions   scenario.toml a copy of the scenario file
+
+Study (`tprl sweep --study DIR`)::
+
+    sweep.json       the sweep's settings (a resumed sweep must match)   study.db   Optuna's SQLite storage
+    trials/<n>/      trial n's training run dir (above) + trial.json (its outcome) + eval/ (--objective eval)
+    logs/trial_<n>.log  its child process's output   reference_rule/  the rule baseline's evaluation (eval)
+    best.toml        the best trial's full TrainConfig   importance.json   parameter importances
+    summary.json     the closing summary              sweep.lock       held while a sweep runs
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - python 3.10
     import tomli as tomllib
 
-__all__ = ["RunDir", "EpisodeDir", "RecordingDir", "EPISODE_SIDE_FILES", "read_json", "read_csv_rows",
+__all__ = ["RunDir", "EpisodeDir", "RecordingDir", "StudyDir", "EPISODE_SIDE_FILES", "read_json", "read_csv_rows",
            "read_toml"]
 
 _EPOCH_DIR = re.compile(r"^epoch_(\d+)$")
@@ -174,6 +182,66 @@ class RunDir:
     def is_finished(self, epochs: int) -> bool:
         """The final policy is written and metrics.csv holds at least `epochs` rows."""
         return self.policy.is_file() and self.finished_epochs() >= epochs
+
+
+@dataclass(frozen=True)
+class StudyDir:
+    """A hyperparameter sweep: Optuna's database, one run directory per trial, the best config."""
+
+    root: Path
+
+    @property
+    def marker(self) -> Path:
+        return self.root / "sweep.json"
+
+    @property
+    def db(self) -> Path:
+        return self.root / "study.db"
+
+    @property
+    def url(self) -> str:
+        """The SQLAlchemy URL of `db` (absolute, so child processes anywhere find it)."""
+        return f"sqlite:///{self.db.resolve()}"
+
+    @property
+    def lock(self) -> Path:
+        return self.root / "sweep.lock"
+
+    @property
+    def trials(self) -> Path:
+        return self.root / "trials"
+
+    def trial(self, number: int) -> RunDir:
+        """Trial `number`'s run directory."""
+        return RunDir(self.trials / str(number))
+
+    def outcome(self, number: int) -> Path:
+        """Trial `number`'s outcome (state, value, epochs), written by its child process when it ends."""
+        return self.trials / str(number) / "trial.json"
+
+    def evaluation(self, number: int) -> EpisodeDir:
+        """Trial `number`'s evaluation (`--objective eval`)."""
+        return EpisodeDir(self.trials / str(number) / "eval")
+
+    def log(self, name: str) -> Path:
+        return self.root / "logs" / f"{name}.log"
+
+    @property
+    def reference(self) -> EpisodeDir:
+        """The rule baseline's evaluation that `--objective eval` normalises time by."""
+        return EpisodeDir(self.root / "reference_rule")
+
+    @property
+    def best(self) -> Path:
+        return self.root / "best.toml"
+
+    @property
+    def importance(self) -> Path:
+        return self.root / "importance.json"
+
+    @property
+    def summary(self) -> Path:
+        return self.root / "summary.json"
 
 
 def read_json(path: Path) -> Any:

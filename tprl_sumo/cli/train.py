@@ -13,7 +13,7 @@ from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
 from tprl_sumo.layout import RunDir
 
-__all__ = ["register", "config_from_args", "cmd_train"]
+__all__ = ["register", "config_from_args", "parse_set", "cmd_train"]
 
 #: flag -> dotted config key
 FLAG_KEYS = {
@@ -62,7 +62,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
-def _parse_set(items: list[str]) -> dict[str, Any]:
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """`--set SECTION.KEY=VALUE` items as `{dotted key: value}`."""
     out = {}
     for item in items:
         key, eq, value = item.partition("=")
@@ -72,10 +73,13 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """Resolve the config: base (defaults, or the run's config.toml on --resume) < --config < flags < --set."""
+def config_from_args(args: argparse.Namespace, flag_keys: dict[str, str] = FLAG_KEYS) -> TrainConfig:
+    """Resolve the config: base (defaults, or the run's config.toml on --resume) < --config < flags < --set.
+
+    `flag_keys`: which attributes of `args` are config keys (`tprl sweep` has fewer: its --workers are trials)."""
     base = TrainConfig()
-    if args.resume:
+    resume = getattr(args, "resume", False)
+    if resume:
         saved = RunDir(args.out).config
         if not saved.is_file():
             raise UserError(f"--resume: {args.out} holds no config.toml (not a `tprl train` run directory)")
@@ -83,15 +87,15 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.config is not None:
         base = load_config(args.config, base)
     pairs: dict[str, Any] = {}
-    for flag, key in FLAG_KEYS.items():
+    for flag, key in flag_keys.items():
         v = getattr(args, flag)
         if v is not None:
             pairs[key] = v
     if args.no_progress:
         pairs["run.progress"] = False
-    pairs.update(_parse_set(args.set))
+    pairs.update(parse_set(args.set))
     cfg = base.with_overrides(pairs, source="command line") if pairs else base.validate()
-    if not args.resume or "env.scenario" in pairs:
+    if not resume or "env.scenario" in pairs:
         cfg = cfg.with_overrides({"env.scenario": str(scenario_mod.resolve_path(cfg.env.scenario).resolve())})
     return cfg
 

@@ -237,7 +237,7 @@ def _compare(d: StudyDir, spec: dict[str, Any]) -> bool:
     if root.exists() and not root.is_dir():
         raise UserError(f"--study {root}: exists and is not a directory")
     if not d.marker.is_file():
-        if root.is_dir() and any(root.iterdir()):
+        if root.is_dir() and any(p != d.lock for p in root.iterdir()):  # a lock alone: killed before its marker
             raise UserError(f"--study {root}: directory exists, is not empty and is not a tprl sweep; choose another")
         return False
     try:
@@ -250,7 +250,8 @@ def _compare(d: StudyDir, spec: dict[str, Any]) -> bool:
     for k in spec:
         if k in ("base_config", "space"):
             a, b = prev.get(k) or {}, spec[k]
-            diff += [f"{k} {kk}: it has {a.get(kk, 'nothing')!r}, asked {b.get(kk, 'nothing')!r}"
+            what = "search space" if k == "space" else "fixed config (--config / --set)"
+            diff += [f"{what} {kk}: it has {a.get(kk, 'nothing')!r}, asked {b.get(kk, 'nothing')!r}"
                      for kk in sorted(set(a) | set(b)) if a.get(kk) != b.get(kk)]
         elif prev.get(k) != spec[k]:
             diff.append(f"{k}: it has {prev.get(k)!r}, asked {spec[k]!r}")

@@ -1,0 +1,297 @@
+"""`tprl sweep` on the real oval with tiny trials (2 epochs of 600 sim steps): the study database, best.toml that
+`tprl train --config` takes, importances, refusing other settings and bad spaces (exit 2, the directory left
+alone), pruning, resuming after a SIGKILL, two trials at once, the eval objective and Ray (slow)."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from tprl_sumo.agents.config import TrainConfig, load_config
+from tprl_sumo.cli import main
+from tprl_sumo.errors import UserError
+from tprl_sumo.evaluation.sweep import STUDY_NAME, eval_score, running_objective
+from tprl_sumo.evaluation.sweep_space import check_space, default_space
+from tprl_sumo.layout import RunDir, StudyDir
+
+TINY = ["--epochs", "2", "--steps-per-epoch", "600", "--max-episode-time", "20", "--last", "2", "--no-progress"]
+
+
+def _sweep(study: Path, trials: int, *extra: str) -> list[str]:
+    return ["sweep", "--study", str(study), "--trials", str(trials), *TINY, *extra]
+
+
+def _study(study: Path) -> optuna.Study:
+    return optuna.load_study(study_name=STUDY_NAME, storage=StudyDir(study).url)
+
+
+def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
+    """Every file under root with its size and mtime (to show that a refused call wrote nothing)."""
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*") if p.is_file()}
+
+
+# ------------------------------------------------------------------------------------------- no training
+def test_the_built_in_spaces_are_valid_for_both_algos():
+    for algo in ("ppo", "ddqn"):
+        base = TrainConfig().with_overrides({"run.algo": algo})
+        space = default_space(base)
+        assert space and all(k.startswith((algo + ".", "run.")) for k in space)
+    ddqn = default_space(TrainConfig().with_overrides({"run.algo": "ddqn", "run.epochs": 10}))
+    anneal = ddqn["ddqn.eps_anneal_sim_steps"]  # 5 % to 50 % of 10 x 20000 sim steps
+    assert (anneal.kind, anneal.low, anneal.high) == ("int", 10000, 100000)
+
+
+def test_list_choices_round_trip_through_optuna():
+    base = TrainConfig()
+    space = check_space({"ppo.hidden": {"choices": [[64, 32], [32, 32]]}, "ppo.train_iters": {"low": 5, "high": 9},
+                         "ppo.activation": {"choices": ["tanh", "relu"]}}, base, "test")
+    p = space["ppo.hidden"]
+    raw = p.distribution().choices[1]
+    assert isinstance(raw, str) and p.value(raw) == [32, 32]
+    assert space["ppo.train_iters"].kind == "int"  # an int key gives an int range without int = true
+    assert base.with_overrides({"ppo.hidden": p.value(raw)}).ppo.hidden == [32, 32]
+
+
+def test_running_objective_and_eval_score():
+    rows = [{"m": "1.0"}, {"m": ""}, {"m": "3.0"}, {"m": "5.0"}]
+    assert running_objective(rows, "m", 2) == 4.0
+    assert running_objective(rows, "m", 3) == 4.0  # the empty cell does not count
+    assert math.isnan(running_objective(rows[:2], "m", 1))
+    metrics = {"time_cost_s": 150.0, "rule_compliance": {"R1": 0.85, "R2": 1.0}, "collisions": 1,
+               "off_road_steps": 0, "emergency_brake_rate": 0.5}
+    score, terms = eval_score(metrics, reference_time_cost_s=100.0)
+    assert terms == pytest.approx({"time": -1.5, "compliance": -0.5, "collisions": -2.0, "off_road": 0.0,
+                                   "emergency_brakes": -0.05})
+    assert score == pytest.approx(-4.05)
+    assert eval_score(metrics | {"rule_compliance": {"R1": 0.99}, "collisions": 0, "emergency_brake_rate": 0},
+                      100.0)[0] == pytest.approx(-1.5)
+
+
+@pytest.mark.parametrize("space, named", [
+    ('"ppo.clipp" = {low = 0.1, high = 0.2}', "ppo.clipp: not a config key"),
+    ('"ppo.clip" = {low = 0.3, high = 0.2}', "ppo.clip: expected low < high"),
+    ('"ppo.clip" = {low = 0.1, high = 1.5}', "ppo.clip: 1.5 is not a valid value"),
+    ('"ppo.policy_lr" = {low = 0.0, high = 0.1, log = true}', "ppo.policy_lr: log = true needs low > 0"),
+    ('"ppo.clip" = {low = 0.1, high = 0.2, int = true}', "ppo.clip: int = true, but ppo.clip is a number"),
+    ('"ppo.train_iters" = {low = 1.5, high = 9}', "ppo.train_iters: ppo.train_iters is an integer"),
+    ('"ppo.activation" = {choices = ["tanh", "sigmoid"]}', "ppo.activation: 'sigmoid' is not a valid value"),
+    ('"ppo.activation" = {low = 1, high = 2}', "ppo.activation: a str key takes {choices"),
+    ('"ppo.clip" = {low = 0.1, hi = 0.2}', "ppo.clip: unknown field(s) hi"),
+    ('"ddqn.lr" = {low = 1e-4, high = 1e-3}', "ddqn.lr: does nothing with --algo ppo"),
+    ('"run.seed" = {low = 0, high = 9}', "run.seed: set by the sweep's --seed option"),
+    ('"env.workers" = {low = 1, high = 2}', "env.workers: says how a run executes"),
+    ('"ppo.clip" = 0.2', "ppo.clip: expected a table"),
+    ("ppo.clip = {low = ", "not valid TOML"),
+    ("", "no parameters"),
+])
+def test_a_bad_space_file_exits_2_naming_the_key(tmp_path, capsys, space, named):
+    f = tmp_path / "space.toml"
+    f.write_text(space + "\n")
+    assert main(_sweep(tmp_path / "study", 2, "--space", str(f))) == 2
+    err = capsys.readouterr().err
+    assert named in err and str(f) in err
+    assert not (tmp_path / "study").exists()
+
+
+def test_other_bad_input_exits_2_before_anything_is_written(tmp_path, capsys):
+    study = tmp_path / "study"
+    space = tmp_path / "space.toml"
+    space.write_text('[ppo]\nclip = {low = 0.1, high = 0.3}\n')  # a [ppo] table is the same as "ppo.clip"
+    cases = [
+        (["--metric", "ep_R9"], "--metric: 'ep_R9' is not a numeric metrics.csv column"),
+        (["--metric", "collector_nodes"], "--metric: 'collector_nodes'"),
+        (["--space", str(tmp_path / "missing.toml")], "missing.toml: file not found"),
+        (["--space", str(space), "--set", "ppo.clip=0.1"], "--set ppo.clip: also searched in --space"),
+        (["--set", "ppo.clip=7"], "ppo.clip: expected a number in (0, 1)"),
+        (["--objective", "eval", "--eval-scenario", str(tmp_path / "nope.toml")], "nope.toml"),
+    ]
+    for extra, named in cases:
+        assert main(_sweep(study, 2, *extra)) == 2, extra
+        assert named in capsys.readouterr().err, extra
+        assert not study.exists()
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "x.txt").write_text("keep me")
+    assert main(_sweep(foreign, 2)) == 2
+    assert "is not a tprl sweep" in capsys.readouterr().err
+    assert [p.name for p in foreign.iterdir()] == ["x.txt"]
+
+
+def test_a_second_sweep_on_the_same_directory_is_refused(tmp_path, capsys):
+    study = tmp_path / "study"
+    study.mkdir()
+    with open(StudyDir(study).lock, "a+") as held:  # as a running sweep holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert main(_sweep(study, 2)) == 2
+    assert "another tprl sweep is running on it" in capsys.readouterr().err
+    assert not StudyDir(study).marker.exists()
+
+
+# ------------------------------------------------------------------------------------------- real trials
+def test_a_tiny_sweep_writes_its_study_and_a_best_config_that_train_takes(tmp_path, capsys):
+    study = tmp_path / "study"
+    d = StudyDir(study)
+    assert main(_sweep(study, 2)) == 0
+    out = capsys.readouterr().out
+    assert d.db.read_bytes()[:16] == b"SQLite format 3\x00"
+    s = _study(study)
+    assert [t.state for t in s.trials] == [TrialState.COMPLETE] * 2
+    for t in s.trials:
+        assert RunDir(d.trial(t.number).root).is_finished(2)  # each trial is a normal, finished run dir
+        assert json.loads(d.outcome(t.number).read_text())["value"] == t.value
+    space = default_space(TrainConfig())
+    assert set(s.trials[0].params) == set(space)
+    assert s.trials[0].params != s.trials[1].params
+    imp = json.loads(d.importance.read_text())
+    assert set(imp["importances"]) == set(space) and imp["complete_trials"] == 2
+    best = s.best_trial
+    for line in (f"best trial: {best.number}", "parameter importance", f"best config: {d.best}",
+                 f"tprl train --config {d.best} --out"):
+        assert line in out
+
+    # best.toml is the best trial's full config: `tprl train --config` takes it as it is
+    assert main(["train", "--config", str(d.best), "--out", str(tmp_path / "run"), "--print-config"]) == 0
+    (tmp_path / "printed.toml").write_text(capsys.readouterr().out)
+    printed = load_config(tmp_path / "printed.toml")
+    assert printed.ppo.policy_lr == best.params["ppo.policy_lr"] and printed.run.epochs == 2
+    trained = load_config(d.trial(best.number).config)
+    assert printed.diff(trained) == {"run.progress": (True, False)}  # trials run without a bar
+
+    # the same command again: nothing left to run
+    assert main(_sweep(study, 2)) == 0
+    assert json.loads(d.summary.read_text())["ran"] == {}
+
+    # other settings on the same directory: exit 2 naming the fields, nothing written
+    before = _snapshot(study)
+    capsys.readouterr()
+    assert main(_sweep(study, 2, "--variant", "no-skip")) == 2
+    assert "variant: it has 'tprl', asked 'no-skip'" in capsys.readouterr().err
+    assert main(_sweep(study, 2, "--set", "ppo.hidden=[32,32]", "--metric", "ep_return")) == 2
+    err = capsys.readouterr().err
+    assert "metric: it has 'step_reward_per_ksim', asked 'ep_return'" in err and "ppo.hidden" in err
+    space_file = tmp_path / "space.toml"
+    space_file.write_text('"ppo.clip" = {low = 0.1, high = 0.3}\n')
+    assert main(_sweep(study, 2, "--space", str(space_file))) == 2
+    assert "search space ppo.policy_lr" in capsys.readouterr().err
+    assert _snapshot(study) == before
+
+
+def test_pruning_stops_a_trial_below_the_median_after_the_warmup(tmp_path):
+    """One real trial, then two better ones inserted through Optuna's API on the same storage: the next real
+    trial reports 0 at epoch 1, below their median, and stops there with an intact run dir."""
+    study = tmp_path / "study"
+    d = StudyDir(study)
+    args = _sweep(study, 1, "--prune-startup", "3", "--prune-warmup", "1")
+    assert main(args) == 0
+    s = _study(study)
+    first = s.trials[0]
+    assert first.state == TrialState.COMPLETE and first.intermediate_values == {1: 0.0, 2: 0.0}
+    for _ in range(2):
+        s.add_trial(optuna.trial.create_trial(params=first.params, distributions=first.distributions, value=100.0,
+                                              intermediate_values={1: 100.0, 2: 100.0}))
+    args[args.index("--trials") + 1] = "4"
+    assert main(args) == 0
+    pruned = _study(study).trials[3]
+    assert pruned.state == TrialState.PRUNED and pruned.last_step == 1 and pruned.user_attrs["outcome"] == "pruned"
+    run = d.trial(3)
+    assert run.finished_epochs() == 1 and run.policy.is_file() and run.latest.is_file()
+    assert json.loads(d.outcome(3).read_text())["state"] == "pruned"
+    assert main(["train", "--out", str(run.root), "--resume", "--no-progress"]) == 0  # intact: it resumes
+    assert run.is_finished(2)
+
+
+def test_two_workers_run_two_trials_at_once(tmp_path):
+    study = tmp_path / "study"
+    assert main(_sweep(study, 2, "--workers", "2")) == 0
+    a, b = _study(study).trials
+    assert a.state == b.state == TrialState.COMPLETE
+    assert a.datetime_start < b.datetime_complete and b.datetime_start < a.datetime_complete  # they overlapped
+    for t in (a, b):
+        assert RunDir(StudyDir(study).trial(t.number).root).is_finished(2)
+
+
+def _wait(pred, timeout: float = 300.0) -> None:
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError
+        time.sleep(0.3)
+
+
+@pytest.mark.slow
+def test_a_killed_sweep_resumes_keeping_its_finished_trials(tmp_path):
+    """SIGKILL the sweep (and its trial process) once trial 0 is complete and trial 1 runs; the same command
+    keeps trial 0, fails trial 1 as interrupted, retrains its parameters as a new trial and reaches N = 3."""
+    study = tmp_path / "study"
+    args = _sweep(study, 3)
+    driver = subprocess.Popen([sys.executable, "-m", "tprl_sumo.cli", *args], start_new_session=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        def states():
+            if not StudyDir(study).db.is_file():
+                return []
+            try:
+                return [t.state for t in _study(study).trials]
+            except (KeyError, ValueError, optuna.exceptions.StorageInternalError):
+                return []  # the study is being created
+        _wait(lambda: states()[:2] == [TrialState.COMPLETE, TrialState.RUNNING])
+    finally:
+        os.killpg(driver.pid, signal.SIGKILL)
+        driver.wait()
+    before = _study(study).trials[0]
+    metrics_before = StudyDir(study).trial(0).metrics.stat().st_mtime_ns
+    assert main(args) == 0
+    trials = _study(study).trials
+    kept = trials[0]
+    assert (kept.state, kept.value, kept.datetime_complete) == (TrialState.COMPLETE, before.value,
+                                                                 before.datetime_complete)
+    assert StudyDir(study).trial(0).metrics.stat().st_mtime_ns == metrics_before  # not trained again
+    assert trials[1].state == TrialState.FAIL and trials[1].user_attrs["outcome"] == "interrupted"
+    again = [t for t in trials if t.user_attrs.get("requeued_from") == 1]
+    assert len(again) == 1 and again[0].params == trials[1].params and again[0].state == TrialState.COMPLETE
+    assert sum(t.state == TrialState.COMPLETE for t in trials) == 3
+    summary = json.loads(StudyDir(study).summary.read_text())
+    assert summary["recovered"] == {"1": "interrupted"} and summary["counted"] == 3
+
+
+@pytest.mark.slow
+def test_the_eval_objective_scores_each_trial_from_its_evaluation(tmp_path):
+    study = tmp_path / "study"
+    d = StudyDir(study)
+    assert main(_sweep(study, 2, "--objective", "eval", "--eval-laps", "1", "--workers", "2")) == 0
+    ref = json.loads(d.reference.metrics.read_text())
+    for t in _study(study).trials:
+        assert t.state == TrialState.COMPLETE
+        ev = d.evaluation(t.number)
+        assert ev.is_evaluation() and json.loads(ev.info.read_text())["laps"] == 1
+        score, terms = eval_score(json.loads(ev.metrics.read_text()), ref["time_cost_s"])
+        assert t.value == pytest.approx(score) and t.user_attrs["eval_terms"] == pytest.approx(terms)
+        assert t.intermediate_values  # pruning still sees the training metric
+    assert json.loads(d.marker.read_text())["eval_score"]["compliance_floor"] == 0.95
+
+
+@pytest.mark.slow
+def test_trials_as_ray_tasks(ray_cluster, tmp_path):
+    study = tmp_path / "study"
+    assert main(_sweep(study, 2, "--ray", ray_cluster.address)) == 0
+    trials = _study(study).trials
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2
+    for t in trials:
+        assert RunDir(StudyDir(study).trial(t.number).root).is_finished(2)
+
+
+def test_library_refuses_a_searched_key_that_the_algo_does_not_use():
+    with pytest.raises(UserError, match="ppo.clip: does nothing with --algo ddqn"):
+        check_space({"ppo.clip": {"low": 0.1, "high": 0.2}}, TrainConfig().with_overrides({"run.algo": "ddqn"}),
+                    "test")

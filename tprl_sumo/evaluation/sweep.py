@@ -59,6 +59,7 @@ OBJECTIVES = ("train", "eval")
 DIRECTIONS = ("maximize", "minimize")
 PRUNERS = ("median", "none")
 DEFAULT_METRIC = "step_reward_per_ksim"
+EVAL_ACTIONS = ("greedy", "sample")  # `agents.policy.ACTIONS`, without loading torch in the driver
 
 #: the `--objective eval` score's constants (see `eval_score`)
 EVAL_SCORE = {"compliance_floor": 0.95, "compliance_weight": 5.0, "collision_penalty": 2.0,
@@ -472,10 +473,10 @@ def _check_args(*, trials: int, objective: str, last: int, direction: str, eval_
             raise UserError(f"{name}: expected an integer >= {lo} (got {v!r})")
     if prune_warmup is not None and (not isinstance(prune_warmup, int) or prune_warmup < 1):
         raise UserError(f"--prune-warmup: expected an integer >= 1 [epochs] (got {prune_warmup!r})")
-    for name, v, allowed in (("--objective", objective, OBJECTIVES), ("--direction", direction, DIRECTIONS),
-                             ("--pruner", pruner, PRUNERS), ("--eval-actions", eval_actions, ("greedy", "sample"))):
-        if v not in allowed:
-            raise UserError(f"{name}: expected one of {', '.join(allowed)} (got {v!r})")
+    for option, given, allowed in (("--objective", objective, OBJECTIVES), ("--direction", direction, DIRECTIONS),
+                                   ("--pruner", pruner, PRUNERS), ("--eval-actions", eval_actions, EVAL_ACTIONS)):
+        if given not in allowed:
+            raise UserError(f"{option}: expected one of {', '.join(allowed)} (got {given!r})")
     if not cpus_per_trial > 0:
         raise UserError(f"--cpus-per-trial: must be > 0 (got {cpus_per_trial!r})")
 
@@ -546,7 +547,7 @@ def _drive(d: StudyDir, spec: dict[str, Any], space: dict[str, Param], base: Tra
         raise
     finally:
         ex.close()
-    best = _write_best(st)
+    best_trial = _write_best(st)
     importance = _write_importance(st)
     from optuna.trial import TrialState
 
@@ -554,8 +555,8 @@ def _drive(d: StudyDir, spec: dict[str, Any], space: dict[str, Param], base: Tra
     summary: dict[str, Any] = {
         "study": str(d.root), "storage": d.url, "trials": trials, "counted": st.counted(), "states": counts,
         "ran": {str(k): v for k, v in ran.items()}, "recovered": {str(k): v for k, v in recovered.items()},
-        "best": best, "importance": importance["importances"], "importance_note": importance.get("note"),
-        "best_toml": str(d.best) if best else None, "wall_s": round(time.perf_counter() - t_start, 1),
+        "best": best_trial, "importance": importance["importances"], "importance_note": importance.get("note"),
+        "best_toml": str(d.best) if best_trial else None, "wall_s": round(time.perf_counter() - t_start, 1),
     }
     atomic_write_text(d.summary, json.dumps(summary, indent=1))
     if st.errors:

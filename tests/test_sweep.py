@@ -111,7 +111,7 @@ def test_other_bad_input_exits_2_before_anything_is_written(tmp_path, capsys):
     cases = [
         (["--metric", "ep_R9"], "--metric: 'ep_R9' is not a numeric metrics.csv column"),
         (["--metric", "collector_nodes"], "--metric: 'collector_nodes'"),
-        (["--space", str(tmp_path / "missing.toml")], "missing.toml: file not found"),
+        (["--space", str(tmp_path / "missing.toml")], "missing.toml: space file not found"),
         (["--space", str(space), "--set", "ppo.clip=0.1"], "--set ppo.clip: also searched in --space"),
         (["--set", "ppo.clip=7"], "ppo.clip: expected a number in (0, 1)"),
         (["--objective", "eval", "--eval-scenario", str(tmp_path / "nope.toml")], "nope.toml"),

@@ -39,6 +39,7 @@ __all__ = [
     "DDQNSection",
     "TrainConfig",
     "load_config",
+    "read_toml_file",
     "config_reference",
     "field_docs",
     "RESUME_MUTABLE",
@@ -336,18 +337,24 @@ class TrainConfig:
         return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
 
 
+def read_toml_file(path: str | Path, what: str, name: str | None = None) -> dict[str, Any]:
+    """A TOML file's table; a missing, unreadable or malformed file is a `UserError` naming it (as `name`, default
+    the path) and `what` it is (e.g. "config file")."""
+    p = Path(path)
+    name = name or str(p)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{name}: {what} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{name}: cannot read {what} ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{name}: not valid TOML ({exc})") from None
+
+
 def load_config(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
     """`base` (defaults) updated from a TOML file with sections [run], [env], [ppo], [ddqn]."""
-    p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{p}: config file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{p}: cannot read config file ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{p}: not valid TOML ({exc})") from None
-    return (base or TrainConfig()).merged(raw, source=str(p))
+    return (base or TrainConfig()).merged(read_toml_file(path, "config file"), source=str(Path(path)))
 
 
 def parse_value(text: str) -> Any:

@@ -9,23 +9,15 @@ from pathlib import Path
 
 from tprl_sumo.agents.config import ALGOS
 from tprl_sumo.cli.argtypes import int_at_least, positive_float, seed
-from tprl_sumo.cli.train import config_from_args, parse_set
+from tprl_sumo.cli.train import FLAG_KEYS, config_from_args, parse_set
 from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
 from tprl_sumo.scenario import TEST_SCENARIO
 
 __all__ = ["register", "cmd_sweep"]
 
-#: the `tprl train` flags a sweep shares (its --workers are parallel trials, not env workers)
-SWEEP_FLAG_KEYS = {
-    "scenario": "env.scenario",
-    "algo": "run.algo",
-    "variant": "env.variant",
-    "seed": "run.seed",
-    "epochs": "run.epochs",
-    "steps_per_epoch": "run.steps_per_epoch",
-    "max_episode_time": "env.max_episode_time",
-}
+#: the `tprl train` flags a sweep shares (its --workers are parallel trials; a trial runs in one process)
+SWEEP_FLAG_KEYS = {k: v for k, v in FLAG_KEYS.items() if k not in ("workers", "collectors", "ray")}
 
 DESCRIPTION = """\
 Search training hyperparameters with Optuna. A trial is one `tprl train` run (in DIR/trials/<n>/, its own

@@ -14,7 +14,7 @@ from typing import Any
 
 from tprl_sumo.child_process import start_child
 
-__all__ = ["JobExecutor", "run_logged"]
+__all__ = ["JobExecutor", "run_logged", "result_or_lost"]
 
 
 def run_logged(fn: Callable[..., Any], log: Path, **kwargs: Any) -> tuple[int, float]:
@@ -65,3 +65,13 @@ class JobExecutor:
         """Wait for the local jobs (a Ray task is not waited for: it belongs to the cluster)."""
         if self._pool is not None:
             self._pool.shutdown(wait=True)
+
+
+def result_or_lost(fut: Future, log: Path, lost: Any) -> Any:
+    """A finished job's result, or `lost` when it raised (a Ray task lost with its node), noted in its log."""
+    try:
+        return fut.result()
+    except Exception as exc:
+        with log.open("a") as fh:
+            fh.write(f"job lost: {exc}\n")
+        return lost

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from tprl_sumo.agents.config import ALGOS
 from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.errors import UserError
-from tprl_sumo.evaluation.executor import JobExecutor, run_logged
+from tprl_sumo.evaluation.executor import JobExecutor, result_or_lost, run_logged
 from tprl_sumo.layout import EpisodeDir, RunDir
 from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
 
@@ -207,12 +207,8 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
                 done, _ = wait(list(running), return_when=FIRST_COMPLETED)
                 for fut in done:
                     job = running.pop(fut)
-                    try:
-                        name, rc, dt = fut.result()
-                    except Exception as exc:  # a Ray task lost with its node: like a failed job
-                        name, rc, dt = job.name, 1, 0.0
-                        with (out / "logs" / f"{job.name}.log").open("a") as fh:
-                            fh.write(f"job lost: {exc}\n")
+                    # a Ray task lost with its node: like a failed job
+                    name, rc, dt = result_or_lost(fut, out / "logs" / f"{job.name}.log", (job.name, 1, 0.0))
                     times[name] = round(times.get(name, 0.0) + dt, 1)
                     if rc == 0:
                         finished.add(name)

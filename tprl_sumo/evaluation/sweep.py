@@ -43,7 +43,7 @@ from tprl_sumo.agents.config import TrainConfig
 from tprl_sumo.agents.metrics_log import METRIC_COLUMNS, PLACEMENT_COLUMNS
 from tprl_sumo.atomic import atomic_write_text
 from tprl_sumo.errors import UserError
-from tprl_sumo.evaluation.executor import JobExecutor, run_logged
+from tprl_sumo.evaluation.executor import JobExecutor, result_or_lost, run_logged
 from tprl_sumo.evaluation.sweep_space import EXECUTION_KEYS, Param, default_space
 from tprl_sumo.layout import EpisodeDir, StudyDir, read_csv_rows, read_json
 from tprl_sumo.scenario import TEST_SCENARIO
@@ -524,12 +524,7 @@ def _drive(d: StudyDir, spec: dict[str, Any], space: dict[str, Param], base: Tra
                 done, _ = wait(list(running), return_when=FIRST_COMPLETED)
                 for fut in done:
                     trial = running.pop(fut)
-                    try:
-                        rc = fut.result()
-                    except Exception as exc:  # a Ray task lost with its node: like a failed trial
-                        rc = 1
-                        with d.log(f"trial_{trial.number}").open("a") as fh:
-                            fh.write(f"trial lost: {exc}\n")
+                    rc = result_or_lost(fut, d.log(f"trial_{trial.number}"), 1)  # a lost Ray task: a failure
                     ran[trial.number] = st.conclude(trial, rc)
                     bar.n = min(st.counted(), trials)
                     best = st.best()

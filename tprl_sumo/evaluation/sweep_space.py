@@ -8,18 +8,12 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from tprl_sumo.agents.config import SECTIONS, TrainConfig
+from tprl_sumo.agents.config import SECTIONS, TrainConfig, read_toml_file
 from tprl_sumo.errors import UserError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - python 3.10
-    import tomli as tomllib
 
 if TYPE_CHECKING:
     import optuna
@@ -126,14 +120,7 @@ def load_space(path: str | Path, base: TrainConfig) -> dict[str, Param]:
     `"ppo.activation" = {choices = ["tanh", "relu"]}`, `"ppo.train_iters" = {low = 10, high = 80, int = true}`
     (dotted keys quoted, or as [ppo] tables), checked against `base`."""
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise UserError(f"--space {p}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"--space {p}: cannot read it ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"--space {p}: not valid TOML ({exc})") from None
+    raw = read_toml_file(p, "space file", name=f"--space {p}")
     flat: dict[str, Any] = {}
 
     def walk(prefix: str, table: dict[str, Any]) -> None:

@@ -138,7 +138,39 @@ def test_a_second_sweep_on_the_same_directory_is_refused(tmp_path, capsys):
     assert not StudyDir(study).marker.exists()
 
 
+def test_proposals_depend_on_the_seed_and_history_only_not_on_an_interruption(tmp_path):
+    """The driver's ask/tell without trainings: a sweep whose trial 1 was interrupted (and re-queued) proposes
+    for its next fresh trial what an uninterrupted sweep proposed for its trial 2; another seed does not."""
+    from tprl_sumo.evaluation.sweep import _Study
+
+    base = TrainConfig()
+    space = check_space({"ppo.clip": {"low": 0.1, "high": 0.3}, "ppo.train_iters": {"low": 5, "high": 50}}, base, "t")
+
+    def study(name: str, seed: int) -> _Study:
+        d = StudyDir(tmp_path / name)
+        d.root.mkdir()
+        return _Study(d, {"seed": seed, "direction": "maximize", "pruner": {"kind": "none"}}, space, base)
+
+    plain = study("plain", 0)
+    for value in (1.0, 2.0, 3.0):
+        t = plain.ask()
+        plain.study.tell(t, value)
+    resumed = study("resumed", 0)
+    t = resumed.ask()
+    resumed.study.tell(t, 1.0)
+    cut = resumed.ask()
+    resumed._requeue(cut, "interrupted", "test")  # as a kill and a resume leave it
+    again = resumed.ask()
+    assert again.params == cut.params and again.user_attrs["requeued_from"] == 1
+    resumed.study.tell(again, 2.0)
+    fresh = resumed.ask()
+    assert fresh.params == plain.study.trials[2].params and fresh.number == 3
+    other = study("other", 1)
+    assert other.ask().params != plain.study.trials[0].params
+
+
 # ------------------------------------------------------------------------------------------- real trials
+@pytest.mark.slow  # about 20 s on an idle machine, 45 s on a busy one
 def test_a_tiny_sweep_writes_its_study_and_a_best_config_that_train_takes(tmp_path, capsys):
     study = tmp_path / "study"
     d = StudyDir(study)
@@ -211,14 +243,20 @@ def test_pruning_stops_a_trial_below_the_median_after_the_warmup(tmp_path):
     assert run.is_finished(2)
 
 
-def test_two_workers_run_two_trials_at_once(tmp_path):
+def test_two_workers_run_two_trials_at_once(tmp_path, capsys):
     study = tmp_path / "study"
+    d = StudyDir(study)
     assert main(_sweep(study, 2, "--workers", "2")) == 0
     a, b = _study(study).trials
     assert a.state == b.state == TrialState.COMPLETE
     assert a.datetime_start < b.datetime_complete and b.datetime_start < a.datetime_complete  # they overlapped
     for t in (a, b):
-        assert RunDir(StudyDir(study).trial(t.number).root).is_finished(2)
+        assert RunDir(d.trial(t.number).root).is_finished(2)
+    assert json.loads(d.importance.read_text())["complete_trials"] == 2
+    capsys.readouterr()
+    assert main(["train", "--config", str(d.best), "--out", str(tmp_path / "run"), "--print-config"]) == 0
+    (tmp_path / "printed.toml").write_text(capsys.readouterr().out)
+    assert load_config(tmp_path / "printed.toml").ppo.clip == _study(study).best_trial.params["ppo.clip"]
 
 
 def _wait(pred, timeout: float = 300.0) -> None:

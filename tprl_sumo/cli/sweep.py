@@ -33,8 +33,9 @@ compliance) per rule) - 2 * collisions - 2 * [off-road] - 0.1 * emergency brakes
 pruned on the running training objective (a MedianPruner: after --prune-startup complete trials, from epoch
 --prune-warmup on, a trial below the median of the others at the same epoch stops there, its run dir intact).
 
-Proposals: TPE seeded from (--seed, trial number), so the same command proposes the same trials (with
---workers 1); every trial trains with run.seed = --seed, so trials differ only in their parameters.
+Proposals: TPE seeded from (--seed, k) for the k-th proposal, so the same command proposes the same trials
+(with --workers 1, also across a kill); every trial trains with run.seed = --seed, so trials differ only in
+their parameters.
 
 Writes DIR/best.toml (the best trial's full config: tprl train --config DIR/best.toml --out RUN),
 DIR/importance.json (Optuna's parameter importances) and DIR/summary.json. Details: docs/training.md,

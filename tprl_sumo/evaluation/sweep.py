@@ -2,8 +2,8 @@
 
 A trial is one `tprl train` run (`agents.training.train`) in its own child process (one SUMO per process), in
 `DIR/trials/<n>/` as a normal run directory. The driver (this process) owns the study's life cycle: it asks
-Optuna for each trial's parameters (TPE, seeded per trial from (--seed, trial number), so a resumed sweep
-proposes what an uninterrupted one would), starts the trial, and tells Optuna its outcome from the
+Optuna for each trial's parameters (TPE, seeded per proposal from (--seed, k), so a resumed sweep proposes
+what an uninterrupted one would), starts the trial, and tells Optuna its outcome from the
 `trial.json` the child wrote. The child reports each epoch's running objective to the same storage and asks the
 pruner (a MedianPruner) whether to stop; a pruned trial ends its training cleanly after that epoch (the
 `on_epoch` hook of the training loop: checkpoint, metrics and policy written, the run dir intact).
@@ -260,6 +260,10 @@ def _compare(d: StudyDir, spec: dict[str, Any]) -> bool:
                     "with the same options or choose another directory")
 
 
+#: the user attributes of a trial that re-runs another's parameters (after an interruption, or once after a failure)
+_REQUEUE_ATTRS = {"requeued_from", "retry_of"}
+
+
 def _counted(t: optuna.trial.FrozenTrial) -> bool:
     """A trial that ran to an outcome: complete, pruned, or with an undefined objective."""
     from optuna.trial import TrialState
@@ -293,12 +297,13 @@ class _Study:
                                         source="trial parameters")
 
     def ask(self) -> optuna.trial.Trial:
-        """The next trial: a queued one first, else TPE's proposal, its sampler seeded from (--seed, number) so
-        that each proposal depends only on the seed and the study's history (also across a resume)."""
+        """The next trial: a queued one first, else TPE's proposal, its sampler seeded from (--seed, k) for the k-th
+        proposal (re-queued trials do not count), so that each proposal depends only on the seed and the history
+        of complete trials: a sweep resumed after a kill proposes what an uninterrupted one would."""
         import optuna
 
-        number = len(self.trials())
-        seed = int(np.random.SeedSequence([self.spec["seed"], number, 0x5EED]).generate_state(1)[0])
+        k = sum(not (_REQUEUE_ATTRS & set(t.user_attrs)) for t in self.trials())
+        seed = int(np.random.SeedSequence([self.spec["seed"], k, 0x5EED]).generate_state(1)[0])
         self.study.sampler = optuna.samplers.TPESampler(seed=seed)
         trial = _retrying(self.study.ask, self.dists)
         trial.set_user_attr("dir", str(self.d.trial(trial.number).root))

@@ -169,6 +169,36 @@ def test_proposals_depend_on_the_seed_and_history_only_not_on_an_interruption(tm
     assert other.ask().params != plain.study.trials[0].params
 
 
+def test_a_write_that_finds_the_database_locked_is_tried_again(tmp_path):
+    """Another process holds SQLite's write lock for 1.5 s; with a 0.1 s busy timeout the first attempt fails
+    with 'database is locked' and a later one succeeds (the sweep uses 60 s and up to 4 attempts)."""
+    import sqlite3
+    import threading
+
+    from tprl_sumo.evaluation.sweep import _retrying, _storage
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(storage=_storage(url), study_name=STUDY_NAME)
+    number = study.ask().number
+    storage = _storage(url, timeout_s=0.1)
+    tid = storage.get_trial_id_from_study_id_trial_number(storage.get_study_id_from_name(STUDY_NAME), number)
+    holder = sqlite3.connect(tmp_path / "study.db", isolation_level=None, check_same_thread=False)
+    holder.execute("BEGIN EXCLUSIVE")
+    release = threading.Timer(1.5, lambda: holder.execute("COMMIT"))
+    release.start()
+    with pytest.raises(optuna.exceptions.StorageInternalError, match="during the commit"):
+        storage.set_trial_user_attr(tid, "first", 1)  # what a single attempt gets
+    t0 = time.monotonic()
+    _retrying(storage.set_trial_user_attr, tid, "k", "v")
+    release.join()
+    holder.close()
+    assert time.monotonic() - t0 > 0.5 and _study_at(url).trials[0].user_attrs == {"k": "v"}
+
+
+def _study_at(url: str) -> optuna.Study:
+    return optuna.load_study(study_name=STUDY_NAME, storage=url)
+
+
 # ------------------------------------------------------------------------------------------- real trials
 @pytest.mark.slow  # about 20 s on an idle machine, 45 s on a busy one
 def test_a_tiny_sweep_writes_its_study_and_a_best_config_that_train_takes(tmp_path, capsys):

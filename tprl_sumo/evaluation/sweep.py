@@ -111,10 +111,11 @@ def eval_score(metrics: dict[str, Any], reference_time_cost_s: float) -> tuple[f
 
 
 # -------------------------------------------------------------------------------------------- storage
-def _storage(url: str) -> optuna.storages.RDBStorage:
+def _storage(url: str, timeout_s: float = SQLITE_TIMEOUT_S) -> optuna.storages.RDBStorage:
+    """The study's storage; a connection waits up to `timeout_s` [s] for another's lock."""
     import optuna
 
-    return optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": SQLITE_TIMEOUT_S}})
+    return optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": timeout_s}})
 
 
 def _make_pruner(spec: dict[str, Any]) -> optuna.pruners.BasePruner:
@@ -126,15 +127,26 @@ def _make_pruner(spec: dict[str, Any]) -> optuna.pruners.BasePruner:
                                        n_warmup_steps=spec["warmup_epochs"], interval_steps=1)
 
 
+def _locked_db(exc: BaseException | None) -> bool:
+    """Whether `exc` (or what caused it: Optuna wraps SQLAlchemy's errors) is SQLite's 'database is locked'."""
+    while exc is not None:
+        if "database is locked" in str(exc):
+            return True
+        exc = exc.__cause__
+    return False
+
+
 def _retrying(fn: Callable[..., Any], *args: Any) -> Any:
-    """`fn(*args)`, retried when SQLite stays locked past its timeout (W trial processes write at once)."""
+    """`fn(*args)`, tried again (after 1, 2, 4 s) when SQLite stays locked past its timeout (W trial processes
+    and the driver write to one file)."""
+    from optuna.exceptions import StorageInternalError
     from sqlalchemy.exc import OperationalError
 
     for attempt in range(_RETRIES):
         try:
             return fn(*args)
-        except OperationalError as exc:
-            if "locked" not in str(exc) or attempt == _RETRIES - 1:
+        except (OperationalError, StorageInternalError) as exc:
+            if not _locked_db(exc) or attempt == _RETRIES - 1:
                 raise
             time.sleep(1.0 * 2**attempt)
     raise AssertionError("unreachable")

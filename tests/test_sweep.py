@@ -20,6 +20,7 @@ from optuna.trial import TrialState
 
 from tprl_sumo.agents.config import TrainConfig, load_config
 from tprl_sumo.cli import main
+from tprl_sumo.data import SCENARIOS_DIR
 from tprl_sumo.errors import UserError
 from tprl_sumo.evaluation.sweep import STUDY_NAME, eval_score, running_objective
 from tprl_sumo.evaluation.sweep_space import check_space, default_space
@@ -108,6 +109,8 @@ def test_other_bad_input_exits_2_before_anything_is_written(tmp_path, capsys):
     study = tmp_path / "study"
     space = tmp_path / "space.toml"
     space.write_text('[ppo]\nclip = {low = 0.1, high = 0.3}\n')  # a [ppo] table is the same as "ppo.clip"
+    renamed = tmp_path / "renamed_rules.toml"
+    renamed.write_text((SCENARIOS_DIR / "oval_train.toml").read_text().replace('name = "R1"', 'name = "KeepRight"'))
     cases = [
         (["--metric", "ep_R9"], "--metric: 'ep_R9' is not a numeric metrics.csv column"),
         (["--metric", "collector_nodes"], "--metric: 'collector_nodes'"),
@@ -115,6 +118,7 @@ def test_other_bad_input_exits_2_before_anything_is_written(tmp_path, capsys):
         (["--space", str(space), "--set", "ppo.clip=0.1"], "--set ppo.clip: also searched in --space"),
         (["--set", "ppo.clip=7"], "ppo.clip: expected a number in (0, 1)"),
         (["--objective", "eval", "--eval-scenario", str(tmp_path / "nope.toml")], "nope.toml"),
+        (["--objective", "eval", "--eval-scenario", str(renamed)], "lacks the training scenario's rules ['R1']"),
     ]
     for extra, named in cases:
         assert main(_sweep(study, 2, *extra)) == 2, extra

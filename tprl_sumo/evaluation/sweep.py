@@ -454,6 +454,10 @@ def sweep(base: TrainConfig, study_dir: str | Path, trials: int, *, space: dict[
     evaluation: dict[str, Any] | None = None
     if objective == "eval":
         sc = scenario_mod.load(eval_scenario)  # a broken file fails here (exit 2), before anything is written
+        missing = sorted(set(rules) - {r.name for r in sc.rules})
+        if missing:
+            raise UserError(f"--eval-scenario {eval_scenario}: lacks the training scenario's rules {missing} (a "
+                            "trained policy is evaluated on the rules it was trained with)")
         evaluation = {"scenario": str(Path(sc.path).resolve()) if sc.path else str(eval_scenario),
                       "laps": eval_laps, "actions": eval_actions, "seed": base.run.seed}
     covered = {"env.scenario": "scenario", "run.algo": "algo", "env.variant": "variant", "run.epochs": "epochs",

@@ -49,7 +49,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--study", required=True, type=Path, metavar="DIR",
                    help="study directory (new, or the same sweep's to continue it)")
     p.add_argument("--trials", required=True, type=int_at_least(1), metavar="N",
-                   help="trials to reach in total (complete + pruned; a re-run with a larger N adds trials)")
+                   help="trials to reach in total (complete, pruned or with an undefined objective; re-queued "
+                        "ones do not count; a re-run with a larger N adds trials)")
     p.add_argument("--scenario", help="training scenario (env.scenario; default oval_train)")
     p.add_argument("--algo", choices=ALGOS, help="learning algorithm (run.algo; default ppo)")
     p.add_argument("--variant", choices=VARIANTS, help="time-period variant (env.variant; default tprl)")

@@ -216,7 +216,7 @@ def test_bad_config_files_exit_2(tmp_path, capsys):
     assert exc.value.code == 2
 
 
-def test_built_in_presets(tmp_path, capsys):
+def test_built_in_presets(tmp_path, capsys, monkeypatch):
     """`--config paper` is the paper's table (= the defaults but for its 100 epochs); `--config tuned` loads and
     validates; an unknown name lists the presets (exit 2)."""
     from tprl_sumo.agents.config import builtin_configs
@@ -232,6 +232,9 @@ def test_built_in_presets(tmp_path, capsys):
     assert scenario_mod.load(tuned.env.scenario).reward.preset == "progress"
     assert main(["train", "--out", str(tmp_path / "r"), "--config", "tuned", "--seed", "3", "--print-config"]) == 0
     assert 'algo = "ddqn"' in capsys.readouterr().out
+    (tmp_path / "tuned").mkdir()  # a directory of that name in the working directory does not hide the preset
+    monkeypatch.chdir(tmp_path)
+    assert load_config("tuned") == tuned
     assert main(["train", "--out", str(tmp_path / "r"), "--config", "tunde"]) == 2
     assert "no built-in preset of that name (built-in: paper, tuned)" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()

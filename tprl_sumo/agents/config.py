@@ -350,7 +350,7 @@ def builtin_configs() -> list[str]:
 def resolve_config(path: str | Path) -> Path:
     """The file a `--config` argument names: an existing path as given, else a built-in preset by name."""
     p = Path(path)
-    if p.exists() or p.suffix or len(p.parts) != 1:
+    if p.is_file() or p.suffix or len(p.parts) != 1:  # a file, or a path meant as one
         return p
     from tprl_sumo.data import CONFIGS_DIR
 

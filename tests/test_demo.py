@@ -9,6 +9,7 @@ import pytest
 
 from tprl_sumo.cli import main
 from tprl_sumo.demo import DemoConfig, run_demo
+from tprl_sumo.layout import read_toml
 
 
 @pytest.mark.slow
@@ -23,6 +24,10 @@ def test_demo_writes_every_artefact_and_resumes(tmp_path: Path, capsys) -> None:
     m = json.loads((out / "eval" / "metrics.json").read_text())
     assert m["laps_completed"] == 1 and res["out"] == str(out)
     assert "report/" in text and "replay" in text  # the closing summary says what each file is
+    ratio = m["time_cost_s"] / json.loads((out / "eval_rule" / "metrics.json").read_text())["time_cost_s"]
+    assert f"time cost, trained / rule-based: {ratio:.2f}" in text  # and how the agent compares
+    cfg = read_toml(out / "run" / "config.toml")  # the tuned preset, for fewer epochs
+    assert (cfg["run"]["algo"], cfg["env"]["randomize"], cfg["run"]["epochs"]) == ("ddqn", True, 1)
 
     run_demo(DemoConfig(out=out, epochs=1, steps_per_epoch=1200, eval_laps=1))  # resume: nothing trains again
     assert "(already trained)" in capsys.readouterr().out

@@ -51,6 +51,9 @@ def test_the_built_in_spaces_are_valid_for_both_algos():
     ddqn = default_space(TrainConfig().with_overrides({"run.algo": "ddqn", "run.epochs": 10}))
     anneal = ddqn["ddqn.eps_anneal_sim_steps"]  # 5 % to 50 % of 10 x 20000 sim steps
     assert (anneal.kind, anneal.low, anneal.high) == ("int", 10000, 100000)
+    tuned = default_space(load_config("tuned"))  # the reward scale around the base's (1/300 there), not 1
+    rs = tuned["run.reward_scale"]
+    assert rs.log and rs.low == pytest.approx(0.00033) and rs.high == pytest.approx(0.033)
 
 
 def test_list_choices_round_trip_through_optuna():

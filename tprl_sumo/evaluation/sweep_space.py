@@ -89,7 +89,7 @@ _PPO_SPACE: dict[str, dict[str, Any]] = {
     "ppo.train_iters": {"low": 10, "high": 120, "log": True},
     "ppo.minibatch": {"low": 16, "high": 128, "log": True},
     "ppo.target_kl": {"low": 0.005, "high": 0.05, "log": True},
-    "run.reward_scale": {"low": 0.1, "high": 10.0, "log": True},
+    # "run.reward_scale": 0.1 to 10 x the base config's, added in `default_space`
 }
 _DDQN_SPACE: dict[str, dict[str, Any]] = {
     "ddqn.lr": {"low": 1e-4, "high": 3e-3, "log": True},
@@ -99,12 +99,13 @@ _DDQN_SPACE: dict[str, dict[str, Any]] = {
     # "ddqn.eps_anneal_sim_steps": 5 % to 50 % of the sweep's training length, added in `default_space`
     "ddqn.tau": {"low": 1e-3, "high": 0.05, "log": True},
     "ddqn.updates_per_sample": {"low": 0.25, "high": 2.0, "log": True},
-    "run.reward_scale": {"low": 0.1, "high": 10.0, "log": True},
+    # "run.reward_scale": 0.1 to 10 x the base config's, added in `default_space`
 }
 
 
 def default_space(base: TrainConfig) -> dict[str, Param]:
-    """The built-in search space of `base.run.algo` (ranges around the paper's / the trainer's defaults)."""
+    """The built-in search space of `base.run.algo` (ranges around the paper's / the trainer's defaults; the
+    reward scale around the base config's, since a preset's reward can be 300 times the paper's)."""
     if base.run.algo == "ppo":
         raw = dict(_PPO_SPACE)
     else:
@@ -112,6 +113,8 @@ def default_space(base: TrainConfig) -> dict[str, Param]:
         total = base.run.epochs * base.run.steps_per_epoch  # [sim steps] of one trial
         low = max(1, total // 20)
         raw["ddqn.eps_anneal_sim_steps"] = {"low": low, "high": max(low + 1, total // 2), "log": True}
+    scale = base.run.reward_scale
+    raw["run.reward_scale"] = {"low": 0.1 * scale, "high": 10.0 * scale, "log": True}
     return check_space(raw, base, source="the built-in space")
 
 

@@ -169,11 +169,12 @@ def test_report_steps_wall_time_and_per_evaluation_table(tiny_run: Path, tiny_ev
     _copy_eval(rule, tmp_path / "rule_slow", {"time_cost_s": 2 * rule_t})
     _copy_eval(tiny_eval, tmp_path / "two_laps", {"laps_completed": 2}, {"seed": 1})  # no rule run of 2 laps
     rep = tmp_path / "report"
-    assert main(["report", str(tiny_run), str(tiny_eval), str(rule), str(tmp_path / "rule_slow"),
+    assert main(["report", str(rule), str(tiny_run), str(tiny_eval), str(tmp_path / "rule_slow"),
                  str(tmp_path / "two_laps"), "--out", str(rep)]) == 0
     for f in ("training_return.png", "training_return_wall.png", "training_rules.png", "test_metrics.png"):
         assert (rep / f).stat().st_size > 0, f
     text = (rep / "results.md").read_text()
+    assert f"robustness over time in {tiny_eval}" in text  # a learned policy's test, though rule came first
     assert "training_return.png, training_rules.png: against simulation steps" in text
 
     per_eval = _md_table(text, "## Test on the crossroad, per evaluation")

@@ -321,9 +321,10 @@ def report(paths: list[str | Path], out_dir: str | Path) -> dict[str, Any]:
 
 
 def _plot_robustness(evals: list[dict], path: Path, plt: Any) -> str | None:
-    """Each rule's robustness over simulated time in the first evaluation whose trace.csv has it, one panel per
-    rule (own units) and one line per ego; returns that evaluation's directory (None: no trace has robustness)."""
-    for e in evals:
+    """Each rule's robustness over simulated time in the first evaluation whose trace.csv has it (a learned
+    policy's before a baseline's), one panel per rule (own units) and one line per ego; returns that evaluation's
+    directory (None: no trace has robustness)."""
+    for e in sorted(evals, key=lambda e: e["key"][0] == "baseline"):  # stable: learned first, in input order
         trace = EpisodeDir(e["dir"]).trace
         if not trace.is_file():
             continue

@@ -32,6 +32,10 @@ def test_demo_writes_every_artefact_and_resumes(tmp_path: Path, capsys) -> None:
     run_demo(DemoConfig(out=out, epochs=1, steps_per_epoch=1200, eval_laps=1))  # resume: nothing trains again
     assert "(already trained)" in capsys.readouterr().out
 
+    assert main(["demo", "--out", str(out), "--epochs", "2"]) == 2  # another demo's directory: refused, kept
+    assert "holds a demo with other settings (epochs, eval_laps, steps_per_epoch)" in capsys.readouterr().err
+    assert (out / "run" / "policy.pt").is_file()
+
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "x").write_text("keep")

@@ -53,8 +53,15 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     marker = out / "demo.json"
     if out.exists() and any(out.iterdir()) and not marker.is_file():
         raise UserError(f"--out {out}: directory exists and is not a tprl demo; choose another with --out")
+    settings = {k: str(v) for k, v in cfg.__dict__.items()}
+    if marker.is_file():  # continuing: only the same demo (an older version's demo trained another preset)
+        prev = read_json(marker)
+        diff = sorted(k for k in settings.keys() | prev.keys() if prev.get(k) != settings.get(k))
+        if diff:
+            raise UserError(f"--out {out}: holds a demo with other settings ({', '.join(diff)}); choose another "
+                            "--out, or remove it to start again")
     out.mkdir(parents=True, exist_ok=True)
-    marker.write_text(json.dumps({k: str(v) for k, v in cfg.__dict__.items()}, indent=1))
+    marker.write_text(json.dumps(settings, indent=1))
     run_dir, ev_dir, ref_dir = out / "run", out / "eval", out / "eval_rule"
     rep_dir, bundle = out / "report", out / "replay"
 

@@ -4,6 +4,7 @@ alone), pruning, resuming after a SIGKILL, two trials at once, the eval objectiv
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import math
@@ -176,6 +177,37 @@ def test_proposals_depend_on_the_seed_and_history_only_not_on_an_interruption(tm
     assert other.ask().params != plain.study.trials[0].params
 
 
+def test_a_trial_killed_while_its_parameters_were_drawn_is_failed_not_requeued(tmp_path):
+    """A kill between Optuna's ask and its last suggest leaves a RUNNING trial with part of the parameters: the
+    resumed driver fails it without queuing the part, and proposes what an uninterrupted sweep proposes."""
+    from tprl_sumo.evaluation.sweep import _Study
+
+    base = TrainConfig()
+    space = check_space({"ppo.clip": {"low": 0.1, "high": 0.3}, "ppo.train_iters": {"low": 5, "high": 50}}, base, "t")
+    spec = {"seed": 0, "direction": "maximize", "pruner": {"kind": "none"}}
+
+    def study(name: str) -> _Study:
+        d = StudyDir(tmp_path / name)
+        d.root.mkdir(exist_ok=True)
+        return _Study(d, spec, space, base)
+
+    plain = study("plain")
+    first = plain.ask()
+    plain.study.tell(first, 1.0)
+    cut = study("cut")
+    t = cut.ask()
+    cut.study.tell(t, 1.0)
+    half = cut.study.ask()  # as the kill left it: one of the two parameters written
+    half.suggest_float("ppo.clip", 0.1, 0.3)
+    resumed = study("cut")
+    assert resumed.recover() == {1: "interrupted"}
+    dropped = resumed.study.trials[1]
+    assert dropped.state == TrialState.FAIL and dropped.user_attrs["unproposed"] is True
+    nxt = resumed.ask()
+    assert nxt.number == 2 and "requeued_from" not in nxt.user_attrs and set(nxt.params) == set(space)
+    assert nxt.params == plain.ask().params
+
+
 def test_a_write_that_finds_the_database_locked_is_tried_again(tmp_path):
     """Another process holds SQLite's write lock for 1.5 s; with a 0.1 s busy timeout the first attempt fails
     with 'database is locked' and a later one succeeds (the sweep uses 60 s and up to 4 attempts)."""
@@ -296,48 +328,67 @@ def test_two_workers_run_two_trials_at_once(tmp_path, capsys):
     assert load_config(tmp_path / "printed.toml").ppo.clip == _study(study).best_trial.params["ppo.clip"]
 
 
-def _wait(pred, timeout: float = 300.0) -> None:
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout:
-            raise TimeoutError
-        time.sleep(0.3)
+def _trial_states(study: Path) -> list[tuple[int, str]]:
+    """(number, state) of every trial, read straight from the SQLite file (no Optuna: a cheap read that holds no
+    lock for long, so polling it does not slow the sweep's writes)."""
+    import sqlite3
+
+    db = StudyDir(study).db
+    if not db.is_file():
+        return []
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5.0)) as con:
+            return [(int(n), str(s)) for n, s in con.execute("SELECT number, state FROM trials ORDER BY number")]
+    except sqlite3.OperationalError:
+        return []  # the schema is being created, or a writer holds the lock: try again
 
 
 @pytest.mark.slow
 def test_a_killed_sweep_resumes_keeping_its_finished_trials(tmp_path):
-    """SIGKILL the sweep (and its trial process) once trial 0 is complete and trial 1 runs; the same command
-    keeps trial 0, fails trial 1 as interrupted, retrains its parameters as a new trial and reaches N = 3."""
+    """SIGKILL the sweep (and its trial process) once a trial is complete and a later one runs; the same command
+    keeps the complete one, fails the running one as interrupted, retrains its parameters as a new trial and
+    reaches N = 3."""
     study = tmp_path / "study"
     args = _sweep(study, 3)
-    driver = subprocess.Popen([sys.executable, "-m", "tprl_sumo.cli", *args], start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    err = tmp_path / "driver.err"
+    with err.open("w") as fh:
+        driver = subprocess.Popen([sys.executable, "-m", "tprl_sumo.cli", *args], start_new_session=True,
+                                  stdout=subprocess.DEVNULL, stderr=fh)
+    running = None
     try:
-        def states():
-            if not StudyDir(study).db.is_file():
-                return []
-            try:
-                return [t.state for t in _study(study).trials]
-            except (KeyError, ValueError, optuna.exceptions.StorageInternalError):
-                return []  # the study is being created
-        _wait(lambda: states()[:2] == [TrialState.COMPLETE, TrialState.RUNNING])
+        t0 = time.monotonic()
+        while running is None:
+            states = _trial_states(study)
+            done = [n for n, s in states if s == "COMPLETE"]
+            later = [n for n, s in states if s == "RUNNING" and done and n > done[0]
+                     and StudyDir(study).log(f"trial_{n}").is_file()]  # its child started: all parameters drawn
+            if later:
+                running = later[0]
+                break
+            if driver.poll() is not None or time.monotonic() - t0 > 600:
+                logs = {p.name: p.read_text()[-2000:] for p in StudyDir(study).root.rglob("*.log")}
+                pytest.fail(f"no complete trial followed by a running one: states {states}, driver exit "
+                            f"{driver.poll()}, stderr {err.read_text()[-3000:]!r}, logs {logs}")
+            time.sleep(0.2)
     finally:
         os.killpg(driver.pid, signal.SIGKILL)
         driver.wait()
-    before = _study(study).trials[0]
-    metrics_before = StudyDir(study).trial(0).metrics.stat().st_mtime_ns
+    study_before = _study(study)
+    kept_before = {t.number: t for t in study_before.trials if t.state == TrialState.COMPLETE}
+    metrics_before = {n: StudyDir(study).trial(n).metrics.stat().st_mtime_ns for n in kept_before}
     assert main(args) == 0
     trials = _study(study).trials
-    kept = trials[0]
-    assert (kept.state, kept.value, kept.datetime_complete) == (TrialState.COMPLETE, before.value,
-                                                                 before.datetime_complete)
-    assert StudyDir(study).trial(0).metrics.stat().st_mtime_ns == metrics_before  # not trained again
-    assert trials[1].state == TrialState.FAIL and trials[1].user_attrs["outcome"] == "interrupted"
-    again = [t for t in trials if t.user_attrs.get("requeued_from") == 1]
-    assert len(again) == 1 and again[0].params == trials[1].params and again[0].state == TrialState.COMPLETE
+    for n, before in kept_before.items():
+        kept = trials[n]
+        assert (kept.state, kept.value, kept.datetime_complete) == (TrialState.COMPLETE, before.value,
+                                                                     before.datetime_complete)
+        assert StudyDir(study).trial(n).metrics.stat().st_mtime_ns == metrics_before[n]  # not trained again
+    assert trials[running].state == TrialState.FAIL and trials[running].user_attrs["outcome"] == "interrupted"
+    again = [t for t in trials if t.user_attrs.get("requeued_from") == running]
+    assert len(again) == 1 and again[0].params == trials[running].params and again[0].state == TrialState.COMPLETE
     assert sum(t.state == TrialState.COMPLETE for t in trials) == 3
     summary = json.loads(StudyDir(study).summary.read_text())
-    assert summary["recovered"] == {"1": "interrupted"} and summary["counted"] == 3
+    assert summary["recovered"] == {str(running): "interrupted"} and summary["counted"] == 3
 
 
 @pytest.mark.slow

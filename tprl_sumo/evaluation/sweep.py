@@ -273,7 +273,7 @@ def _compare(d: StudyDir, spec: dict[str, Any]) -> bool:
 
 
 #: the user attributes of a trial that re-runs another's parameters (after an interruption, or once after a failure)
-_REQUEUE_ATTRS = {"requeued_from", "retry_of"}
+_REQUEUE_ATTRS = {"requeued_from", "retry_of", "unproposed"}  # trials that are not a fresh proposal
 
 
 def _counted(t: optuna.trial.FrozenTrial) -> bool:
@@ -347,6 +347,13 @@ class _Study:
             self._set(number, outcome="undefined", epochs=res["epochs"],
                       reason=f"{self.spec['metric']} is empty in every one of the last epochs")
             _retrying(self.study.tell, number, None, TrialState.FAIL)
+        elif rc is None and set(t.params) != set(self.dists):
+            # killed while Optuna wrote its parameters: it never ran and was never a whole proposal, so it is
+            # not re-queued and does not count as one (the next ask proposes what it would have)
+            self._set(number, outcome="interrupted", unproposed=True,
+                      reason="the sweep stopped while this trial's parameters were being drawn; it never ran")
+            _retrying(self.study.tell, number, None, TrialState.FAIL)
+            state = "interrupted"
         elif rc is None or rc == 130 or state == "abandoned":
             self._requeue(t, "interrupted", "the sweep stopped while it ran")
             state = "interrupted"

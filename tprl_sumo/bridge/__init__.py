@@ -1,0 +1,10 @@
+"""The way out of Python training: a trained policy exported to a standard format (export.py, `tprl export`)
+and the whole stack (policy -> hybrid A* -> MPC -> emergency brake) as a decision server that another simulator
+or a car's computer talks to over TCP (server.py, protocol.py, `tprl serve`). See docs/bridge.md.
+"""
+
+from tprl_sumo.lazy import lazy_exports
+
+__all__: list[str] = []
+
+__getattr__ = lazy_exports(__name__, {})

@@ -276,6 +276,22 @@ def test_unsafe_episode_is_kept_for_replay_and_exit_1(tmp_path: Path, capsys) ->
     assert (tmp_path / "again" / "trace.csv").read_bytes() == (kept / "trace.csv").read_bytes()
 
 
+def test_an_episode_that_runs_out_of_time_is_listed_as_incomplete_not_unsafe(tmp_path: Path, capsys) -> None:
+    f = tmp_path / "short.toml"
+    f.write_text(OVAL.replace("max_time = 900.0", "max_time = 60.0", 1))  # one oval lap takes about 80 s
+    out = tmp_path / "soak"
+    assert main(["soak", str(f), "--episodes", "1", "--seed", "0", "--out", str(out), "--laps", "1",
+                 "--no-progress"]) == 0
+    res = json.loads((out / "soak.json").read_text())
+    assert res["episodes_unsafe"] == 0 and res["episodes_incomplete"] == 1
+    inc = res["incomplete_episodes"][0]
+    assert (inc["episode"], inc["laps_completed"], inc["laps_expected"]) == (0, 0, 1)
+    assert inc["seed"] == res["episodes"][0]["seed"]
+    assert "incomplete episode 0" in capsys.readouterr().out
+    assert main(_soak_args(tmp_path / "full")) == 0  # complete episodes are not listed
+    assert json.loads((tmp_path / "full" / "soak.json").read_text())["incomplete_episodes"] == []
+
+
 @pytest.mark.slow
 def test_small_soak_on_both_maps_with_workers(tmp_path: Path) -> None:
     for name in ("oval_train", "crossroad_test"):

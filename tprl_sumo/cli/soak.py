@@ -35,6 +35,9 @@ def cmd_soak(args: argparse.Namespace) -> int:
         for e in res["unsafe_episodes"]:
             how = e["replay"] or f"error {e['error']}; rerun: {e['rerun']}"
             print(f"  unsafe episode {e['episode']} (seed {e['seed']}): {', '.join(e['unsafe'])}; {how}")
+        for e in res["incomplete_episodes"]:
+            print(f"  incomplete episode {e['episode']} (seed {e['seed']}): {e['laps_completed']} of "
+                  f"{e['laps_expected']} laps before max_time (not unsafe)")
         print(f"results: {Path(args.out) / 'soak.json'}")
     return 1 if res["episodes_unsafe"] else 0
 

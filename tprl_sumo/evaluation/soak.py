@@ -138,7 +138,9 @@ def run_soak_episode(cfg: SoakConfig, out: str | Path, index: int) -> dict[str, 
     stats = episodes / f"{name}.statistics.xml"
     run_sc = replace(drawn, sumo_args=(*drawn.sumo_args, "--statistic-output", str(stats)))
     t0 = time.perf_counter()
-    head = {"episode": index, "seed": drawn.seed, "draw": draw, "ego_laps": drawn.episode.ego_laps}
+    laps = drawn.episode.ego_laps
+    head = {"episode": index, "seed": drawn.seed, "draw": draw, "ego_laps": laps,
+            "laps_expected": laps * len(drawn.egos) if laps else None}
     try:
         metrics = evaluate_episode(make_controller(cfg.policy, run_sc, "greedy", run_sc.seed), run_sc, ep_dir)
         ep = EpisodeDir(ep_dir)
@@ -190,6 +192,13 @@ def _unsafe(result: dict[str, Any]) -> list[str]:
     return [k for k in UNSAFE_KEYS if result.get(k)] + (["error"] if result.get("error") else [])
 
 
+def _incomplete(result: dict[str, Any]) -> bool:
+    """An episode that ran without error but whose egos did not drive all their laps before `max_time` (not
+    unsafe: a stuck or slow ego is a finding of its own, listed apart)."""
+    expected = result.get("laps_expected", result.get("ego_laps"))
+    return not result.get("error") and bool(expected) and int(result.get("laps_completed") or 0) < int(expected)
+
+
 def _worker(cfg: dict[str, Any], out: str, indices: list[int]) -> None:
     """A worker process: run its share of the episodes (module level: spawned children pickle it)."""
     config = SoakConfig(**cfg)
@@ -223,6 +232,9 @@ def summarize(cfg: SoakConfig, results: dict[int, dict[str, Any]], out: Path) ->
                "rerun": f"tprl evaluate {cfg.policy} --scenario {out / e['dir'] / 'scenario.toml'} "
                         + (f"--laps {e['ego_laps']} " if e.get("ego_laps") else "") + "--out EVAL_DIR"}
               for e in eps if e["unsafe"]]
+    incomplete = [{"episode": e["episode"], "seed": e["seed"], "laps_completed": e["laps_completed"],
+                   "laps_expected": e.get("laps_expected", e.get("ego_laps")), "draw": e.get("draw")}
+                  for e in eps if _incomplete(e)]
     return {
         "format": FORMAT,
         "config": asdict(cfg),
@@ -231,6 +243,8 @@ def summarize(cfg: SoakConfig, results: dict[int, dict[str, Any]], out: Path) ->
         "episodes_unsafe": len(unsafe),
         "totals": totals,
         "unsafe_episodes": unsafe,
+        "episodes_incomplete": len(incomplete),
+        "incomplete_episodes": incomplete,
         "episode_wall_time_s": round(sum(e["wall_time_s"] for e in eps), 3),
         "episodes": eps,
     }

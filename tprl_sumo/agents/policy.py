@@ -3,12 +3,15 @@
 A policy record is a plain dict (saved with `torch.save`, read with `weights_only=True`):
 `format`, `version`, `algo`, `variant`, `scenario` (name), `obs_size`, `n_actions`, `rule_names`, `hidden`,
 `activation`, `state_dict` (the net: PPO policy logits or DDQN Q-values; the action is the argmax of either),
-`epoch` and `config` (the resolved training config). `RUN_DIR/policy.pt` is one; every checkpoint holds one
+`epoch`, `config` (the resolved training config) and `build` (the tprl-sumo version and the git commit of the
+code that trained it: `tprl export` writes them into its sidecar). `RUN_DIR/policy.pt` is one; every checkpoint holds one
 under the key `policy`.
 """
 
 from __future__ import annotations
 
+import functools
+import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +29,7 @@ from tprl_sumo.planning.commands import N_COMMANDS
 from tprl_sumo.scenario import Scenario
 
 __all__ = ["build_mlp", "mlp_inference", "policy_record", "LoadedPolicy", "load_policy", "PolicyController",
-           "POLICY_FORMAT", "ACTIONS"]
+           "POLICY_FORMAT", "ACTIONS", "source_build"]
 
 POLICY_FORMAT = "tprl-policy"
 POLICY_VERSION = 1
@@ -74,6 +77,31 @@ def mlp_inference(net: nn.Module):
     return forward
 
 
+@functools.lru_cache(maxsize=1)
+def source_build() -> dict[str, Any]:
+    """What code this process runs: {"tprl_sumo": version, "commit": the git commit of the checkout the package
+    is imported from (None for an installed wheel or without git), "dirty": tracked files modified (or None)}."""
+    from tprl_sumo import __version__
+
+    root = Path(__file__).resolve().parents[2]  # the checkout holding tprl_sumo/ (site-packages for a wheel)
+
+    def git(*args: str) -> str | None:
+        try:
+            res = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return res.stdout.strip() if res.returncode == 0 else None
+
+    commit = dirty = None
+    top = git("rev-parse", "--show-toplevel")
+    # only the package's own checkout: an installed package may sit inside some other repository
+    if top is not None and Path(top).resolve() == root and (root / "pyproject.toml").is_file():
+        commit = git("rev-parse", "HEAD")
+        status = git("status", "--porcelain", "--untracked-files=no")
+        dirty = None if status is None else bool(status)
+    return {"tprl_sumo": __version__, "commit": commit, "dirty": dirty}
+
+
 def policy_record(net: nn.Module, *, algo: str, variant: str, scenario: str, obs_size: int,
                   rule_names: list[str], hidden: list[int], activation: str, epoch: int,
                   config: dict[str, Any]) -> dict[str, Any]:
@@ -92,6 +120,7 @@ def policy_record(net: nn.Module, *, algo: str, variant: str, scenario: str, obs
         "epoch": int(epoch),
         "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
         "config": config,
+        "build": dict(source_build()),
     }
 
 

@@ -5,6 +5,7 @@ or a car's computer talks to over TCP (server.py, protocol.py, `tprl serve`). Se
 
 from tprl_sumo.lazy import lazy_exports
 
-__all__: list[str] = []
+__all__ = ["export_policy", "ExportedPolicy", "ExportResult", "training_scaling", "FORMATS"]
 
-__getattr__ = lazy_exports(__name__, {})
+__getattr__ = lazy_exports(__name__, {"export_policy": "export", "ExportedPolicy": "export", "ExportResult": "export",
+                                      "training_scaling": "export", "FORMATS": "export"})

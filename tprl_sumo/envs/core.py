@@ -39,12 +39,12 @@ from tprl_sumo.planning.safety import EmergencyBrakeConfig
 from tprl_sumo.randomize import draw_episode
 from tprl_sumo.rules.reward import RuleBook
 from tprl_sumo.scaling import Scale, scaling_table
-from tprl_sumo.scenario import LabelParams, Scenario
+from tprl_sumo.scenario import LabelParams, Scenario, VehicleSpec
 from tprl_sumo.sim.observation import nearest_vehicles, paper_observation
 from tprl_sumo.sim.world import SumoDriver, World
 
 __all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size", "SCALED_SETTINGS",
-           "scaling_reference"]
+           "scaling_reference", "ego_sensing_range", "observation_scales"]
 
 OBSERVATIONS = ("paper", "extended")
 
@@ -88,6 +88,24 @@ def observation_size(config: EnvConfig) -> int:
     return 5 + (3 * config.k_nearest if config.observation == "extended" else 0)
 
 
+def ego_sensing_range(config: EnvConfig, spec: VehicleSpec, lane_width: float) -> float:
+    """An ego's sensing range [m]: `config.sensing_range` (a model-car value) scaled to the vehicle `spec` in
+    lanes `lane_width` [m] wide (tprl_sumo.scaling, `EnvConfig.SCALING`)."""
+    return Scale.of(spec.length, lane_width, spec.desired_speed).apply("travel", config.sensing_range)
+
+
+def observation_scales(config: EnvConfig, spec: VehicleSpec, lane_width: float) -> np.ndarray:
+    """The divisors that make an ego's SI observation the policy's scale-free one (float64, one per value):
+    r_s / sensing range, r_d, d_l, d_r / lane width, v / desired speed (extended: per nearest vehicle r_s, r_d,
+    relative speed the same way). The env divides by these; `tprl export` folds them into the exported graph."""
+    r = ego_sensing_range(config, spec, lane_width)
+    w = lane_width
+    base = [r, w, w, w, spec.desired_speed]
+    if config.observation == "extended":
+        base += [r, w, spec.desired_speed] * config.k_nearest
+    return np.asarray(base, dtype=np.float64)
+
+
 class TPRLParallelEnv(ParallelEnv):
     """PettingZoo ParallelEnv of a scenario; see the module docstring for variants and agent timing.
 
@@ -114,6 +132,7 @@ class TPRLParallelEnv(ParallelEnv):
         self.commands_this_step: dict[str, tuple] = {}
         self._si_cache: dict[str, tuple[int, np.ndarray]] = {}
         self._sensing: dict[str, float] = {}  # per agent [m], scaled to its vehicle (sensing_range)
+        self._obs_scales: dict[str, np.ndarray] = {}  # per agent: observation_scales of its vehicle
         self.agents: list[str] = []
         self.period = scenario.decision_period
         self._world: World | None = None
@@ -162,6 +181,7 @@ class TPRLParallelEnv(ParallelEnv):
                 self._world.drivers[vid] = self._make_driver(vid)
         self._drivers = dict(self._world.drivers)  # type: ignore[arg-type]
         self._sensing = {}
+        self._obs_scales = {}
         self._world.reset(sumo_seed)
         self._book = RuleBook.from_scenario(sc, robustness=self.config.rule_robustness)
         self._book.reset()
@@ -286,18 +306,15 @@ class TPRLParallelEnv(ParallelEnv):
         hit = self._sensing.get(a)
         if hit is None:
             st = self._world.states[a]  # type: ignore[union-attr]
-            scale = Scale.of(st.spec.length, st.geometry.lane_width, st.spec.desired_speed)
-            hit = self._sensing[a] = scale.apply("travel", self.config.sensing_range)  # (EnvConfig.SCALING)
+            hit = self._sensing[a] = ego_sensing_range(self.config, st.spec, st.geometry.lane_width)
         return hit
 
     def _scales(self, a: str) -> np.ndarray:
-        st = self._world.states[a]  # type: ignore[union-attr]
-        w = st.geometry.lane_width
-        r = self.sensing_range(a)
-        base = [r, w, w, w, st.spec.desired_speed]
-        if self.config.observation == "extended":
-            base += [r, w, st.spec.desired_speed] * self.config.k_nearest
-        return np.asarray(base, dtype=np.float64)
+        hit = self._obs_scales.get(a)
+        if hit is None:
+            st = self._world.states[a]  # type: ignore[union-attr]
+            hit = self._obs_scales[a] = observation_scales(self.config, st.spec, st.geometry.lane_width)
+        return hit
 
     def _cached_si(self, a: str) -> np.ndarray:
         """The unscaled observation computed for this step's obs (zeros for an absent vehicle)."""

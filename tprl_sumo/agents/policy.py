@@ -4,8 +4,8 @@ A policy record is a plain dict (saved with `torch.save`, read with `weights_onl
 `format`, `version`, `algo`, `variant`, `scenario` (name), `obs_size`, `n_actions`, `rule_names`, `hidden`,
 `activation`, `state_dict` (the net: PPO policy logits or DDQN Q-values; the action is the argmax of either),
 `epoch`, `config` (the resolved training config) and `build` (the tprl-sumo version and the git commit of the
-code that trained it: `tprl export` writes them into its sidecar). `RUN_DIR/policy.pt` is one; every checkpoint holds one
-under the key `policy`.
+code that trained it: `tprl export` writes them into its sidecar). `RUN_DIR/policy.pt` is one; every checkpoint
+holds one under the key `policy`.
 """
 
 from __future__ import annotations

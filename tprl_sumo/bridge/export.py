@@ -158,6 +158,8 @@ class ExportedPolicy(nn.Module):
     """Raw SI observation [batch, n] -> (probs [batch, 3], action [batch], scores [batch, 3]); see the module
     docstring. `epsilon` None: PPO (probs = softmax); a number: DDQN (probs = epsilon-greedy)."""
 
+    divisors: torch.Tensor
+
     def __init__(self, net: nn.Module, divisors: tuple[float, ...], epsilon: float | None) -> None:
         super().__init__()
         layers = list(net.children()) if isinstance(net, nn.Sequential) else [net]
@@ -222,16 +224,17 @@ def _onnx_bytes(module: ExportedPolicy, n: int, opset: int) -> bytes:
                                     input_names=[INPUT_NAME], output_names=list(OUTPUT_NAMES),
                                     dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False,
                                     optimize=True, report=False)
+    if program is None:  # (only without a file argument it returns the program; this cannot happen)
+        raise RuntimeError("torch.onnx.export returned no ONNX program")
     model = program.model_proto
     onnx.checker.check_model(model, full_check=True)
     return model.SerializeToString()
 
 
 def _torchscript_bytes(module: ExportedPolicy) -> bytes:
-    with _quiet_exporter():
-        scripted = torch.jit.script(module)
     buf = io.BytesIO()
-    torch.jit.save(scripted, buf)
+    with _quiet_exporter():  # (torch 2.13 marks TorchScript deprecated in favour of torch.export)
+        torch.jit.save(torch.jit.script(module), buf)
     return buf.getvalue()
 
 
@@ -248,14 +251,15 @@ def _self_check(data: bytes, fmt: str, module: ExportedPolicy, scaling: Observat
     with torch.no_grad():
         want = [t.numpy() for t in module(torch.from_numpy(obs))]
     if fmt == "torchscript":
-        loaded = torch.jit.load(io.BytesIO(data))
+        with _quiet_exporter():
+            loaded = torch.jit.load(io.BytesIO(data))
         with torch.no_grad():
-            got = [t.numpy() for t in loaded(torch.from_numpy(obs))]
+            got: list[Any] = [t.numpy() for t in loaded(torch.from_numpy(obs))]
     else:
         import onnx
         from onnx.reference import ReferenceEvaluator
 
-        got = ReferenceEvaluator(onnx.load_from_string(data)).run(None, {INPUT_NAME: obs})
+        got = list(ReferenceEvaluator(onnx.load_from_string(data)).run(None, {INPUT_NAME: obs}))
     for name, w, g in zip(OUTPUT_NAMES, want, got):
         if name == "action":
             ok = np.array_equal(np.asarray(g), w)

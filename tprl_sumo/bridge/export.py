@@ -158,8 +158,6 @@ class ExportedPolicy(nn.Module):
     """Raw SI observation [batch, n] -> (probs [batch, 3], action [batch], scores [batch, 3]); see the module
     docstring. `epsilon` None: PPO (probs = softmax); a number: DDQN (probs = epsilon-greedy)."""
 
-    divisors: torch.Tensor
-
     def __init__(self, net: nn.Module, divisors: tuple[float, ...], epsilon: float | None) -> None:
         super().__init__()
         layers = list(net.children()) if isinstance(net, nn.Sequential) else [net]
@@ -172,7 +170,8 @@ class ExportedPolicy(nn.Module):
         self.n_actions = N_COMMANDS
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        scores = self.net(obs / self.divisors)
+        # (a buffer: mypy sees Tensor | Module; a class annotation would stop TorchScript)
+        scores = self.net(obs / self.divisors)  # type: ignore[operator]
         action = torch.argmax(scores, dim=-1)
         if self.greedy_mix:
             onehot = (torch.arange(self.n_actions, device=obs.device) == action.unsqueeze(-1)).to(scores.dtype)

@@ -287,3 +287,13 @@ def test_cli_export_exits_2_from_a_shell(tmp_path):
                            "--out", str(tmp_path / "m.onnx")], capture_output=True, text=True)
     assert proc.returncode == 2 and "holds neither policy.pt" in proc.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_bench_export_reports_every_runtime(runs):
+    from tprl_sumo.bench.export import bench_export
+
+    res = bench_export(runs["ddqn"], batch=7, calls=3, repeats=1)
+    assert res["algo"] == "ddqn" and res["batch"] == 7 and set(res["export_s"]) == {"onnx", "torchscript"}
+    for key in ("torch_act_us", "torch_batch_us", "torchscript_one_us", "torchscript_batch_us",
+                "onnxruntime_one_us", "onnxruntime_batch_us"):
+        assert res[key] > 0, key

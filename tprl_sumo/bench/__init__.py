@@ -8,6 +8,7 @@
 - `rules`: labels + LTL monitors (`bench_monitors`, `bench_rules`).
 - `train`: one PPO epoch of the oval TPRL setup, collection vs update.
 - `scale`: collection throughput with 1..K rollout workers, local or on Ray, and the scaling efficiency.
+- `export`: one decision of a policy exported to ONNX / TorchScript (`tprl export`) against the torch policy.
 
 Nothing is imported here: `import tprl_sumo.bench.mpc` loads neither SUMO nor torch.
 """

@@ -1,5 +1,5 @@
-"""`tprl bench sim|env|mpc|planner|rules|train|scale`: the benchmarks behind every speed figure in docs/performance.md
-(one module each in `tprl_sumo.bench`)."""
+"""`tprl bench sim|env|mpc|planner|rules|train|scale|export`: the benchmarks behind every speed figure in
+docs/performance.md (one module each in `tprl_sumo.bench`)."""
 
 from __future__ import annotations
 
@@ -86,6 +86,13 @@ def cmd_bench_scale(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_export(args: argparse.Namespace) -> int:
+    from tprl_sumo.bench.export import bench_export
+
+    emit(bench_export(args.policy, batch=args.batch, calls=args.calls, repeats=args.repeats), args.json)
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `bench` with its benchmarks to the `tprl` subparsers."""
     bench = sub.add_parser("bench", help="benchmarks")
@@ -127,6 +134,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="run.collector: direct (default) or TorchRL's Collector, for a side-by-side figure")
     bt.add_argument("--json", action="store_true", help="print one JSON object")
     bt.set_defaults(func=cmd_bench_train)
+    bx = bench_sub.add_parser("export", help="per-call time of a policy exported to ONNX / TorchScript vs torch")
+    bx.add_argument("--policy", default=None, metavar="RUN_DIR_OR_CHECKPOINT",
+                    help="the policy to export (default: a seeded random net of the default PPO architecture)")
+    bx.add_argument("--batch", type=int, default=1000, help="observations in the batched calls")
+    bx.add_argument("--calls", type=int, default=2000, help="calls per timed round (batched: / 20)")
+    bx.add_argument("--repeats", type=int, default=5, help="timed rounds (the figures are their median)")
+    bx.add_argument("--json", action="store_true")
+    bx.set_defaults(func=cmd_bench_export)
     bsc = bench_sub.add_parser("scale", help="collection throughput with 1..K rollout workers, local or on Ray")
     bsc.add_argument("--max-collectors", type=int, default=None, dest="max_collectors",
                      help="largest K (default: the number of cores)")

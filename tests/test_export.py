@@ -5,6 +5,7 @@ torch.jit.load), and as the trained policy does on the env's own scaled observat
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import shutil
@@ -187,6 +188,8 @@ def test_sidecar_describes_the_model(runs, exported):
     assert meta["policy"]["algo"] == "ddqn" and meta["policy"]["ddqn_eps_end"] == 0.05
     trained = meta["trained"]
     assert trained["scenario"] == "highway_ring" and trained["seed"] == 2
+    file_sha = hashlib.sha256(Path(trained["scenario_file"]).read_bytes()).hexdigest()
+    assert trained["scenario_sha256"] == file_sha and trained["scenario_verified"] is True
     build = source_build()
     assert (trained["commit"], trained["commit_dirty"], trained["tprl_sumo"]) == \
         (build["commit"], build["dirty"], build["tprl_sumo"])
@@ -211,6 +214,19 @@ def test_egos_scaled_differently_need_ego(runs):
         training_scaling(pol, sc2, ego="nobody")
     randomized = replace(pol, config={**pol.config, "env": {**pol.config["env"], "randomize": True}})
     assert training_scaling(randomized, scenario_mod.load("oval_train")).randomized_speed_factor == (0.8, 1.2)
+
+
+def test_a_scenario_file_edited_since_training_is_refused(runs, tmp_path):
+    run = shutil.copytree(runs["ppo"], tmp_path / "run")
+    rec = torch.load(run / "policy.pt", weights_only=True)
+    assert rec["scenario_sha256"] == hashlib.sha256(Path(rec["config"]["env"]["scenario"]).read_bytes()).hexdigest()
+    rec["scenario_sha256"] = "0" * 64  # as if the file had been edited after training
+    torch.save(rec, run / "policy.pt")
+    with pytest.raises(UserError, match=r"env.scenario: .*oval_train.toml is not the file .* was trained on"):
+        export_policy(run, "torchscript", tmp_path / "m.pt")
+    with pytest.raises(UserError, match=r"--scenario: .*oval_train.toml is not the file"):
+        export_policy(run, "torchscript", tmp_path / "m.pt", scenario="oval_train")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
 def test_the_bridge_package_exports_resolve():

@@ -3,14 +3,15 @@
 A policy record is a plain dict (saved with `torch.save`, read with `weights_only=True`):
 `format`, `version`, `algo`, `variant`, `scenario` (name), `obs_size`, `n_actions`, `rule_names`, `hidden`,
 `activation`, `state_dict` (the net: PPO policy logits or DDQN Q-values; the action is the argmax of either),
-`epoch`, `config` (the resolved training config) and `build` (the tprl-sumo version and the git commit of the
-code that trained it: `tprl export` writes them into its sidecar). `RUN_DIR/policy.pt` is one; every checkpoint
-holds one under the key `policy`.
+`epoch`, `config` (the resolved training config), `build` (the tprl-sumo version and the git commit of the
+code that trained it) and `scenario_sha256` (of the training scenario file; `tprl export` checks it and writes
+both into its sidecar). `RUN_DIR/policy.pt` is one; every checkpoint holds one under the key `policy`.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +30,7 @@ from tprl_sumo.planning.commands import N_COMMANDS
 from tprl_sumo.scenario import Scenario
 
 __all__ = ["build_mlp", "mlp_inference", "policy_record", "LoadedPolicy", "load_policy", "PolicyController",
-           "POLICY_FORMAT", "ACTIONS", "source_build"]
+           "POLICY_FORMAT", "ACTIONS", "source_build", "scenario_sha256"]
 
 POLICY_FORMAT = "tprl-policy"
 POLICY_VERSION = 1
@@ -121,7 +122,21 @@ def policy_record(net: nn.Module, *, algo: str, variant: str, scenario: str, obs
         "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
         "config": config,
         "build": dict(source_build()),
+        "scenario_sha256": scenario_sha256(config.get("env", {}).get("scenario")),
     }
+
+
+def scenario_sha256(scenario: str | None) -> str | None:
+    """SHA-256 of the scenario file a config names (None if it names none or it cannot be read): `tprl export`
+    checks that the file it folds the observation scaling from is still the one the policy was trained on."""
+    if not scenario:
+        return None
+    from tprl_sumo.scenario import resolve_path
+
+    try:
+        return hashlib.sha256(resolve_path(scenario).read_bytes()).hexdigest()
+    except OSError:
+        return None
 
 
 @dataclass

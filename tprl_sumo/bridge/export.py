@@ -38,7 +38,7 @@ import torch
 from torch import nn
 
 from tprl_sumo import scenario as scenario_mod
-from tprl_sumo.agents.policy import LoadedPolicy, load_policy
+from tprl_sumo.agents.policy import LoadedPolicy, load_policy, scenario_sha256
 from tprl_sumo.atomic import atomic_write_bytes, atomic_write_text
 from tprl_sumo.envs.core import EnvConfig, ego_sensing_range, observation_scales, observation_size
 from tprl_sumo.errors import UserError
@@ -110,10 +110,16 @@ def _training_scenario(policy: LoadedPolicy, scenario: str | Path | None) -> tup
     else:
         raise UserError(f"{policy.path}: cannot find the scenario it was trained on (tried {'; '.join(tried)}); "
                         f"pass the scenario file with --scenario")
+    what = "--scenario" if scenario is not None else "env.scenario"
     sc = scenario_mod.load(path)
     if sc.name != policy.scenario:
-        raise UserError(f"--scenario: {path} is scenario {sc.name!r}, but {policy.path} was trained on "
+        raise UserError(f"{what}: {path} is scenario {sc.name!r}, but {policy.path} was trained on "
                         f"{policy.scenario!r}; the folded scaling must be the training scenario's")
+    recorded_sha = policy.meta.get("scenario_sha256")
+    if recorded_sha is not None and scenario_sha256(str(path)) != recorded_sha:
+        raise UserError(f"{what}: {path} is not the file {policy.path} was trained on (its SHA-256 differs from "
+                        f"the one recorded at training: edited since?), so its observation scaling may not be the "
+                        f"one the policy saw; pass the training-time file with --scenario")
     return sc, path
 
 
@@ -320,6 +326,9 @@ def _sidecar(policy: LoadedPolicy, sc: Scenario, scenario_file: Path, scaling: O
         "trained": {
             "scenario": sc.name,
             "scenario_file": str(scenario_file),
+            # the file's SHA-256, and whether it equals the one recorded at training (null: the run predates it)
+            "scenario_sha256": (sha := scenario_sha256(str(scenario_file))),
+            "scenario_verified": sha == policy.meta["scenario_sha256"] if policy.meta.get("scenario_sha256") else None,
             "seed": run_cfg.get("seed"),
             "tprl_sumo": build.get("tprl_sumo", summary.get("version")),
             "commit": build.get("commit"),

@@ -229,6 +229,39 @@ def test_a_scenario_file_edited_since_training_is_refused(runs, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
+def test_extended_observation_exports_with_its_eleven_divisors(tmp_path):
+    """A policy on the extended observation (+ r_s, r_d, relative speed of the 2 nearest vehicles): the divisors
+    are the env's own (a short rollout divides by them) and the export takes 11 values."""
+    from tprl_sumo.agents.config import TrainConfig
+    from tprl_sumo.agents.policy import build_mlp, policy_record
+
+    cfg = TrainConfig().with_overrides({"env.scenario": "oval_train", "env.observation": "extended"})
+    torch.manual_seed(0)
+    rec = policy_record(build_mlp(11, 3, [16], "tanh"), algo="ppo", variant="tprl", scenario="oval_train",
+                        obs_size=11, rule_names=["R1", "R2"], hidden=[16], activation="tanh", epoch=0,
+                        config=cfg.to_dict())
+    torch.save(rec, tmp_path / "policy.pt")
+    res = export_policy(tmp_path / "policy.pt", "torchscript", tmp_path / "ext.pt")
+    names = res.meta["input"]["names"]
+    assert names[5:8] == ["near1_r_s", "near1_r_d", "near1_dv"] and len(names) == 11
+    assert res.meta["input"]["units"][5:8] == ["m", "m", "m/s"]
+    divisors = np.asarray(res.meta["scaling"]["divisors"])
+    env = make_parallel_env("oval_train", variant="no-skip", observation="extended")
+    try:
+        obs, infos = env.reset(seed=0)
+        for _ in range(50):
+            obs, _, _, _, infos = env.step({a: 0 for a in env.agents})
+        si, scaled = np.asarray(infos["ego"]["obs_si"], np.float64), np.asarray(obs["ego"], np.float64)
+    finally:
+        env.close()
+    nz = scaled != 0
+    assert nz.sum() >= 8
+    np.testing.assert_allclose(si[nz] / scaled[nz], divisors[nz], rtol=1e-6)
+    with torch.no_grad():
+        probs, action, _ = torch.jit.load(str(res.model))(torch.from_numpy(si[None].astype(np.float32)))
+    assert probs.shape == (1, 3) and int(action[0]) == int(np.argmax(load_policy(tmp_path).logits(scaled)))
+
+
 def test_the_bridge_package_exports_resolve():
     import tprl_sumo.bridge as bridge
 

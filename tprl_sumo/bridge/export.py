@@ -136,6 +136,8 @@ def training_scaling(policy: LoadedPolicy, sc: Scenario, ego: str | None = None)
         raise UserError(f"{policy.path}: the policy takes {policy.obs_size} observation values, but its "
                         f"{observation!r} observation has {observation_size(cfg)} in this version")
     egos = {v.id: v for v in sc.egos}
+    if not egos:
+        raise UserError(f"{sc.path or sc.name}: scenario {sc.name!r} has no ego, so no observation scaling to fold")
     if ego is not None and ego not in egos:
         raise UserError(f"--ego: scenario {sc.name!r} has no ego {ego!r}; its egos: {', '.join(egos)}")
     widths = {vid: route_geometry(str(sc.net_file), v.route, v.loop).lane_width for vid, v in egos.items()}

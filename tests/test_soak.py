@@ -292,6 +292,60 @@ def test_small_soak_on_both_maps_with_workers(tmp_path: Path) -> None:
         assert len({e["seed"] for e in res["episodes"]}) == 4
 
 
+def _comparable(res: dict) -> dict:
+    """soak.json without its timings (what a local and a Ray soak of the same arguments must share)."""
+    drop = {"wall_time_s"}
+    return {**{k: v for k, v in res.items() if k != "episode_wall_time_s"},
+            "episodes": [{k: v for k, v in e.items() if k not in drop} for e in res["episodes"]]}
+
+
+def _files(out: Path) -> list[str]:
+    return sorted(str(p.relative_to(out)) for p in (out / "episodes").rglob("*"))
+
+
+@pytest.mark.slow
+def test_soak_on_ray_equals_the_local_run_and_resumes_after_the_driver_is_killed(ray_cluster, tmp_path: Path) -> None:
+    """3 one-lap episodes on the oval as Ray tasks on the 2-node cluster, the driver SIGKILLed once the first
+    has finished; the same soak again finishes the rest without rerunning it, and soak.json (but for the
+    timings) and the episode files equal those of the local soak."""
+    import subprocess
+    import time
+
+    from tprl_sumo.evaluation.soak import soak
+
+    args = dict(scenario="oval_train", episodes=3, seed=3, laps=1, progress=False)
+    local = soak(out=tmp_path / "local", **args)
+    out = tmp_path / "ray"
+    cmd = [sys.executable, "-m", "tprl_sumo.cli", "soak", "oval_train", "--episodes", "3", "--seed", "3", "--laps",
+           "1", "--out", str(out), "--ray", ray_cluster.address, "--no-progress"]
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not list((out / "episodes").glob("*.json")):
+            assert driver.poll() is None, f"the Ray soak ended (status {driver.returncode}) before an episode"
+            assert time.monotonic() - t0 < 240, "no episode finished in 240 s"
+            time.sleep(0.2)
+    finally:
+        driver.kill()
+        driver.wait()
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert 1 <= len(first) < 3
+    res = soak(out=out, ray_address=ray_cluster.address, **args)
+    assert {n: (out / "episodes" / n).stat().st_mtime_ns for n in first} == first  # not run again
+    assert res["complete"] and _comparable(res) == _comparable(local)
+    assert json.loads((out / "soak.json").read_text()) == res
+    assert _files(out) == _files(tmp_path / "local")
+    logs = [p.read_text() for p in (out / "logs").glob("chunk_*.log")]
+    ran_on = {line.split()[-1] for text in logs for line in text.splitlines() if line.startswith("ray node ")}
+    assert len(ran_on) == 2  # both nodes ran episodes
+
+
+def test_soak_ray_arguments_are_checked(tmp_path: Path, capsys) -> None:
+    assert main(_soak_args(tmp_path / "a", "--cpus-per-job", "2")) == 2
+    assert "--cpus-per-job 2.0: only with --ray" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+
+
 def test_soak_config_rejects_bad_numbers() -> None:
     from tprl_sumo.evaluation.soak import SoakConfig
 

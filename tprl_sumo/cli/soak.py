@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from tprl_sumo.cli.argtypes import int_at_least, seed
+from tprl_sumo.cli.argtypes import int_at_least, positive_float, seed
 from tprl_sumo.cli.output import print_json
 
 __all__ = ["register"]
@@ -18,7 +18,8 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
     try:
         res = soak(args.scenario, args.out, episodes=args.episodes, seed=args.seed, policy=args.policy,
-                   workers=args.workers, laps=args.laps, progress=not args.json and not args.no_progress)
+                   workers=args.workers, laps=args.laps, progress=not args.json and not args.no_progress,
+                   ray_address=args.ray, cpus_per_job=args.cpus_per_job)
     except SoakWorkerError as exc:
         print(f"tprl: error: {exc}", file=sys.stderr)
         return 1
@@ -47,7 +48,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=seed, required=True, help="soak seed: episode k is drawn from (seed, k)")
     p.add_argument("--out", type=Path, required=True, help="soak directory (re-run the same command to resume)")
     p.add_argument("--policy", default="rule", help="rule (default), keep, sumo, or a training run directory")
-    p.add_argument("--workers", type=int_at_least(1), default=1, help="parallel processes (one SUMO each)")
+    p.add_argument("--workers", type=int_at_least(1), default=None,
+                   help="parallel processes, one SUMO each (default 1; with --ray: the cluster's CPUs / "
+                        "--cpus-per-job)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the episodes as Ray tasks: auto (the running cluster), local "
+                   "(start one here) or HOST:PORT; --out must be on a file system every node sees")
+    p.add_argument("--cpus-per-job", type=positive_float, default=None, dest="cpus_per_job",
+                   help="CPUs Ray reserves per task (default 1; only with --ray)")
     p.add_argument("--laps", type=int_at_least(1), default=None, help="ego laps per episode (default: the scenario's)")
     p.add_argument("--json", action="store_true", help="print soak.json without the per-episode list")
     p.add_argument("--no-progress", action="store_true")

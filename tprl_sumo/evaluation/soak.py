@@ -15,6 +15,8 @@ DIR layout (every file written atomically; a killed soak resumes where it stoppe
                            its scenario.toml is the drawn scenario (`tprl evaluate POLICY --scenario` reruns it);
                            an episode that raised keeps only that (its error is in the result)
     logs/worker_<w>.log    the output of each worker process (with --workers > 1)
+    logs/chunk_<k>.log     with --ray: the output of the Ray task (and its child process) that ran the episodes
+                           from k on, and the Ray node it ran on
 
 Safe episodes keep only their result: a 1,000-episode soak would otherwise write gigabytes of traces.
 """
@@ -26,6 +28,8 @@ import json
 import shutil
 import time
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -253,16 +257,60 @@ def _open(out: Path, cfg: SoakConfig) -> None:
     atomic_write_text(f, json.dumps(summarize(cfg, {}, out), indent=1))
 
 
-def soak(scenario: str | Path, out: str | Path, episodes: int, seed: int, policy: str = "rule", workers: int = 1,
-         laps: int | None = None, progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) a soak into DIR `out`; returns soak.json's content. `workers` > 1 runs the episodes in
-    that many spawned processes (one SUMO each). Raises `SoakWorkerError` when a worker fails."""
+def _run_chunk(cfg: dict[str, Any], out: str, indices: list[int], log: str, on_ray: bool) -> tuple[int, float]:
+    """Episodes `indices` in one spawned child (one SUMO per process) with its output in `log`; its exit status
+    and wall time [s]. Module level: it runs in an executor thread, or as a Ray task on the node Ray chose (which
+    it notes in the log)."""
+    from tprl_sumo.evaluation.executor import run_logged
+
+    path = Path(log)
+    if on_ray:
+        import ray
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("a") as fh:
+            fh.write(f"ray node {ray.get_runtime_context().get_node_id()}\n")
+    return run_logged(_worker, path, cfg=cfg, out=out, indices=indices)
+
+
+def _chunks(pending: list[int], slots: int, on_ray: bool) -> list[tuple[str, list[int]]]:
+    """The parallel path's jobs as (log name, episodes): locally one child per worker slot (episodes dealt
+    round-robin: one process start each); on Ray runs of consecutive episodes, about four per slot, so the
+    cluster's faster nodes take more of them and a node that leaves takes at most one run with it."""
+    if not on_ray:
+        n = min(slots, len(pending))
+        return [(f"worker_{w}", pending[w::n]) for w in range(n)]
+    size = -(-len(pending) // (4 * slots))
+    return [(f"chunk_{_name(pending[i])}", pending[i:i + size]) for i in range(0, len(pending), size)]
+
+
+def soak(scenario: str | Path, out: str | Path, episodes: int, seed: int, policy: str = "rule",
+         workers: int | None = None, laps: int | None = None, progress: bool = True, ray_address: str | None = None,
+         cpus_per_job: float | None = None) -> dict[str, Any]:
+    """Run (or resume) a soak into DIR `out`; returns soak.json's content.
+
+    `workers` > 1 runs the episodes in that many spawned processes (one SUMO each); with `ray_address` they are
+    Ray tasks of `cpus_per_job` CPUs (default 1) anywhere in that cluster, each starting its own child process
+    for a run of episodes, `workers` at once (default: as many as the cluster's CPUs allow). DIR must then be
+    on a file system every node sees. Either way the results are the same files with the same numbers (an
+    episode depends on (seed, k) alone), and a resume may switch between them. A worker process (or Ray task)
+    that fails or is lost with its node is retried once for its unfinished episodes; then `SoakWorkerError`.
+    """
     from tqdm import tqdm
 
-    from tprl_sumo.child_process import start_child
+    from tprl_sumo.evaluation.executor import JobExecutor
 
+    if cpus_per_job is not None and ray_address is None:
+        raise UserError(f"--cpus-per-job {cpus_per_job}: only with --ray (a local worker is one process)")
+    if cpus_per_job is not None and not cpus_per_job > 0:
+        raise UserError(f"--cpus-per-job: must be > 0 (got {cpus_per_job})")
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers: must be >= 1 (got {workers})")
     cfg = SoakConfig.make(scenario, episodes, seed, policy, laps)
     out = Path(out)
+    on_ray = ray_address is not None
+    # Ray first: an unreachable cluster is refused before DIR is created
+    ex = JobExecutor(workers or 0, ray_address, cpus_per_job or 1.0) if on_ray or (workers or 1) > 1 else None
     _open(out, cfg)
     done = _results(out, cfg.episodes)
     pending = [k for k in range(cfg.episodes) if k not in done]
@@ -273,32 +321,67 @@ def soak(scenario: str | Path, out: str | Path, episodes: int, seed: int, policy
             atomic_write_text(out / SOAK_FILE, json.dumps(summarize(cfg, done, out), indent=1))
             last_write[0] = time.monotonic()
 
-    failed: list[tuple[Path, int]] = []
+    failed: list[str] = []
     with tqdm(total=cfg.episodes, initial=len(done), unit="episode", desc="soak", disable=not progress) as bar:
+
+        def refresh() -> None:
+            nonlocal done
+            now = _results(out, cfg.episodes, done)
+            if len(now) != len(done):
+                bar.update(len(now) - len(done))
+                done = now
+                write()
+
         try:
-            if workers <= 1 or len(pending) <= 1:
+            if ex is None or not pending or (not on_ray and len(pending) <= 1):
                 for k in pending:
                     done[k] = run_soak_episode(cfg, out, k)
                     write()
                     bar.update(1)
             else:
-                jobs = [start_child(_worker, asdict(cfg), str(out), pending[w::workers],
-                                    log=out / "logs" / f"worker_{w}.log") for w in range(min(workers, len(pending)))]
-                while True:
-                    running = [j for j in jobs if j.poll() is None]
-                    now = _results(out, cfg.episodes, done)
-                    if len(now) != len(done):
-                        bar.update(len(now) - len(done))
-                        done = now
-                        write()
-                    if not running:
-                        break
-                    time.sleep(0.5)
-                failed = [(j.log, code) for j in jobs if (code := j.wait()) != 0]
+                failed = _run_parallel(ex, cfg, out, pending, on_ray, refresh,
+                                       lambda: set(_results(out, cfg.episodes, done)))
         finally:
+            if ex is not None:
+                ex.close()
             done = _results(out, cfg.episodes, done)
             write(force=True)
     if failed:
-        raise SoakWorkerError("; ".join(f"a soak worker exited with status {code} (log: {log})" for log, code in failed)
-                              + "; the finished episodes are kept: re-run the same command to resume")
+        raise SoakWorkerError("; ".join(failed) + "; the finished episodes are kept: re-run the same command to "
+                              "resume")
     return read_json(out / SOAK_FILE)
+
+
+def _run_parallel(ex: Any, cfg: SoakConfig, out: Path, pending: list[int], on_ray: bool,
+                  refresh: Callable[[], None], finished: Callable[[], set[int]]) -> list[str]:
+    """The pending episodes as jobs of `ex` (an `executor.JobExecutor`), `ex.slots` at once, `refresh()` every
+    half second; a failed or lost job is retried once for its unfinished episodes. Returns what failed for good."""
+    from tprl_sumo.evaluation.executor import result_or_lost
+
+    queue = _chunks(pending, ex.slots, on_ray)
+    retried: set[str] = set()
+    failed: list[str] = []
+    running: dict[Future, tuple[str, list[int]]] = {}
+    while queue or running:
+        while queue and len(running) < ex.slots:
+            name, indices = queue.pop(0)
+            log = out / "logs" / f"{name}.log"
+            running[ex.submit(_run_chunk, asdict(cfg), str(out), indices, str(log), on_ray)] = (name, indices)
+        ready, _ = wait(list(running), timeout=0.5, return_when=FIRST_COMPLETED)
+        refresh()
+        for fut in ready:
+            name, indices = running.pop(fut)
+            log = out / "logs" / f"{name}.log"
+            rc, _ = result_or_lost(fut, log, (1, 0.0))  # a Ray task lost with its node: like a failed worker
+            have = finished()
+            left = [k for k in indices if k not in have]
+            if rc == 0 and not left:
+                continue
+            if name not in retried:  # once more, for the episodes it did not finish
+                retried.add(name)
+                if left:
+                    queue.insert(0, (name, left))
+                continue
+            failed.append(f"a soak worker exited with status {rc} (log: {log})")
+    refresh()
+    return failed

@@ -125,6 +125,109 @@ def test_on_a_two_node_ray_cluster_the_metrics_equal_the_local_run(ray_cluster, 
     assert info["ray"] is True and len({w["node"] for w in info["workers"]}) == 2
 
 
+def test_a_node_that_leaves_mid_epoch_is_replaced_and_the_metrics_do_not_change(ray_cluster, tmp_path):
+    """A third node joins; of the 2 workers SPREAD over the 3 nodes (1 CPU each) at least one is off the head
+    node; that node is removed (its processes killed, no graceful drain) during the epoch's collection. The
+    worker is replaced on the node left free, and the epoch's metrics equal those of an uninterrupted local run."""
+    cluster = ray_cluster
+    over = {"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1}
+    ref = tmp_path / "ref"
+    train(config(**over), ref)
+    cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    out = tmp_path / "ray"
+    seen: dict = {}
+
+    def remove_a_workers_node() -> None:
+        path = RunDir(out).collectors
+        t0 = time.monotonic()
+        while not path.is_file():
+            if time.monotonic() - t0 > 300:
+                return
+            time.sleep(0.1)
+        workers = json.loads(path.read_text())["workers"]
+        head = cluster.head_node.node_id
+        victim = next(w for w in workers if w["node"] != head)
+        node = next(n for n in cluster.worker_nodes if n.node_id == victim["node"])
+        time.sleep(1.0)  # into the collection
+        seen.update(worker=victim, removed_at=time.monotonic())
+        cluster.remove_node(node, allow_graceful=False)
+
+    remover = threading.Thread(target=remove_a_workers_node)
+    remover.start()
+    try:
+        train(config(**over, **{"run.ray": cluster.address}), out)
+        seen["train_done"] = time.monotonic()
+    finally:
+        remover.join()
+        for extra in list(cluster.worker_nodes)[1:]:  # back to the fixture's 2 nodes, whichever of them left
+            cluster.remove_node(extra)
+    assert "worker" in seen, "the workers' collectors.json never appeared"
+    i, gone = seen["worker"]["index"], seen["worker"]["node"]
+    after = json.loads(RunDir(out).collectors.read_text())["workers"]
+    assert after[i]["node"] != gone and after[i]["pid"] != seen["worker"]["pid"]  # a new worker elsewhere
+    assert gone not in nodes(out)[0] and len(nodes(out)[0].split(";")) == 2
+    assert metrics(out) == metrics(ref)
+
+
+def test_a_batch_lost_with_its_node_counts_as_a_lost_worker(ray_cluster):
+    """The race the test above may miss: a worker finished its batch, and its node leaves before the learner
+    fetched it (a batch is big enough to stay in that node's object store). Ray raises ObjectLostError there,
+    not RayActorError; `ray_result` must report it as a lost worker, to be replaced."""
+    import numpy as np
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    from tprl_sumo.agents.rollout_workers import _WorkerDied, ray_result
+
+    cluster = ray_cluster
+    node = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    try:
+        ray.init(address=cluster.address, log_to_driver=False) if not ray.is_initialized() else None
+
+        @ray.remote(num_cpus=1, max_restarts=0)
+        class Batch:
+            def get(self):
+                return np.zeros(1_000_000)  # 8 MB: in the node's object store
+
+        actor = Batch.options(scheduling_strategy=NodeAffinitySchedulingStrategy(node.node_id, soft=False)).remote()
+        ref = actor.get.remote()
+        ray.wait([ref], fetch_local=False)  # done on its node, not fetched here
+    finally:
+        cluster.remove_node(node, allow_graceful=False)
+    with pytest.raises(_WorkerDied, match="ObjectLostError|ObjectReconstructionFailedError"):
+        ray_result(ref, timeout=120)
+
+
+def test_a_worker_no_node_can_take_stops_the_run_with_a_clear_error(ray_cluster, tmp_path, monkeypatch):
+    """A node with a worker leaves a cluster without a free CPU: the replacement cannot be placed, and the
+    training stops with RolloutWorkerLost after RESTART_TIMEOUT_S instead of waiting for ever."""
+    from tprl_sumo.agents import rollout_workers
+    from tprl_sumo.agents.rollout_workers import RolloutWorkerLost
+
+    cluster = ray_cluster
+    out = tmp_path / "ray"
+
+    def remove_the_other_node() -> None:
+        _wait_for(RunDir(out).collectors, timeout=300)  # the workers are up: from now on, wait 10 s at most
+        monkeypatch.setattr(rollout_workers, "RESTART_TIMEOUT_S", 10.0)
+        time.sleep(1.0)
+        cluster.remove_node(next(iter(cluster.worker_nodes)), allow_graceful=False)  # it has a worker: 1 CPU each
+
+    remover = threading.Thread(target=remove_the_other_node)
+    remover.start()
+    try:
+        with pytest.raises(RolloutWorkerLost, match="could not be restarted: no answer from the Ray actor within 10 s"):
+            train(config(**{"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1,
+                             "run.ray": cluster.address}), out)
+    finally:
+        remover.join()
+        if not cluster.worker_nodes:  # the fixture's 2 nodes again
+            cluster.add_node(num_cpus=1)
+            cluster.wait_for_nodes()
+
+
 def _wait_for(path: Path, timeout: float = 600.0) -> None:
     t0 = time.monotonic()
     while not path.exists():

@@ -10,8 +10,11 @@ Seeds: worker k's env reset of epoch e and its acting RNG are drawn from (seed, 
 (`seeding.worker_seed`), not from a process's history. So the same seed and K give the same batches, and the
 same metrics, whether the workers are local processes or Ray actors on one node or many, and a worker that
 dies mid-epoch is replaced by a new one that replays the epoch's earlier batches with the weights they had and
-then redoes the lost one: the epoch's data equals that of an uninterrupted run. Each worker may be replaced
-once per epoch; a second loss raises `RolloutWorkerLost` (the run directory keeps its last checkpoint).
+then redoes the lost one: the epoch's data equals that of an uninterrupted run. A worker is lost when its
+process dies, when its Ray node leaves the cluster, or when its finished batch is lost with that node before
+the learner fetched it (`ray_result`). Each worker may be replaced once per epoch; a second loss, or a
+replacement that no node takes within `RESTART_TIMEOUT_S`, raises `RolloutWorkerLost` (the run directory
+keeps its last checkpoint).
 
 `RolloutWorkers` has the interface the trainers use of TorchRL's `Collector` (`set_seed`, `reset`,
 iteration, `update_policy_weights_`, `shutdown`), so PPO and DDQN take it in place of one.
@@ -41,7 +44,7 @@ from tprl_sumo.errors import UserError
 from tprl_sumo.layout import RunDir
 
 __all__ = ["RolloutWorker", "RolloutWorkers", "RolloutWorkerLost", "connect_ray", "build_collector", "collector_nodes",
-           "LOCAL_NODE"]
+           "ray_result", "LOCAL_NODE", "RESTART_TIMEOUT_S"]
 
 LOCAL_NODE = "local"
 
@@ -146,7 +149,9 @@ class _LocalHandle:
         except (OSError, ConnectionError):
             pass  # the process is gone: result() reports it
 
-    def result(self) -> Any:
+    def result(self, timeout: float | None = None) -> Any:
+        if timeout is not None and not self.conn.poll(timeout):
+            raise _WorkerDied(f"no answer from local process {self.proc.pid} within {timeout:.0f} s")
         if not self.proc.is_alive() and not self.conn.poll():
             raise _WorkerDied(f"local process {self.proc.pid} (exit {self.proc.exitcode})")
         try:
@@ -178,13 +183,8 @@ class _RayHandle:
     def submit(self, method: str, *args: Any) -> None:
         self.ref = getattr(self.actor, method).remote(*args)
 
-    def result(self) -> Any:
-        import ray
-
-        try:
-            return ray.get(self.ref)
-        except ray.exceptions.RayActorError as exc:
-            raise _WorkerDied(f"Ray actor ({exc.__class__.__name__})") from exc
+    def result(self, timeout: float | None = None) -> Any:
+        return ray_result(self.ref, timeout)
 
     def close(self) -> None:
         import ray
@@ -197,6 +197,25 @@ class _RayHandle:
 
 class _WorkerDied(Exception):
     pass
+
+
+#: [s] a replacement worker must be up within this (a cluster with no free CPU would leave it pending for ever)
+RESTART_TIMEOUT_S = 600.0
+
+
+def ray_result(ref: Any, timeout: float | None = None) -> Any:
+    """The value of a rollout actor's call, or `_WorkerDied` when the actor is gone (killed, or its node left)
+    or when its result was lost with its node before the learner fetched it (`ObjectLostError`: a batch is
+    large enough to live in the worker node's object store). `timeout` [s]: `_WorkerDied` after that long."""
+    import ray
+
+    try:
+        return ray.get(ref, timeout=timeout)
+    except (ray.exceptions.RayActorError, ray.exceptions.ObjectLostError) as exc:
+        raise _WorkerDied(f"Ray actor ({exc.__class__.__name__})") from exc
+    except ray.exceptions.GetTimeoutError as exc:
+        raise _WorkerDied(f"no answer from the Ray actor within {timeout:.0f} s: no node with a free CPU took it "
+                          f"(the cluster needs one CPU per collector)") from exc
 
 
 def connect_ray(address: str) -> None:
@@ -240,7 +259,7 @@ class RolloutWorkers:
         self._replaced_this_epoch: set[int] = set()
         self.handles: list[Any] = [self._start(i) for i in range(self.k)]
         self.info_path = info_path
-        self.infos = [self._call(i, "info") for i in range(self.k)]
+        self.infos = [self._first_info(i) for i in range(self.k)]
         self.nodes: list[str] = [inf["node"] for inf in self.infos]
         self._write_infos()
 
@@ -280,6 +299,14 @@ class RolloutWorkers:
     # ----------------------------------------------------------------------------------------- internals
     def _start(self, i: int) -> Any:
         return (_RayHandle if self.on_ray else _LocalHandle)(self.config, i, self.factory)
+
+    def _first_info(self, i: int) -> dict[str, Any]:
+        self.handles[i].submit("info")
+        try:
+            return self.handles[i].result(timeout=RESTART_TIMEOUT_S)
+        except _WorkerDied as exc:
+            self.shutdown()
+            raise RolloutWorkerLost(f"rollout worker {i} did not start: {exc}") from exc
 
     def _call(self, i: int, method: str, *args: Any) -> Any:
         self.handles[i].submit(method, *args)
@@ -328,7 +355,13 @@ class RolloutWorkers:
             self.handles[i].close()
         t0 = time.perf_counter()
         self.handles[i] = self._start(i)
-        self.infos[i] = self._call(i, "info")
+        try:
+            self.handles[i].submit("info")
+            self.infos[i] = self.handles[i].result(timeout=RESTART_TIMEOUT_S)
+        except _WorkerDied as exc:
+            raise RolloutWorkerLost(f"rollout worker {i} died in epoch {self._epoch} ({why}) and could not be "
+                                    f"restarted: {exc}; the run directory holds the last finished epoch: resume "
+                                    f"it with --resume") from exc
         self._write_infos()
         try:
             for bb, weights in enumerate([*self._history, state]):  # the earlier batches, then the lost one

@@ -13,10 +13,12 @@ core. Two sets of durations:
 - quiet: a training = epochs x its median epoch time (robust to the stretches where the machine was shared;
   the evaluations as measured).
 
-A training or evaluation DIR did not run is estimated, and marked so: a training from `--epoch-s ALGO:VARIANT=S`
-(per-epoch seconds, e.g. from `tprl bench train`) x epochs, else from the measured training of the variant with
-the same per-step cost (tprl-mean from tprl, period-skip from no-skip) and the same algo; an evaluation from
-the mean measured evaluation of that variant (or its look-alike), across algos.
+A training or evaluation DIR did not run is estimated, and marked so. A training: `--epoch-s ALGO:VARIANT=S`
+(per-epoch seconds, e.g. from `tprl bench train`; given, it overrides DIR's measurement) x epochs; or `--like
+ALGO:VARIANT=ALGO2:VARIANT2*F` (DIR's ALGO2 VARIANT2 times x F, the ratio of the two measured side by side);
+else the training of the variant with the same per-step cost (tprl-mean from tprl, period-skip from no-skip)
+and the same algo. An evaluation: the mean measured evaluation of that variant (or its look-alike), across
+algos.
 """
 
 from __future__ import annotations
@@ -71,7 +73,38 @@ def _key(job: Job) -> tuple[str, str, str]:
     return "reference", name, ""
 
 
-def durations(src: Path, budget_name: str, epoch_s: dict[tuple[str, str], float]) -> dict[str, Any]:
+Like = dict[tuple[str, str], tuple[tuple[str, str], float]]
+
+
+def _train_time(per_epoch: dict, median_epoch: dict, epoch_s: dict[tuple[str, str], float], like: Like, a: str,
+                v: str, seed: int, src: Path, alike_ok: bool = True) -> tuple[float, float, str]:
+    """Per-epoch seconds (measured, quiet) of an `a` training of `v` and where they came from: measured in DIR,
+    --epoch-s, --like (another training's x a factor), or the look-alike variant's (once, no chains)."""
+    if (a, v) in epoch_s:  # given: it overrides DIR's (e.g. idle-machine bench epochs for every training)
+        return epoch_s[(a, v)], epoch_s[(a, v)], "--epoch-s"
+    if (a, v) in per_epoch:
+        pe, me = per_epoch[(a, v)], median_epoch[(a, v)]
+        if seed in pe:
+            return pe[seed], me[seed], "measured"
+        return statistics.mean(pe.values()), statistics.mean(me.values()), f"mean training of {a} {v}"
+    if (a, v) in like:
+        (a2, v2), factor = like[(a, v)]
+        m, q, how = _train_time(per_epoch, median_epoch, epoch_s, {}, a2, v2, seed, src)
+        return m * factor, q * factor, f"{a2} {v2} ({how}) x {factor:g}"
+    if alike_ok:
+        try:
+            m, q, how = _train_time(per_epoch, median_epoch, epoch_s, like, a, LOOKALIKE[v], seed, src, False)
+        except Missing:
+            pass
+        else:
+            return m, q, f"as {a} {LOOKALIKE[v]}: {how}"
+    raise Missing(f"{src}: no measured {a} training of {v!r} or {LOOKALIKE[v]!r}; give --epoch-s {a}:{v}=SECONDS "
+                  f"or --like {a}:{v}=ALGO:VARIANT*FACTOR")
+
+
+def durations(src: Path, budget_name: str, epoch_s: dict[tuple[str, str], float],
+              like: Like | None = None, algos: tuple[str, ...] = ALGOS,
+              variants: tuple[str, ...] = VARIANTS) -> dict[str, Any]:
     """Each job of the full grid of `budget_name`: its duration [s] measured and quiet, and where it came from.
     Trainings scale with the epochs, evaluations with the laps, when DIR's budget had other numbers."""
     spec = _read_json(src / "reproduce.json")
@@ -82,6 +115,7 @@ def durations(src: Path, budget_name: str, epoch_s: dict[tuple[str, str], float]
     epochs_there = int(spec.get("spec", {}).get("epochs", there.epochs))
     laps_there = int(spec.get("spec", {}).get("eval_laps", there.eval_laps))
     budget = BUDGETS[budget_name]
+    like = like or {}
     laps = budget.eval_laps / laps_there
     per_epoch: dict[tuple[str, str], dict[int, float]] = {}  # (algo, variant) -> seed -> job wall / epochs
     median_epoch: dict[tuple[str, str], dict[int, float]] = {}  # ... -> seed -> median time_epoch_s
@@ -98,7 +132,7 @@ def durations(src: Path, budget_name: str, epoch_s: dict[tuple[str, str], float]
             evals.setdefault(v, []).append(job_s[job.name])
 
     out: dict[str, Any] = {}
-    for job in plan_jobs(budget, src):  # every algo and variant, in the scheduler's order
+    for job in plan_jobs(budget, src, algos, variants):  # in the scheduler's order
         kind, a, v = _key(job)
         if kind == "reference":
             if job.name not in job_s:
@@ -115,21 +149,7 @@ def durations(src: Path, budget_name: str, epoch_s: dict[tuple[str, str], float]
                 raise Missing(f"{src}: no measured evaluation of variant {v!r} or {LOOKALIKE[v]!r}")
             out[job.name] = {"job": job, "measured": t * laps, "quiet": t * laps, "source": how}
         else:
-            seed = int(job.kwargs["seed"])
-            if (a, v) in epoch_s:
-                t = epoch_s[(a, v)] * budget.epochs
-                out[job.name] = {"job": job, "measured": t, "quiet": t, "source": "--epoch-s"}
-                continue
-            w = v if (a, v) in per_epoch else LOOKALIKE[v]
-            if (a, w) not in per_epoch:
-                raise Missing(f"{src}: no measured {a} training of {v!r} or {LOOKALIKE[v]!r}; give "
-                              f"--epoch-s {a}:{v}=SECONDS")
-            pe, me = per_epoch[(a, w)], median_epoch[(a, w)]
-            if w == v and seed in pe:
-                m, q, how = pe[seed], me[seed], "measured"
-            else:
-                m, q = statistics.mean(pe.values()), statistics.mean(me.values())
-                how = f"mean training of {a} {w}"
+            m, q, how = _train_time(per_epoch, median_epoch, epoch_s, like, a, v, int(job.kwargs["seed"]), src)
             out[job.name] = {"job": job, "measured": m * budget.epochs, "quiet": q * budget.epochs, "source": how}
     return out
 
@@ -152,9 +172,11 @@ def makespan(jobs: list[tuple[str, str | None, float]], cores: int) -> float:
     return now
 
 
-def estimate(src: Path, budget_name: str, cores: list[int], epoch_s: dict[tuple[str, str], float]) -> dict[str, Any]:
+def estimate(src: Path, budget_name: str, cores: list[int], epoch_s: dict[tuple[str, str], float],
+             like: Like | None = None, algos: tuple[str, ...] = ALGOS,
+             variants: tuple[str, ...] = VARIANTS) -> dict[str, Any]:
     """The grid's wall time on each of `cores`, measured and quiet, with its lower bounds and job sources."""
-    d = durations(src, budget_name, epoch_s)
+    d = durations(src, budget_name, epoch_s, like, algos, variants)
     rows = []
     for n in cores:
         row: dict[str, Any] = {"cores": n}
@@ -190,6 +212,21 @@ def _epoch_arg(text: str) -> tuple[tuple[str, str], float]:
     return (algo, variant), seconds
 
 
+def _like_arg(text: str) -> tuple[tuple[str, str], tuple[tuple[str, str], float]]:
+    try:
+        key, value = text.split("=")
+        algo, variant = key.split(":")
+        ref, factor = value.split("*")
+        algo2, variant2 = ref.split(":")
+        f = float(factor)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ALGO:VARIANT=ALGO:VARIANT*FACTOR, got {text!r}") from None
+    if {algo, algo2} - set(ALGOS) or {variant, variant2} - set(VARIANTS) or not f > 0:
+        raise argparse.ArgumentTypeError(f"expected algos in {ALGOS}, variants in {VARIANTS} and FACTOR > 0, got "
+                                         f"{text!r}")
+    return (algo, variant), ((algo2, variant2), f)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("dir", type=Path, help="a `tprl reproduce` output directory run to the end")
@@ -197,12 +234,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cores", type=int, nargs="+", default=[1, 2, 8, 32])
     p.add_argument("--epoch-s", type=_epoch_arg, nargs="*", default=[], dest="epoch_s",
                    help="per-epoch seconds of a training DIR did not run, ALGO:VARIANT=S")
+    p.add_argument("--like", type=_like_arg, nargs="*", default=[],
+                   help="a training DIR did not run as another's times x a factor (measured side by side, e.g. "
+                        "with `tprl train --epochs 2`): ALGO:VARIANT=ALGO:VARIANT*FACTOR")
+    p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS), help="a part of the grid only")
+    p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS), help="a part of the grid only")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if any(n < 1 for n in args.cores):
         p.error(f"--cores: each must be >= 1 (got {args.cores})")
     try:
-        res = estimate(args.dir, args.budget, args.cores, dict(args.epoch_s))
+        res = estimate(args.dir, args.budget, args.cores, dict(args.epoch_s), dict(args.like), tuple(args.algos),
+                       tuple(args.variants))
     except Missing as exc:
         print(f"paper_budget_time: error: {exc}", file=sys.stderr)
         return 2

@@ -17,8 +17,8 @@ A training or evaluation DIR did not run is estimated, and marked so. A training
 (per-epoch seconds, e.g. from `tprl bench train`; given, it overrides DIR's measurement) x epochs; or `--like
 ALGO:VARIANT=ALGO2:VARIANT2*F` (DIR's ALGO2 VARIANT2 times x F, the ratio of the two measured side by side);
 else the training of the variant with the same per-step cost (tprl-mean from tprl, period-skip from no-skip)
-and the same algo. An evaluation: the mean measured evaluation of that variant (or its look-alike), across
-algos.
+and the same algo. An evaluation: the mean measured evaluation of that variant (or its look-alike, else of
+all), across algos.
 """
 
 from __future__ import annotations
@@ -145,8 +145,8 @@ def durations(src: Path, budget_name: str, epoch_s: dict[tuple[str, str], float]
             elif evals.get(v) or evals.get(LOOKALIKE[v]):
                 w = v if evals.get(v) else LOOKALIKE[v]
                 t, how = statistics.mean(evals[w]), f"mean evaluation of {w}"
-            else:
-                raise Missing(f"{src}: no measured evaluation of variant {v!r} or {LOOKALIKE[v]!r}")
+            else:  # DIR did not evaluate this pair of variants: its evaluations of the others
+                t, how = statistics.mean(t for ts in evals.values() for t in ts), "mean evaluation of every variant"
             out[job.name] = {"job": job, "measured": t * laps, "quiet": t * laps, "source": how}
         else:
             m, q, how = _train_time(per_epoch, median_epoch, epoch_s, like, a, v, int(job.kwargs["seed"]), src)

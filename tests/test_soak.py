@@ -340,6 +340,53 @@ def test_soak_on_ray_equals_the_local_run_and_resumes_after_the_driver_is_killed
     assert len(ran_on) == 2  # both nodes ran episodes
 
 
+def _spawned_children(pid: int) -> list[int]:
+    """The multiprocessing-spawned children of process `pid` (its soak workers)."""
+    kids = [int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()]
+    return [k for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return "State:\tZ" not in Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the workers' parent-death signal is Linux's")
+def test_local_soak_workers_end_with_a_killed_driver_and_the_soak_resumes(tmp_path: Path) -> None:
+    """A local soak's worker processes must not outlive a SIGKILLed driver: they would run the episodes its
+    resume runs again, at the same time, into the same files."""
+    import subprocess
+    import time
+
+    out = tmp_path / "soak"
+    cmd = [sys.executable, "-m", "tprl_sumo.cli", "soak", "oval_train", "--episodes", "4", "--seed", "3", "--laps",
+           "1", "--out", str(out), "--workers", "2", "--no-progress"]
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not list((out / "episodes").glob("*.json")):
+            assert driver.poll() is None, f"the soak ended (status {driver.returncode}) before an episode"
+            assert time.monotonic() - t0 < 240, "no episode finished in 240 s"
+            time.sleep(0.2)
+        workers = _spawned_children(driver.pid)
+    finally:
+        driver.kill()
+        driver.wait()
+    assert len(workers) == 2
+    t0 = time.monotonic()
+    while any(_alive(w) for w in workers) and time.monotonic() - t0 < 10:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "a soak worker outlived its killed driver"
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert main(cmd[3:]) == 0
+    res = json.loads((out / "soak.json").read_text())
+    assert res["complete"] and [e["episode"] for e in res["episodes"]] == [0, 1, 2, 3]
+    assert {n: (out / "episodes" / n).stat().st_mtime_ns for n in first} == first
+
+
 def test_soak_ray_arguments_are_checked(tmp_path: Path, capsys) -> None:
     assert main(_soak_args(tmp_path / "a", "--cpus-per-job", "2")) == 2
     assert "--cpus-per-job 2.0: only with --ray" in capsys.readouterr().err

@@ -340,6 +340,48 @@ def test_soak_on_ray_equals_the_local_run_and_resumes_after_the_driver_is_killed
     assert len(ran_on) == 2  # both nodes ran episodes
 
 
+@pytest.mark.slow
+def test_soak_episodes_lost_with_a_node_are_run_again_elsewhere(ray_cluster, tmp_path: Path) -> None:
+    """A third node joins; once a soak task has started on it, the node is removed (no drain). Its run of
+    episodes is retried on the other nodes and soak.json equals the local run's but for the timings."""
+    import threading
+    import time
+
+    from tprl_sumo.evaluation.soak import soak
+
+    args = dict(scenario="oval_train", episodes=4, seed=5, laps=1, progress=False)
+    local = soak(out=tmp_path / "local", **args)
+    cluster = ray_cluster
+    node = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    out = tmp_path / "ray"
+    seen: dict = {}
+
+    def remove_when_a_task_runs_there() -> None:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 240:
+            for log in (out / "logs").glob("chunk_*.log") if (out / "logs").is_dir() else []:
+                if f"ray node {node.node_id}" in log.read_text():
+                    time.sleep(2.0)  # its child process is starting its episode
+                    seen["log"] = log
+                    cluster.remove_node(node, allow_graceful=False)
+                    return
+            time.sleep(0.1)
+
+    remover = threading.Thread(target=remove_when_a_task_runs_there)
+    remover.start()
+    try:
+        res = soak(out=out, ray_address=cluster.address, **args)
+    finally:
+        remover.join()
+        if node in cluster.worker_nodes:
+            cluster.remove_node(node)
+    assert "log" in seen, "no soak task ran on the added node"
+    assert "job lost" in seen["log"].read_text()  # the driver saw the task lost, and ran it again
+    assert res["complete"] and _comparable(res) == _comparable(local)
+    assert _files(out) == _files(tmp_path / "local")
+
+
 def _spawned_children(pid: int) -> list[int]:
     """The multiprocessing-spawned children of process `pid` (its soak workers)."""
     kids = [int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()]

@@ -396,7 +396,7 @@ def _run_parallel(ex: Any, cfg: SoakConfig, out: Path, pending: list[int], on_ra
             rc, _ = result_or_lost(fut, log, (1, 0.0))  # a Ray task lost with its node: like a failed worker
             have = finished()
             left = [k for k in indices if k not in have]
-            if rc == 0 and not left:
+            if not left:  # every episode of it finished (whatever its exit status)
                 continue
             if name not in retried:  # once more, for the episodes it did not finish
                 retried.add(name)

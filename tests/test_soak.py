@@ -308,6 +308,149 @@ def test_small_soak_on_both_maps_with_workers(tmp_path: Path) -> None:
         assert len({e["seed"] for e in res["episodes"]}) == 4
 
 
+def _comparable(res: dict) -> dict:
+    """soak.json without its timings (what a local and a Ray soak of the same arguments must share)."""
+    drop = {"wall_time_s"}
+    return {**{k: v for k, v in res.items() if k != "episode_wall_time_s"},
+            "episodes": [{k: v for k, v in e.items() if k not in drop} for e in res["episodes"]]}
+
+
+def _files(out: Path) -> list[str]:
+    return sorted(str(p.relative_to(out)) for p in (out / "episodes").rglob("*"))
+
+
+@pytest.mark.slow
+def test_soak_on_ray_equals_the_local_run_and_resumes_after_the_driver_is_killed(ray_cluster, tmp_path: Path) -> None:
+    """3 one-lap episodes on the oval as Ray tasks on the 2-node cluster, the driver SIGKILLed once the first
+    has finished; the same soak again finishes the rest without rerunning it, and soak.json (but for the
+    timings) and the episode files equal those of the local soak."""
+    import subprocess
+    import time
+
+    from tprl_sumo.evaluation.soak import soak
+
+    args = dict(scenario="oval_train", episodes=3, seed=3, laps=1, progress=False)
+    local = soak(out=tmp_path / "local", **args)
+    out = tmp_path / "ray"
+    cmd = [sys.executable, "-m", "tprl_sumo.cli", "soak", "oval_train", "--episodes", "3", "--seed", "3", "--laps",
+           "1", "--out", str(out), "--ray", ray_cluster.address, "--no-progress"]
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not list((out / "episodes").glob("*.json")):
+            assert driver.poll() is None, f"the Ray soak ended (status {driver.returncode}) before an episode"
+            assert time.monotonic() - t0 < 240, "no episode finished in 240 s"
+            time.sleep(0.2)
+    finally:
+        driver.kill()
+        driver.wait()
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert 1 <= len(first) < 3
+    res = soak(out=out, ray_address=ray_cluster.address, **args)
+    assert {n: (out / "episodes" / n).stat().st_mtime_ns for n in first} == first  # not run again
+    assert res["complete"] and _comparable(res) == _comparable(local)
+    assert json.loads((out / "soak.json").read_text()) == res
+    assert _files(out) == _files(tmp_path / "local")
+    logs = [p.read_text() for p in (out / "logs").glob("chunk_*.log")]
+    ran_on = {line.split()[-1] for text in logs for line in text.splitlines() if line.startswith("ray node ")}
+    assert len(ran_on) == 2  # both nodes ran episodes
+
+
+@pytest.mark.slow
+def test_soak_episodes_lost_with_a_node_are_run_again_elsewhere(ray_cluster, tmp_path: Path) -> None:
+    """A third node joins; once a soak task has started on it, the node is removed (no drain). Its run of
+    episodes is retried on the other nodes and soak.json equals the local run's but for the timings."""
+    import threading
+    import time
+
+    from tprl_sumo.evaluation.soak import soak
+
+    args = dict(scenario="oval_train", episodes=4, seed=5, laps=1, progress=False)
+    local = soak(out=tmp_path / "local", **args)
+    cluster = ray_cluster
+    node = cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    out = tmp_path / "ray"
+    seen: dict = {}
+
+    def remove_when_a_task_runs_there() -> None:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 240:
+            for log in (out / "logs").glob("chunk_*.log") if (out / "logs").is_dir() else []:
+                if f"ray node {node.node_id}" in log.read_text():
+                    time.sleep(2.0)  # its child process is starting its episode
+                    seen["log"] = log
+                    cluster.remove_node(node, allow_graceful=False)
+                    return
+            time.sleep(0.1)
+
+    remover = threading.Thread(target=remove_when_a_task_runs_there)
+    remover.start()
+    try:
+        res = soak(out=out, ray_address=cluster.address, **args)
+    finally:
+        remover.join()
+        if node in cluster.worker_nodes:
+            cluster.remove_node(node)
+    assert "log" in seen, "no soak task ran on the added node"
+    assert "job lost" in seen["log"].read_text()  # the driver saw the task lost, and ran it again
+    assert res["complete"] and _comparable(res) == _comparable(local)
+    assert _files(out) == _files(tmp_path / "local")
+
+
+def _spawned_children(pid: int) -> list[int]:
+    """The multiprocessing-spawned children of process `pid` (its soak workers)."""
+    kids = [int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()]
+    return [k for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return "State:\tZ" not in Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the workers' parent-death signal is Linux's")
+def test_local_soak_workers_end_with_a_killed_driver_and_the_soak_resumes(tmp_path: Path) -> None:
+    """A local soak's worker processes must not outlive a SIGKILLed driver: they would run the episodes its
+    resume runs again, at the same time, into the same files."""
+    import subprocess
+    import time
+
+    out = tmp_path / "soak"
+    cmd = [sys.executable, "-m", "tprl_sumo.cli", "soak", "oval_train", "--episodes", "4", "--seed", "3", "--laps",
+           "1", "--out", str(out), "--workers", "2", "--no-progress"]
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not list((out / "episodes").glob("*.json")):
+            assert driver.poll() is None, f"the soak ended (status {driver.returncode}) before an episode"
+            assert time.monotonic() - t0 < 240, "no episode finished in 240 s"
+            time.sleep(0.2)
+        workers = _spawned_children(driver.pid)
+    finally:
+        driver.kill()
+        driver.wait()
+    assert len(workers) == 2
+    t0 = time.monotonic()
+    while any(_alive(w) for w in workers) and time.monotonic() - t0 < 10:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "a soak worker outlived its killed driver"
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert main(cmd[3:]) == 0
+    res = json.loads((out / "soak.json").read_text())
+    assert res["complete"] and [e["episode"] for e in res["episodes"]] == [0, 1, 2, 3]
+    assert {n: (out / "episodes" / n).stat().st_mtime_ns for n in first} == first
+
+
+def test_soak_ray_arguments_are_checked(tmp_path: Path, capsys) -> None:
+    assert main(_soak_args(tmp_path / "a", "--cpus-per-job", "2")) == 2
+    assert "--cpus-per-job 2.0: only with --ray" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+
+
 def test_soak_config_rejects_bad_numbers() -> None:
     from tprl_sumo.evaluation.soak import SoakConfig
 

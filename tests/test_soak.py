@@ -319,13 +319,30 @@ def _files(out: Path) -> list[str]:
     return sorted(str(p.relative_to(out)) for p in (out / "episodes").rglob("*"))
 
 
+def _driver_after_its_first_episode(cmd: list[str], out: Path):
+    """`cmd` (a soak) started as a process, returned once its first episode result is in `out`."""
+    import subprocess
+    import time
+
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not list((out / "episodes").glob("*.json")):
+            assert driver.poll() is None, f"the soak ended (status {driver.returncode}) before an episode"
+            assert time.monotonic() - t0 < 240, "no episode finished in 240 s"
+            time.sleep(0.2)
+    except BaseException:
+        driver.kill()
+        driver.wait()
+        raise
+    return driver
+
+
 @pytest.mark.slow
 def test_soak_on_ray_equals_the_local_run_and_resumes_after_the_driver_is_killed(ray_cluster, tmp_path: Path) -> None:
     """3 one-lap episodes on the oval as Ray tasks on the 2-node cluster, the driver SIGKILLed once the first
     has finished; the same soak again finishes the rest without rerunning it, and soak.json (but for the
     timings) and the episode files equal those of the local soak."""
-    import subprocess
-    import time
 
     from tprl_sumo.evaluation.soak import soak
 
@@ -334,16 +351,9 @@ def test_soak_on_ray_equals_the_local_run_and_resumes_after_the_driver_is_killed
     out = tmp_path / "ray"
     cmd = [sys.executable, "-m", "tprl_sumo.cli", "soak", "oval_train", "--episodes", "3", "--seed", "3", "--laps",
            "1", "--out", str(out), "--ray", ray_cluster.address, "--no-progress"]
-    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        t0 = time.monotonic()
-        while not list((out / "episodes").glob("*.json")):
-            assert driver.poll() is None, f"the Ray soak ended (status {driver.returncode}) before an episode"
-            assert time.monotonic() - t0 < 240, "no episode finished in 240 s"
-            time.sleep(0.2)
-    finally:
-        driver.kill()
-        driver.wait()
+    driver = _driver_after_its_first_episode(cmd, out)
+    driver.kill()
+    driver.wait()
     first = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
     assert 1 <= len(first) < 3
     res = soak(out=out, ray_address=ray_cluster.address, **args)
@@ -416,19 +426,13 @@ def _alive(pid: int) -> bool:
 def test_local_soak_workers_end_with_a_killed_driver_and_the_soak_resumes(tmp_path: Path) -> None:
     """A local soak's worker processes must not outlive a SIGKILLed driver: they would run the episodes its
     resume runs again, at the same time, into the same files."""
-    import subprocess
     import time
 
     out = tmp_path / "soak"
     cmd = [sys.executable, "-m", "tprl_sumo.cli", "soak", "oval_train", "--episodes", "4", "--seed", "3", "--laps",
            "1", "--out", str(out), "--workers", "2", "--no-progress"]
-    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    driver = _driver_after_its_first_episode(cmd, out)
     try:
-        t0 = time.monotonic()
-        while not list((out / "episodes").glob("*.json")):
-            assert driver.poll() is None, f"the soak ended (status {driver.returncode}) before an episode"
-            assert time.monotonic() - t0 < 240, "no episode finished in 240 s"
-            time.sleep(0.2)
         workers = _spawned_children(driver.pid)
     finally:
         driver.kill()

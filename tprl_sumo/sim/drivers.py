@@ -16,9 +16,9 @@ __all__ = ["LaneKeepOverride", "idm_accel", "take_control"]
 
 
 def take_control(world: World, vid: str) -> None:
-    """Switch SUMO's own control of a vehicle off: no speed checks, no lane changes."""
-    world.traci.vehicle.setSpeedMode(vid, 0)
-    world.traci.vehicle.setLaneChangeMode(vid, 0)
+    """Switch SUMO's own control of a vehicle off: no speed checks, no lane changes (the world's `take_control`:
+    SUMO for `World`; for the decision server's FrameWorld, the client's simulator is told in each reply)."""
+    world.take_control(vid)
 
 
 def idm_accel(v: float, v0: float, gap: float | None, dv: float, a_max: float, b: float,

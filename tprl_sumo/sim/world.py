@@ -20,7 +20,8 @@ from tprl_sumo.scenario import Scenario, VehicleSpec
 from tprl_sumo.sim.route import RouteGeometry, SumoLane, route_geometry
 from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
 
-__all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "BumperPose", "CollisionEvent", "boxes_overlap"]
+__all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "BumperPose", "CollisionEvent", "boxes_overlap",
+           "Track", "place_overridden", "place_driven", "advance_route", "MOVE_EXACT_HINTED"]
 
 #: moveToXY keepRoute: keep the exact position (bit 2) and match freely (no bit 1), so SUMO takes the lane our
 #: edge + lane hint names. Route matching (bit 1) only looks at the junction lanes of lane 0's connection and,
@@ -107,8 +108,9 @@ class VehicleState:
         return front_bumper(self.x, self.y, self.psi, self.spec.length)
 
 
-class _Track:
-    """Per-vehicle constants of the step loop (the vehicle's spec and route geometry do not change in an episode)."""
+class Track:
+    """Per-vehicle constants of the step loop (the vehicle's spec and route geometry do not change in an episode;
+    the World and the decision server's FrameWorld keep one per vehicle)."""
 
     __slots__ = ("h", "radius", "closed", "lap", "half_lap", "lane_width", "n_lanes", "loop", "n_route", "project",
                  "heading_at", "wrap", "sumo_lane_at", "match_range")
@@ -165,6 +167,51 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
+def place_overridden(st: VehicleState, c: Track, fx: float, fy: float, psi: float, speed: float,
+                     accel: float) -> None:
+    """A vehicle whose pose is given (overridden): its centre from the front bumper (fx, fy) [m] along its
+    heading psi [rad]; speed [m/s] and accel [m/s^2] as given. Route coordinates follow (`advance_route`)."""
+    st.psi = psi
+    st.accel = accel
+    st.speed = speed
+    h = c.h
+    st.x = fx - h * math.cos(psi)
+    st.y = fy - h * math.sin(psi)
+
+
+def place_driven(st: VehicleState, c: Track, fx: float, fy: float, s_front_hint: float, speed: float,
+                 accel: float) -> tuple[float, float]:
+    """A vehicle seen only by its front bumper (fx, fy) [m] (SUMO-driven): located on its route near
+    `s_front_hint` [m]; its heading is the route's tangent half a length behind the bumper (the chord's direction)
+    and its centre half a length back along it (SUMO's own angle spans front to back along the lanes driven, which
+    right after a lane change near a junction points ~35 deg off the road). Returns the centre's (s, d) [m]."""
+    h = c.h
+    s_front, d = c.project(fx, fy, s_front_hint)
+    psi = st.psi = c.heading_at(s_front - h)
+    st.speed = speed
+    st.accel = accel
+    st.x = fx - h * math.cos(psi)
+    st.y = fy - h * math.sin(psi)
+    return (c.wrap(s_front - h) if c.closed else s_front - h), d
+
+
+def advance_route(st: VehicleState, c: Track, s: float, d: float, first: bool) -> None:
+    """The vehicle's new route coordinates (s, d) [m]: progress since departure, lane, laps (plain floats: the
+    same arithmetic as FrenetFrame.signed_gap and RouteGeometry.lane_index, inlined)."""
+    if first:
+        st.progress = 0.0
+    elif c.closed:
+        half = c.half_lap
+        st.progress += (s - st.s + half) % c.lap - half  # FrenetFrame.signed_gap
+    else:
+        st.progress += s - st.s
+    st.s, st.d = s, d
+    k = math.floor(d / c.lane_width + 0.5)  # RouteGeometry.lane_index
+    st.lane = 0 if k < 0 else (c.n_lanes - 1 if k >= c.n_lanes else k)
+    if c.closed:
+        st.laps = int(math.floor(st.progress / c.lap + 1e-9))
+
+
 class World:
     """The scenario running in SUMO, with ego drivers.
 
@@ -201,7 +248,7 @@ class World:
         self._unconfirmed_now: set[tuple[str, str]] = set()
         self._pending: dict[str, BumperPose] = {}
         self._hinted: dict[str, SumoLane] = {}  # the SUMO lane an overridden vehicle was placed on this step
-        self._tracks: dict[str, _Track] = {}
+        self._tracks: dict[str, Track] = {}
         self._ego_ids: list[str] | None = None  # `egos`, for `_ego_scenario`
         self._ego_scenario: Scenario | None = None
         self.listeners: list = []  # callables(world) after every step (recorders, monitors)
@@ -218,7 +265,7 @@ class World:
             v.id: VehicleState(id=v.id, spec=v, geometry=route_geometry(str(sc.net_file), v.route, v.loop))
             for v in sc.vehicles
         }
-        self._tracks = {vid: _Track(st) for vid, st in self.states.items()}
+        self._tracks = {vid: Track(st) for vid, st in self.states.items()}
         self.collisions = []
         self.unconfirmed = []
         self.teleports = 0
@@ -312,38 +359,24 @@ class World:
         return self._collisions(now)
 
     def _read(self, st: VehicleState, first: bool) -> None:
-        # once per vehicle and step: plain floats, the vehicle's constants from its _Track (same arithmetic as
-        # geometry.centre_from_bumper, FrenetFrame.signed_gap and RouteGeometry.lane_index, inlined)
+        # once per vehicle and step: SUMO's readings here, the arithmetic on them in `place_overridden`,
+        # `place_driven` and `advance_route` (shared with the decision server's FrameWorld)
         tv = self.traci.vehicle
         vid = st.id
         c = self._tracks[vid]
-        h = c.h
         pose = self._pending.pop(vid, None)
-        # overridden: the pose we set (SUMO's may differ by the nudge onto a lane's range, see `step`)
-        fx, fy = (pose.x, pose.y) if pose is not None else tv.getPosition(vid)
         lane_id = st.lane_id = tv.getLaneID(vid)
         if not lane_id:
             st.sumo_offnet_steps += 1
         if pose is not None:  # overridden: heading and speed are ours (SUMO's speed is implied, in lane units)
-            psi = st.psi = pose.psi
-            st.accel = (pose.speed - st.speed) / self.scenario.step_length
-            st.speed = pose.speed
-            x = st.x = fx - h * math.cos(psi)
-            y = st.y = fy - h * math.sin(psi)
-            s_sumo = None
+            # the pose we set (SUMO's may differ by the nudge onto a lane's range, see `step`)
+            place_overridden(st, c, pose.x, pose.y, pose.psi, pose.speed,
+                             (pose.speed - st.speed) / self.scenario.step_length)
+            s_sumo = d_sumo = None
         else:
-            # SUMO-driven: the body lies along its lane, so locate the front bumper on the route and take the
-            # lane's tangent half a length behind it (the chord's direction) as the heading; the centre is half
-            # a length back along the route. SUMO's own angle spans front to back along the lanes driven, which
-            # right after a lane change near a junction points ~35 deg off the road.
-            hint = st.s + h if not first else st.geometry.edge_hint(st.lap_pos, tv.getLanePosition(vid))
-            s_front, d_sumo = c.project(fx, fy, hint)
-            psi = st.psi = c.heading_at(s_front - h)
-            st.speed = tv.getSpeed(vid)
-            st.accel = tv.getAcceleration(vid)
-            s_sumo = c.wrap(s_front - h) if c.closed else s_front - h
-            x = st.x = fx - h * math.cos(psi)
-            y = st.y = fy - h * math.sin(psi)
+            fx, fy = tv.getPosition(vid)
+            hint = st.s + c.h if not first else st.geometry.edge_hint(st.lap_pos, tv.getLanePosition(vid))
+            s_sumo, d_sumo = place_driven(st, c, fx, fy, hint, tv.getSpeed(vid), tv.getAcceleration(vid))
         index = tv.getRouteIndex(vid)
         if pose is not None:
             # overridden: where it is on the route comes from our own s (SUMO's matching sets its route index
@@ -366,24 +399,13 @@ class World:
                 st.window_pos = st.lap_pos
             except TRACI_ERRORS:
                 pass  # on a junction-internal lane this step: slide at the next one
-        if s_sumo is not None:
+        if s_sumo is not None and d_sumo is not None:
             s, d = s_sumo, d_sumo
         elif first:
-            s, d = c.project(x, y, st.geometry.edge_hint(st.lap_pos, tv.getLanePosition(vid) - h))
+            s, d = c.project(st.x, st.y, st.geometry.edge_hint(st.lap_pos, tv.getLanePosition(vid) - c.h))
         else:
-            s, d = c.project(x, y, st.s)
-        if first:
-            st.progress = 0.0
-        elif c.closed:
-            half = c.half_lap
-            st.progress += (s - st.s + half) % c.lap - half  # FrenetFrame.signed_gap
-        else:
-            st.progress += s - st.s
-        st.s, st.d = s, d
-        k = math.floor(d / c.lane_width + 0.5)  # RouteGeometry.lane_index
-        st.lane = 0 if k < 0 else (c.n_lanes - 1 if k >= c.n_lanes else k)
-        if c.closed:
-            st.laps = int(math.floor(st.progress / c.lap + 1e-9))
+            s, d = c.project(st.x, st.y, st.s)
+        advance_route(st, c, s, d, first)
 
     def _collisions(self, now: float) -> list[CollisionEvent]:
         new: list[CollisionEvent] = []
@@ -428,6 +450,12 @@ class World:
     def _window(st: VehicleState) -> list[str]:
         route = st.spec.route
         return [route[(st.lap_pos + k) % len(route)] for k in range(ROUTE_WINDOW)]
+
+    def take_control(self, vid: str) -> None:
+        """Switch SUMO's own control of a vehicle off (no speed checks, no lane changes): its drivers set its
+        pose every step (`sim.drivers.take_control`)."""
+        self.traci.vehicle.setSpeedMode(vid, 0)
+        self.traci.vehicle.setLaneChangeMode(vid, 0)
 
     # ----------------------------------------------------------------------------------------------- queries
     @property

@@ -41,10 +41,10 @@ from tprl_sumo.rules.reward import RuleBook
 from tprl_sumo.scaling import Scale, scaling_table
 from tprl_sumo.scenario import LabelParams, Scenario
 from tprl_sumo.sim.observation import nearest_vehicles, paper_observation
-from tprl_sumo.sim.world import SumoDriver, World
+from tprl_sumo.sim.world import SumoDriver, VehicleState, World
 
 __all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size", "SCALED_SETTINGS",
-           "scaling_reference"]
+           "scaling_reference", "sensing_range_of", "observation_si", "observation_scales"]
 
 OBSERVATIONS = ("paper", "extended")
 
@@ -86,6 +86,34 @@ class EnvConfig:
 
 def observation_size(config: EnvConfig) -> int:
     return 5 + (3 * config.k_nearest if config.observation == "extended" else 0)
+
+
+def sensing_range_of(st: VehicleState, config: EnvConfig) -> float:
+    """An ego's sensing range [m]: `config.sensing_range` (a model-car value) scaled to its vehicle as a distance
+    driven (EnvConfig.SCALING)."""
+    return Scale.of(st.spec.length, st.geometry.lane_width, st.spec.desired_speed).apply("travel",
+                                                                                          config.sensing_range)
+
+
+def observation_si(world: Any, vid: str, config: EnvConfig, sensing_range: float) -> np.ndarray:
+    """The unscaled observation of ego `vid` in `world` (a World or the decision server's FrameWorld) [SI units;
+    see tprl_sumo.sim.observation]; `sensing_range` [m] from `sensing_range_of`."""
+    near = nearest_vehicles(world, vid, sensing_range)
+    vec = list(paper_observation(world, vid, sensing_range, near=near).astype(np.float64))
+    if config.observation == "extended":
+        for k in range(config.k_nearest):
+            vec += list(near[k]) if k < len(near) else [sensing_range, 0.0, 0.0]
+    return np.asarray(vec, dtype=np.float64)
+
+
+def observation_scales(st: VehicleState, config: EnvConfig, sensing_range: float) -> np.ndarray:
+    """What the env divides `observation_si` by (the policy's input is about [-1, 1]): r_s / sensing_range,
+    r_d, d_l, d_r / lane width, v / desired speed (and the extended part alike)."""
+    w = st.geometry.lane_width
+    base = [sensing_range, w, w, w, st.spec.desired_speed]
+    if config.observation == "extended":
+        base += [sensing_range, w, st.spec.desired_speed] * config.k_nearest
+    return np.asarray(base, dtype=np.float64)
 
 
 class TPRLParallelEnv(ParallelEnv):
@@ -285,19 +313,11 @@ class TPRLParallelEnv(ParallelEnv):
         the scaled observation means the same at 20 m/s as on the 0.556 m/s model car."""
         hit = self._sensing.get(a)
         if hit is None:
-            st = self._world.states[a]  # type: ignore[union-attr]
-            scale = Scale.of(st.spec.length, st.geometry.lane_width, st.spec.desired_speed)
-            hit = self._sensing[a] = scale.apply("travel", self.config.sensing_range)  # (EnvConfig.SCALING)
+            hit = self._sensing[a] = sensing_range_of(self._world.states[a], self.config)  # type: ignore[union-attr]
         return hit
 
     def _scales(self, a: str) -> np.ndarray:
-        st = self._world.states[a]  # type: ignore[union-attr]
-        w = st.geometry.lane_width
-        r = self.sensing_range(a)
-        base = [r, w, w, w, st.spec.desired_speed]
-        if self.config.observation == "extended":
-            base += [r, w, st.spec.desired_speed] * self.config.k_nearest
-        return np.asarray(base, dtype=np.float64)
+        return observation_scales(self._world.states[a], self.config, self.sensing_range(a))  # type: ignore[union-attr]
 
     def _cached_si(self, a: str) -> np.ndarray:
         """The unscaled observation computed for this step's obs (zeros for an absent vehicle)."""
@@ -312,16 +332,8 @@ class TPRLParallelEnv(ParallelEnv):
 
     def observe_si(self, a: str) -> np.ndarray:
         """The unscaled observation of agent `a` (SI units; see tprl_sumo.sim.observation)."""
-        world = self._world
-        assert world is not None
-        cfg = self.config
-        r = self.sensing_range(a)
-        near = nearest_vehicles(world, a, r)
-        vec = list(paper_observation(world, a, r, near=near).astype(np.float64))
-        if cfg.observation == "extended":
-            for k in range(cfg.k_nearest):
-                vec += list(near[k]) if k < len(near) else [r, 0.0, 0.0]
-        return np.asarray(vec, dtype=np.float64)
+        assert self._world is not None
+        return observation_si(self._world, a, self.config, self.sensing_range(a))
 
     def _info(self, a: str, result) -> dict[str, Any]:
         """Numeric infos only (TorchRL's PettingZooWrapper turns them into tensors); the same keys every step.

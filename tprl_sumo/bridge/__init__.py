@@ -5,6 +5,11 @@ or a car's computer talks to over TCP (server.py, protocol.py, `tprl serve`). Se
 
 from tprl_sumo.lazy import lazy_exports
 
-__all__: list[str] = []
+__all__ = ["DecisionServer", "ServerConfig", "ServerThread", "Session", "ServeClient", "FrameError",
+           "ProtocolError", "PROTOCOL_VERSION"]
 
-__getattr__ = lazy_exports(__name__, {})
+__getattr__ = lazy_exports(__name__, {
+    "DecisionServer": "server", "ServerConfig": "server", "ServerThread": "server", "Session": "server",
+    "ServeClient": "client", "ProtocolError": "protocol", "PROTOCOL_VERSION": "protocol",
+    "FrameError": "server",
+})

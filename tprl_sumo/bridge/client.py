@@ -1,7 +1,6 @@
-"""A Python client of the decision server (`tprl serve`): `ServeClient` speaks the protocol over a blocking
-socket; `RemoteEgos` drives a SUMO run's egos through a server (a `sim.world.World`, any backend, with
-`RemoteEgos.drivers()` as its ego drivers and the object itself as a listener). Tests, `tprl bench serve` and
-the parity check use them; docs/bridge.md shows a standalone client on plain traci.
+"""A Python client of the decision server (`tprl serve`): `ServeClient` speaks the protocol with the typed
+messages of `bridge.protocol` over a blocking socket (tests and `tprl bench serve` use it; docs/bridge.md shows a
+standalone client that drives SUMO through traci).
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from tprl_sumo.bridge.protocol import (
     PROTOCOL_VERSION,
     Bye,
     Control,
-    EgoControl,
     Error,
     Goodbye,
     Hello,
@@ -23,9 +21,8 @@ from tprl_sumo.bridge.protocol import (
     decode_server,
     encode,
 )
-from tprl_sumo.sim.world import BumperPose, World
 
-__all__ = ["ServeClient", "ServerError", "RemoteEgos"]
+__all__ = ["ServeClient", "ServerError"]
 
 
 class ServerError(RuntimeError):
@@ -90,56 +87,3 @@ class ServeClient:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
-
-
-class _Proxy:
-    """An ego driver that plays the pose the server sent for it (SUMO's own control of it off)."""
-
-    def __init__(self, owner: RemoteEgos, vid: str) -> None:
-        self.owner, self.vid, self.name = owner, vid, "remote"
-
-    def attach(self, world: World, vid: str) -> None:
-        world.take_control(vid)
-
-    def control(self, world: World, vid: str) -> BumperPose | None:
-        return self.owner.poses.get(vid)
-
-
-class RemoteEgos:
-    """Drives a World's egos through a decision server: after every simulation step (as a World listener) it
-    sends the frame of SUMO's readings (front bumper position, speed, acceleration of every present vehicle;
-    for an ego the server drives, the pose it applied) and keeps the replies; the ego drivers play the poses.
-
-        remote = RemoteEgos(client)
-        world = World(scenario, remote.drivers(scenario), backend="traci")
-        world.listeners.append(remote)
-    """
-
-    def __init__(self, client: ServeClient) -> None:
-        self.client = client
-        self.poses: dict[str, BumperPose] = {}
-        self.replies: list[Control] = []
-
-    def drivers(self, scenario: Any) -> dict[str, Any]:
-        return {v.id: _Proxy(self, v.id) for v in scenario.egos}
-
-    def __call__(self, world: World) -> None:
-        tv = world.traci.vehicle
-        vehicles = []
-        for vid, st in world.states.items():
-            if not st.present:
-                continue
-            pose = self.poses.get(vid)
-            if pose is not None:  # the pose we applied (SUMO may have nudged it by millimetres onto its lane)
-                vehicles.append(VehicleIn(vid, pose.x, pose.y, pose.speed, psi=pose.psi))
-            else:
-                x, y = tv.getPosition(vid)
-                vehicles.append(VehicleIn(vid, x, y, tv.getSpeed(vid), accel=tv.getAcceleration(vid)))
-        reply = self.client.step(world.time, vehicles)
-        self.replies.append(reply)
-        for ego in reply.egos:
-            self.poses[ego.id] = BumperPose(ego.pose.x, ego.pose.y, ego.pose.psi, ego.pose.speed)
-
-    def commands(self) -> list[tuple[float, EgoControl]]:
-        """(time, ego reply) of every step at which a policy asked for a lane change."""
-        return [(r.time, e) for r in self.replies for e in r.egos if e.command != "stay"]

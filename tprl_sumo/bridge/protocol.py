@@ -126,7 +126,8 @@ class Pose(msgspec.Struct):
 class SumoMove(msgspec.Struct):
     """The pose as the World gives it to SUMO: `vehicle.moveToXY(id, edge, lane, x, y, angle, keep_route,
     match_range)` then `vehicle.setPreviousSpeed(id, previous_speed)` (x, y moved onto the hinted lane by at most
-    a few millimetres; angle in SUMO's degrees, clockwise from north)."""
+    a few millimetres; angle in SUMO's degrees, clockwise from north). `route_pos`: where the lane's edge is in
+    the vehicle's route (one lap): a loop's SUMO route window starts there (docs/bridge.md)."""
 
     edge: str
     lane: int
@@ -136,6 +137,7 @@ class SumoMove(msgspec.Struct):
     keep_route: int
     match_range: float
     previous_speed: float
+    route_pos: int
 
 
 class Plan(msgspec.Struct):

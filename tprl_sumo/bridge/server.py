@@ -58,8 +58,8 @@ from tprl_sumo.scenario import Scenario
 from tprl_sumo.sim.frame_world import FrameError, FrameWorld, Reading
 from tprl_sumo.sim.world import MOVE_EXACT_HINTED
 
-__all__ = ["ServerConfig", "PolicySpec", "Session", "Connection", "DecisionServer", "ServerThread", "make_policy_factory",
-           "LearnedPolicy"]
+__all__ = ["ServerConfig", "PolicySpec", "Session", "Connection", "DecisionServer", "ServerThread",
+           "make_policy_factory", "LearnedPolicy"]
 
 log = logging.getLogger(__name__)
 
@@ -196,13 +196,13 @@ class Session:
             else:
                 accepted, reason = True, str(Outcome.STAY)
             pose = drv.control(world, vid)  # type: ignore[arg-type]
-            edge, lane, mx, my, angle = world.sumo_hint(vid, pose.x, pose.y, pose.psi)
+            edge, lane, mx, my, angle, route_pos = world.sumo_hint(vid, pose.x, pose.y, pose.psi)
             sr = verdicts.get(vid)
             out.append(EgoControl(
                 id=vid, command=_COMMAND_NAMES.get(action or 0, "stay"), accepted=accepted, reason=reason,
                 pose=Pose(float(pose.x), float(pose.y), float(pose.psi), float(pose.speed)),
                 sumo=SumoMove(edge, lane, mx, my, angle, MOVE_EXACT_HINTED, world.match_range(vid),
-                              max(pose.speed, 0.0)),
+                              max(float(pose.speed), 0.0), route_pos),
                 steer=float(drv.steer), accel=float(drv.accel), emergency_brake=bool(drv.brake.active),
                 brake_reason=str(drv.brake.reason), executing=drv.executing, lane=int(st.lane), laps=int(st.laps),
                 plan=self._plan(vid, drv),

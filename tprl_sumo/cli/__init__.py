@@ -11,13 +11,13 @@ import argparse
 from collections.abc import Sequence
 
 from tprl_sumo import __version__
-from tprl_sumo.cli import bench, demo, evaluate, plot, replay, rules, scenario, soak, sweep, train
+from tprl_sumo.cli import bench, demo, evaluate, plot, replay, rules, scenario, serve, soak, sweep, train
 from tprl_sumo.errors import exit_status
 
 __all__ = ["main", "build_parser"]
 
 #: command groups in the order `tprl --help` lists them
-GROUPS = (demo, train, sweep, evaluate, soak, replay, scenario, rules, bench, plot)
+GROUPS = (demo, train, sweep, evaluate, soak, replay, scenario, rules, serve, bench, plot)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -162,16 +162,17 @@ class FrameWorld:
             fn(self)
         return departed
 
-    def sumo_hint(self, vid: str, x: float, y: float, psi: float) -> tuple[str, int, float, float, float]:
+    def sumo_hint(self, vid: str, x: float, y: float, psi: float) -> tuple[str, int, float, float, float, int]:
         """What the World gives SUMO's moveToXY for front bumper (x, y) [m], heading psi [rad] of `vid`: (edge,
-        lane index, x, y [m] moved onto that lane's range, SUMO angle [deg]); the search radius is
+        lane index, x, y [m] moved onto that lane's range, SUMO angle [deg], the position of the lane's edge in
+        the vehicle's route (one lap), which a loop's route window starts at); the search radius is
         `match_range(vid)`."""
         st = self.states[vid]
         c = self._tracks[vid]
         s_front, d_front = c.project(x, y, st.s + c.h)
         lane = c.sumo_lane_at(x, y, s_front, d_front)
         mx, my = lane.inside(x, y)
-        return lane.edge_id, lane.index, mx, my, sumo_angle(psi)
+        return lane.edge_id, lane.index, mx, my, sumo_angle(psi), lane.route_pos
 
     def match_range(self, vid: str) -> float:
         """moveToXY's search radius [m] for `vid` (two lane widths, as the World)."""

@@ -1,12 +1,12 @@
-"""`tprl bench sim|env|mpc|planner|rules|train|scale`: the benchmarks behind every speed figure in docs/performance.md
-(one module each in `tprl_sumo.bench`)."""
+"""`tprl bench sim|env|mpc|planner|rules|train|scale|serve`: the benchmarks behind every speed figure in
+docs/performance.md and docs/bridge.md (one module each in `tprl_sumo.bench`)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 
-from tprl_sumo.cli.argtypes import seed
+from tprl_sumo.cli.argtypes import int_at_least, seed
 from tprl_sumo.cli.output import emit
 from tprl_sumo.envs.variants import VARIANTS
 from tprl_sumo.scenario import TEST_SCENARIO, TRAIN_SCENARIO
@@ -86,6 +86,35 @@ def cmd_bench_scale(args: argparse.Namespace) -> int:
     return 0
 
 
+def _speedup(text: str) -> str:
+    if text == "free":
+        return text
+    try:
+        ok = float(text) > 0
+    except ValueError:
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'free', got {text!r}")
+    return text
+
+
+def cmd_bench_serve(args: argparse.Namespace) -> int:
+    from tprl_sumo import scenario
+    from tprl_sumo.bench.serve import bench_serve
+
+    speedup = None if args.speedup == "free" else float(args.speedup)
+    res = bench_serve(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats, clients=args.clients,
+                      policy=args.policy, speedup=speedup, seed=args.seed, progress=not args.json)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for r in res["rows"]:
+            p, o = r["plan"], r["other"]
+            print(f"{r['clients']} client(s): plan steps median {p['median_ms']} ms, p99 {p['p99_ms']} ms "
+                  f"({p['steps']}); other steps median {o['median_ms']} ms, p99 {o['p99_ms']} ms ({o['steps']})")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `bench` with its benchmarks to the `tprl` subparsers."""
     bench = sub.add_parser("bench", help="benchmarks")
@@ -135,6 +164,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsc.add_argument("--batches", type=int, default=2, help="timed batches per K")
     bsc.add_argument("--json", action="store_true")
     bsc.set_defaults(func=cmd_bench_scale)
+    bv = bench_sub.add_parser("serve", help="decision server round trip per control step, 1 and 8 clients on "
+                                            "loopback (tprl serve)")
+    bv.add_argument("--scenario", default=TRAIN_SCENARIO)
+    bv.add_argument("--policy", default="rule", help="what the server runs: rule, keep or a RUN directory")
+    bv.add_argument("--steps", type=int_at_least(1), default=900, help="frames per run, from the ego's departure")
+    bv.add_argument("--repeats", type=int_at_least(1), default=10, help="runs per client (a new session each)")
+    bv.add_argument("--clients", type=int_at_least(1), nargs="+", default=[1, 8], help="client counts to time")
+    bv.add_argument("--speedup", default="1", type=_speedup,
+                    help="frames per client at this multiple of real time (default 1: a frame every step length "
+                         "of wall time), or free: as fast as replies come (saturates the server)")
+    bv.add_argument("--seed", type=seed, default=0, help="spreads the clients' start times")
+    bv.add_argument("--json", action="store_true")
+    bv.set_defaults(func=cmd_bench_serve)
     br = bench_sub.add_parser("rules", help="labels + LTL monitors per simulation step")
     br.add_argument("--scenario", default=TRAIN_SCENARIO)
     br.add_argument("--steps", type=int, default=5000)

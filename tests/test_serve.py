@@ -487,24 +487,24 @@ def test_cli_serve_starts_reports_its_port_and_rejects_bad_arguments(tmp_path):
         assert proc.wait(timeout=30) == 130
 
 
-def test_frames_in_the_doc_exchange_are_valid():
-    """The example exchange of docs/bridge.md parses as the protocol says (client lines and server lines)."""
+def test_the_doc_exchanges_are_what_the_server_says():
+    """docs/bridge.md's example lines parse as the protocol says; its error examples are the server's replies."""
     from tprl_sumo.bridge.protocol import decode_client
 
     text = (ROOT / "docs" / "bridge.md").read_text(encoding="utf-8")
-    block = text.split("An exchange", 1)[1].split("```", 2)[1]
-    lines = [ln for ln in block.splitlines() if ln.startswith(("> ", "< "))]
+    blocks = [b.split("```", 1)[0] for b in text.split("\n```\n")[1:]]
+    exchange = next(b for b in blocks if '"type":"hello"' in b)
+    lines = [ln for ln in exchange.splitlines() if ln.startswith(("> ", "< ")) and "..." not in ln]
     assert len(lines) >= 6
     for ln in lines:
-        if "..." in ln:
-            continue
-        if ln.startswith("> "):
-            try:
-                decode_client(ln[2:].encode())
-            except Exception as exc:  # the documented bad frame must be refused by field, as shown
-                assert '"time":"' in ln, (ln, exc)
-        else:
-            decode_server(ln[2:].encode())
+        (decode_client if ln.startswith("> ") else decode_server)(ln[2:].encode())
+    errors = next(b for b in blocks if '"type":"error"' in b).splitlines()
+    assert len(errors) == 6
+    server = DecisionServer(_oval(), "rule")
+    for ask, answer in zip(errors[::2], errors[1::2]):
+        conn = _conn(server)
+        reply, close = conn.handle(ask[2:].encode())
+        assert reply.decode().rstrip() == answer[2:] and not close
 
 
 def test_plan_steps_carry_the_trajectory(oval_server):

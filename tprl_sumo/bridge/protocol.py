@@ -14,6 +14,7 @@ and absurd magnitudes fail the range checks), and encoding is a few microseconds
 from __future__ import annotations
 
 import json
+import math
 import re
 from typing import Annotated, Any
 
@@ -239,7 +240,24 @@ def decode_client(line: bytes) -> Hello | Step | Bye:
     try:
         return msgspec.convert(obj, ClientMessage)
     except msgspec.ValidationError as exc:
-        raise ProtocolError(*_path(exc)) from None
+        path, msg = _path(exc)
+        value = _at(obj, path)
+        if isinstance(value, float) and not math.isfinite(value):
+            msg = f"must be a finite number (got {value!r})"
+        raise ProtocolError(path, msg) from None
+
+
+_STEP = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
+
+
+def _at(obj: Any, path: str) -> Any:
+    """The value at a JSON path `$.a[0].b` of a decoded object (None when it is not there)."""
+    for key, index in _STEP.findall(path[1:]):
+        try:
+            obj = obj[int(index)] if index else obj[key]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return obj
 
 
 def decode_server(line: bytes) -> Welcome | Control | Goodbye | Error:

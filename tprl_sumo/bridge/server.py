@@ -337,15 +337,16 @@ class DecisionServer:
         loop = asyncio.get_running_loop()
         try:
             if self.sessions >= cfg.max_sessions:
-                writer.write(encode(Error("$", f"server full ({cfg.max_sessions} sessions); try again later",
-                                          fatal=True)))
-                await writer.drain()
+                await self._send(writer, encode(Error("$", f"server full ({cfg.max_sessions} sessions); try again "
+                                                           "later", fatal=True)))
                 return
             self.sessions += 1
             try:
                 await self._serve(reader, writer, loop)
             finally:
                 self.sessions -= 1
+        except asyncio.TimeoutError:
+            writer.transport.abort()  # it stopped reading: drop what it did not take (close() would wait for it)
         except (ConnectionError, OSError):
             pass  # the client went away
         finally:
@@ -354,6 +355,12 @@ class DecisionServer:
                 await writer.wait_closed()
             except (ConnectionError, OSError):
                 pass
+
+    async def _send(self, writer: asyncio.StreamWriter, data: bytes) -> None:
+        """Write one reply; a client that does not read it within the idle timeout (its receive buffer full) is
+        disconnected (TimeoutError, handled by the caller)."""
+        writer.write(data)
+        await asyncio.wait_for(writer.drain(), self.config.idle_timeout)
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                      loop: asyncio.AbstractEventLoop) -> None:
@@ -364,16 +371,15 @@ class DecisionServer:
             try:
                 line = await asyncio.wait_for(reader.readuntil(b"\n"), cfg.idle_timeout)
             except asyncio.TimeoutError:
-                writer.write(encode(Error("$", f"no complete line for {cfg.idle_timeout:g} s: closing",
-                                          fatal=True)))
-                await writer.drain()
+                await self._send(writer, encode(Error("$", f"no complete line for {cfg.idle_timeout:g} s: closing",
+                                                      fatal=True)))
                 return
             except asyncio.LimitOverrunError as exc:
                 await reader.readexactly(exc.consumed)  # (buffered already: drop it and read on)
                 if not skipping:
                     skipping = True
-                    writer.write(encode(Error("$", f"line longer than {cfg.max_frame_bytes} bytes: skipped")))
-                    await writer.drain()
+                    await self._send(writer, encode(Error("$", f"line longer than {cfg.max_frame_bytes} bytes: "
+                                                               "skipped")))
                 continue
             except asyncio.IncompleteReadError:
                 return  # end of stream (a partial line without its newline is dropped)
@@ -384,8 +390,7 @@ class DecisionServer:
                 continue  # blank lines are allowed (keep-alives)
             assert self._pool is not None
             reply, close = await loop.run_in_executor(self._pool, conn.handle, line)
-            writer.write(reply)
-            await writer.drain()
+            await self._send(writer, reply)
             if close:
                 return
 

@@ -528,3 +528,54 @@ def test_plan_steps_carry_the_trajectory(oval_server):
         assert p.t == same.t and p.x == same.x  # the same trajectory in every reply of its lane change
     t = np.asarray(plans[0].t)
     assert len(t) > 10 and np.all(np.diff(t) > 0) and len(plans[0].x) == len(t) == len(plans[0].psi)
+
+
+def test_cli_bench_serve_json_reports_both_kinds_of_step(capsys):
+    """`tprl bench serve --json` runs (a short free-running replay) and reports its keys; no timing assertions."""
+    from tprl_sumo.cli import main
+
+    assert main(["bench", "serve", "--steps", "300", "--repeats", "1", "--clients", "1", "2", "--speedup", "free",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["steps"] == 300 and out["speedup"] is None and [r["clients"] for r in out["rows"]] == [1, 2]
+    for row in out["rows"]:
+        assert row["plan"]["steps"] + row["other"]["steps"] == 300 * row["clients"]
+        assert row["plan"]["steps"] == row["clients"]  # the rule policy's lane change at 11.1 s, once per client
+        assert 0 < row["other"]["median_ms"] <= row["other"]["p99_ms"] <= row["other"]["max_ms"]
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "serve", "--speedup", "0"])
+    assert exc.value.code == 2
+
+
+def test_sessions_in_worker_processes_answer_as_in_threads(tmp_path):
+    """--processes 2: sessions spread over two worker processes give the replies of the in-thread sessions, and
+    the doc's client still reproduces the in-process run through them."""
+    sc = _oval()
+    ref_conn = _conn(DecisionServer(sc, "rule"))
+    ref_frames = Synthetic(sc)
+    expected = []
+    for _ in range(60):
+        r, _ = _step(ref_conn, ref_frames.frame())
+        ref_frames.took(r)
+        expected.append(encode(r))
+    with ServerThread(sc, "rule", ServerConfig(processes=2)) as srv:
+        clients = [ServeClient(*srv.address) for _ in range(3)]
+        frames = [Synthetic(sc) for _ in clients]
+        got = [[] for _ in clients]
+        for _ in range(60):
+            for c, f, out in zip(clients, frames, got):
+                r = c.request(f.frame())
+                f.took(r)
+                out.append(encode(r))
+        bad = clients[0].send_raw(b'{"type":"step","time":1e99,"vehicles":[]}')
+        assert isinstance(bad, Error) and bad.field == "$.time"
+        assert all(out == expected for out in got)
+        for c in clients:
+            assert c.close().steps == 60
+        ref, ref_commands = in_process(sc, RulePolicy, STEPS)
+        trace = doc_client(tmp_path).drive(srv.address[1], "oval_train", STEPS)
+    assert_same_positions(ref, trace)
+    assert served_commands(trace) == ref_commands
+    with pytest.raises(Exception, match="--processes"):
+        with ServerThread(sc, Probing, ServerConfig(processes=1)):
+            pass

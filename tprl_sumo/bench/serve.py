@@ -8,8 +8,9 @@ gave it, so the served ego drives exactly as in process, lane changes included);
 times, a new session each time. The server is `tprl serve` in a child process (as deployed); the clients are
 threads of this process, timing each step on their side from sending the frame to the reply parsed. By default
 each client keeps pace with the clock (a frame every step length of wall time, as a simulator or a car in real
-time; `speedup` divides the period); `speedup=None` sends as fast as the replies come, which saturates the server
-and measures its queue rather than a step.
+time; `speedup` divides the period), and the clients start evenly spread over one run, since they replay the
+same run and would otherwise all plan at the same moment; `speedup=None` sends as fast as the replies come, all
+clients at once, which saturates the server and measures its queue rather than a step.
 
 Steps are split into `plan` steps (the policy asked for a lane change and the planner ran: accepted, or refused
 with `no path`, `timeout`, `unsafe` or `off road`) and `other` steps. Figures per client count: median, p99 and
@@ -117,10 +118,11 @@ def _summary(ms: list[float]) -> dict[str, Any]:
             "p99_ms": round(float(np.percentile(a, 99)), 3), "max_ms": round(float(a.max()), 3)}
 
 
-def _start_server(scenario: Scenario, policy: str) -> tuple[subprocess.Popen, tuple[str, int]]:
+def _start_server(scenario: Scenario, policy: str, processes: int) -> tuple[subprocess.Popen, tuple[str, int]]:
     arg = str(scenario.path) if scenario.path else scenario.name
     proc = subprocess.Popen([sys.executable, "-m", "tprl_sumo.cli", "serve", "--scenario", arg, "--policy", policy,
-                             "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--port", "0", "--processes", str(processes)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
     m = re.search(r" on ([\d.]+):(\d+) ", line)
@@ -132,12 +134,13 @@ def _start_server(scenario: Scenario, policy: str) -> tuple[subprocess.Popen, tu
 
 
 def bench_serve(scenario: Scenario, steps: int = 900, repeats: int = 10, clients: Sequence[int] = (1, 8),
-                policy: str = "rule", speedup: float | None = 1.0, seed: int = 0,
+                policy: str = "rule", speedup: float | None = 1.0, seed: int = 0, processes: int = 0,
                 progress: bool = True) -> dict[str, Any]:
     """Round-trip latency per control step [ms] for each client count (see the module docstring). `speedup`:
     each client sends a frame every step_length / speedup seconds of wall time (1: real time, as a simulator or
-    car in step with the clock), None: as fast as the replies come (the server saturated: queueing); client
-    starts are spread over one period from `seed`."""
+    car in step with the clock), None: as fast as the replies come (the server saturated: queueing). Paced
+    clients start evenly spread over one run (plus a jitter of up to one period from `seed`). `processes`: the
+    server's `--processes` (0: its sessions in threads of one process)."""
     if steps < 1 or repeats < 1 or not clients or min(clients) < 1:
         raise UserError(f"bench serve: steps, repeats and client counts must be >= 1 (got {steps}, {repeats}, "
                         f"{list(clients)})")
@@ -146,7 +149,7 @@ def bench_serve(scenario: Scenario, steps: int = 900, repeats: int = 10, clients
     period = None if speedup is None else scenario.step_length / speedup
     rng = np.random.default_rng(seed)
     frames = record_frames(scenario, steps)
-    proc, address = _start_server(scenario, policy)
+    proc, address = _start_server(scenario, policy, processes)
     rows = []
     try:
         for n in clients:
@@ -155,7 +158,10 @@ def bench_serve(scenario: Scenario, steps: int = 900, repeats: int = 10, clients
             errors: list[BaseException] = []
             with tqdm(total=n * repeats * len(frames), unit="step", disable=not progress, leave=False,
                       desc=f"{n} client(s)") as bar:
-                offsets = rng.uniform(0.0, period or 0.0, n)
+                # paced: client i starts i / n of a run later (plus up to one period), so that the clients' lane
+                # changes do not coincide by construction (they replay the same run); free: all at once
+                run_s = len(frames) * (period or 0.0)
+                offsets = [i * run_s / n + float(rng.uniform(0.0, period or 0.0)) for i in range(n)]
                 threads = [threading.Thread(target=_client, args=(address, frames, repeats, period, float(offsets[i]),
                                                                    plan_ms, other_ms, bar, errors))
                            for i in range(n)]
@@ -177,6 +183,7 @@ def bench_serve(scenario: Scenario, steps: int = 900, repeats: int = 10, clients
             proc.kill()
     return {"scenario": scenario.name, "policy": policy, "steps": len(frames), "repeats": repeats,
             "speedup": speedup, "frame_period_ms": None if period is None else round(period * 1e3, 3),
+            "server_processes": processes,
             "targets_ms": TARGETS_MS, "rows": rows,
             "note": "server: `tprl serve` in a child process; clients: threads of this one; figures over all steps "
                     "of all clients of a row"}

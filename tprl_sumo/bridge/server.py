@@ -76,7 +76,8 @@ class ServerConfig:
     idle_timeout: float = IDLE_TIMEOUT_S  # [s] without a complete line, the client is disconnected
     max_frame_bytes: int = MAX_FRAME_BYTES  # [bytes] longer lines get an error and are skipped
     max_sessions: int = 64  # connections beyond this get an error and are closed
-    workers: int = 8  # threads that run the sessions' frames
+    workers: int = 8  # threads that run the sessions' frames (per worker process with `processes`)
+    processes: int = 0  # 0: sessions in threads of the server process; N: spread over N worker processes (cores)
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -89,27 +90,36 @@ class ServerConfig:
             raise UserError(f"--max-sessions and --workers: must be >= 1 (got {self.max_sessions}, {self.workers})")
         if self.token is not None and not self.token:
             raise UserError("--token: must not be empty")
+        if self.processes < 0:
+            raise UserError(f"--processes: must be >= 0 (got {self.processes})")
 
 
 # ------------------------------------------------------------------------------------------------ policies
 class LearnedPolicy:
     """A trained policy (`agents.policy.load_policy`) acting as it does in `tprl evaluate`: greedy, on the
     env's scaled observation, on its time-period variant's schedule (every step for no-skip; else every N
-    simulation steps from the first frame with an ego present, N = the scenario's decision period)."""
+    simulation steps from the first frame with an ego present, N = the scenario's decision period).
 
-    def __init__(self, path: str | Path, scenario: Scenario) -> None:
-        from tprl_sumo.agents.policy import PolicyController
+    `controller`: the loaded `agents.policy.PolicyController` (one for all sessions: its net is only read)."""
 
-        ctl = PolicyController(path, scenario)  # its checks: observation size, the rules it was trained with
+    def __init__(self, controller: Any, scenario: Scenario) -> None:
+        ctl = controller
         self.policy = ctl.policy
-        self.info = ctl.info
         self.config = EnvConfig(variant=ctl.variant, observation=ctl.observation, k_nearest=ctl.k_nearest)
         assert observation_size(self.config) == self.policy.obs_size
         self.every = sim_steps_per_env_step(ctl.variant, scenario.decision_period) if ctl.variant != "period-skip" \
             else scenario.decision_period
-        self.name = str(path)
+        self.name = ctl.name
         self._start: int | None = None  # frame index of the first decision
         self._sensing: dict[str, float] = {}
+
+    @staticmethod
+    def load(path: str | Path, scenario: Scenario) -> Any:
+        """The controller of a RUN directory or policy file, with `tprl evaluate`'s checks (observation size, the
+        rules it was trained with); `UserError` otherwise."""
+        from tprl_sumo.agents.policy import PolicyController
+
+        return PolicyController(path, scenario)
 
     def decide(self, world: FrameWorld, vid: str, driver: PlannerDriver) -> int | None:
         """The action at this frame, or None when this is not a decision step of the variant."""
@@ -149,9 +159,8 @@ def make_policy_factory(policy: PolicySpec, scenario: Scenario) -> tuple[Callabl
     if str(policy) in ("rule", "keep"):
         name = str(policy)
         return (lambda: _HandWritten(name)), name
-    path = Path(policy)
-    LearnedPolicy(path, scenario)  # raises UserError on a bad run or a mismatch
-    return (lambda: LearnedPolicy(path, scenario)), str(path)
+    controller = LearnedPolicy.load(Path(policy), scenario)  # UserError on a bad run or a mismatch
+    return (lambda: LearnedPolicy(controller, scenario)), str(policy)
 
 
 # ------------------------------------------------------------------------------------------------ sessions
@@ -275,6 +284,168 @@ class Connection:
             max_frame_bytes=srv.config.max_frame_bytes, idle_timeout_s=srv.config.idle_timeout)), False
 
 
+# ------------------------------------------------------------------------------------------------ dispatch
+class _InThreads:
+    """Sessions in this process: each frame runs in a thread of the pool (one frame of a session at a time)."""
+
+    def __init__(self, server: DecisionServer) -> None:
+        self.server = server
+        self.pool = ThreadPoolExecutor(max_workers=server.config.workers, thread_name_prefix="tprl-serve")
+
+    def open(self) -> Connection:
+        return Connection(self.server)
+
+    async def handle(self, conn: Connection, line: bytes) -> tuple[bytes, bool]:
+        return await asyncio.get_running_loop().run_in_executor(self.pool, conn.handle, line)
+
+    def release(self, conn: Connection) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _set(fut: asyncio.Future, value: Any) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+class _Worker:
+    def __init__(self, proc: Any, conn: Any) -> None:
+        self.proc, self.conn = proc, conn
+        self.sessions = 0
+        self.pending: dict[int, asyncio.Future] = {}
+        self.send_lock = threading.Lock()
+
+
+class _InProcesses:
+    """Sessions spread over worker processes (the least loaded takes a new one), so that sessions use several
+    cores; each worker runs its sessions' frames in threads, as `_InThreads` does. Lines and replies go over one
+    pipe per worker."""
+
+    def __init__(self, server: DecisionServer, loop: asyncio.AbstractEventLoop) -> None:
+        import multiprocessing
+
+        cfg = server.config
+        if not isinstance(server.policy_spec, (str, Path)):
+            raise UserError("--processes: the policy must be rule, keep or a RUN path (a Python object cannot be "
+                            "sent to another process)")
+        ctx = multiprocessing.get_context("spawn")
+        self.loop = loop
+        self.workers: list[_Worker] = []
+        self._next = 0
+        for i in range(cfg.processes):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child, server.scenario, server.policy_spec, cfg),
+                               name=f"tprl-serve-{i}", daemon=True)
+            proc.start()
+            child.close()
+            self.workers.append(_Worker(proc, parent))
+        for w in self.workers:
+            msg = w.conn.recv() if w.conn.poll(300.0) else ("failed", "no answer in 300 s")
+            if msg[0] != "ready":
+                self.shutdown()
+                raise UserError(f"--processes: a worker process did not start: {msg[1]}")
+            threading.Thread(target=self._read, args=(w,), name="tprl-serve-pipe", daemon=True).start()
+
+    def open(self) -> tuple[_Worker, int]:
+        w = min(self.workers, key=lambda w: w.sessions)
+        w.sessions += 1
+        self._next += 1
+        with w.send_lock:
+            w.conn.send(("open", self._next))
+        return w, self._next
+
+    async def handle(self, handle: tuple[_Worker, int], line: bytes) -> tuple[bytes, bool]:
+        w, sid = handle
+        fut = self.loop.create_future()
+        w.pending[sid] = fut
+        try:
+            with w.send_lock:
+                w.conn.send(("line", sid, line))
+        except (OSError, ValueError):
+            _set(fut, (encode(Error("$", "internal error: the worker process is gone", fatal=True)), True))
+        return await fut
+
+    def release(self, handle: tuple[_Worker, int]) -> None:
+        w, sid = handle
+        w.sessions -= 1
+        w.pending.pop(sid, None)
+        try:
+            with w.send_lock:
+                w.conn.send(("close", sid))
+        except (OSError, ValueError):
+            pass
+
+    def _read(self, w: _Worker) -> None:
+        while True:
+            try:
+                _, sid, reply, close = w.conn.recv()
+            except (EOFError, OSError):
+                break
+            fut = w.pending.pop(sid, None)
+            if fut is not None:
+                self.loop.call_soon_threadsafe(_set, fut, (reply, close))
+        gone = (encode(Error("$", "internal error: the worker process is gone", fatal=True)), True)
+        for sid in list(w.pending):
+            fut = w.pending.pop(sid, None)
+            if fut is not None:
+                self.loop.call_soon_threadsafe(_set, fut, gone)
+
+    def shutdown(self) -> None:
+        for w in self.workers:
+            try:
+                with w.send_lock:
+                    w.conn.send(None)
+            except (OSError, ValueError):
+                pass
+        for w in self.workers:
+            w.proc.join(5.0)
+            if w.proc.is_alive():
+                w.proc.kill()
+                w.proc.join(5.0)
+            w.conn.close()
+
+
+def _worker_main(conn: Any, scenario: Scenario, policy: str | Path, config: ServerConfig) -> None:
+    """A worker process of `_InProcesses`: its sessions' Connections, frames run in its own thread pool."""
+    import signal
+    from dataclasses import replace
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the server process; it stops the workers
+    try:
+        server = DecisionServer(scenario, policy, replace(config, processes=0))
+    except BaseException as exc:
+        conn.send(("failed", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready",))
+    pool = ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="tprl-serve")
+    sessions: dict[int, Connection] = {}
+    lock = threading.Lock()
+
+    def run(sid: int, line: bytes) -> None:
+        c = sessions.get(sid)
+        reply, close = c.handle(line) if c is not None else (
+            encode(Error("$", "internal error: no such session", fatal=True)), True)
+        with lock:
+            conn.send(("reply", sid, reply, close))
+
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            break
+        if msg is None:
+            break
+        if msg[0] == "open":
+            sessions[msg[1]] = Connection(server)
+        elif msg[0] == "line":
+            pool.submit(run, msg[1], msg[2])
+        elif msg[0] == "close":
+            sessions.pop(msg[1], None)
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
 # -------------------------------------------------------------------------------------------------- server
 class DecisionServer:
     """Serves `scenario` with `policy` (`rule`, `keep` or a RUN directory) on `config.host:config.port`.
@@ -285,16 +456,20 @@ class DecisionServer:
     def __init__(self, scenario: Scenario, policy: PolicySpec = "rule", config: ServerConfig | None = None) -> None:
         self.scenario = scenario
         self.config = config or ServerConfig()
+        self.policy_spec = policy
         self.make_policy, self.policy_name = make_policy_factory(policy, scenario)
-        Session(scenario, self.make_policy)  # builds and caches the route geometry, corridor and rule tables once
+        warm = Session(scenario, self.make_policy)  # builds the route geometry and corridor caches once, and:
+        for vid, labeler in warm.book.labelers.items():  # the label tables (else built at a first frame)
+            labeler.tables(warm.world.states[vid].geometry)
         self.sessions = 0
         self.address: tuple[str, int] | None = None
-        self._pool: ThreadPoolExecutor | None = None
+        self._dispatch: _InThreads | _InProcesses | None = None
         self._server: asyncio.Server | None = None
 
     async def start(self) -> tuple[str, int]:
-        """Listen; returns the (host, port) bound."""
-        self._pool = ThreadPoolExecutor(max_workers=self.config.workers, thread_name_prefix="tprl-serve")
+        """Listen; returns the (host, port) bound (worker processes, if any, are up by then)."""
+        loop = asyncio.get_running_loop()
+        self._dispatch = _InProcesses(self, loop) if self.config.processes else _InThreads(self)
         self._server = await asyncio.start_server(self._client, self.config.host, self.config.port,
                                                   limit=self.config.max_frame_bytes)
         sock = self._server.sockets[0].getsockname()
@@ -314,9 +489,9 @@ class DecisionServer:
             self._server.close()
             await self._server.wait_closed()
             self._server = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+        if self._dispatch is not None:
+            self._dispatch.shutdown()
+            self._dispatch = None
 
     def run(self, ready: Callable[[tuple[str, int]], None] | None = None) -> None:
         """Serve until interrupted (KeyboardInterrupt propagates after the sockets are closed)."""
@@ -334,7 +509,6 @@ class DecisionServer:
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         cfg = self.config
-        loop = asyncio.get_running_loop()
         try:
             if self.sessions >= cfg.max_sessions:
                 await self._send(writer, encode(Error("$", f"server full ({cfg.max_sessions} sessions); try again "
@@ -342,7 +516,7 @@ class DecisionServer:
                 return
             self.sessions += 1
             try:
-                await self._serve(reader, writer, loop)
+                await self._serve(reader, writer)
             finally:
                 self.sessions -= 1
         except asyncio.TimeoutError:
@@ -362,10 +536,18 @@ class DecisionServer:
         writer.write(data)
         await asyncio.wait_for(writer.drain(), self.config.idle_timeout)
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
-                     loop: asyncio.AbstractEventLoop) -> None:
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        dispatch = self._dispatch
+        assert dispatch is not None
+        handle: Any = dispatch.open()
+        try:
+            await self._lines(reader, writer, dispatch, handle)
+        finally:
+            dispatch.release(handle)
+
+    async def _lines(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, dispatch: Any,
+                     handle: Any) -> None:
         cfg = self.config
-        conn = Connection(self)
         skipping = False  # the rest of an oversized line is being discarded
         while True:
             try:
@@ -388,8 +570,7 @@ class DecisionServer:
                 continue
             if not line.strip():
                 continue  # blank lines are allowed (keep-alives)
-            assert self._pool is not None
-            reply, close = await loop.run_in_executor(self._pool, conn.handle, line)
+            reply, close = await dispatch.handle(handle, line)
             await self._send(writer, reply)
             if close:
                 return
@@ -431,7 +612,7 @@ class ServerThread:
 
     def start(self) -> ServerThread:
         self._thread.start()
-        self._ready.wait(30.0)
+        self._ready.wait(300.0)
         if self._error is not None:
             raise self._error
         return self

@@ -104,7 +104,8 @@ def cmd_bench_serve(args: argparse.Namespace) -> int:
 
     speedup = None if args.speedup == "free" else float(args.speedup)
     res = bench_serve(scenario.load(args.scenario), steps=args.steps, repeats=args.repeats, clients=args.clients,
-                      policy=args.policy, speedup=speedup, seed=args.seed, progress=not args.json)
+                      policy=args.policy, speedup=speedup, seed=args.seed, processes=args.processes,
+                      progress=not args.json)
     if args.json:
         print(json.dumps(res))
     else:
@@ -175,6 +176,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="frames per client at this multiple of real time (default 1: a frame every step length "
                          "of wall time), or free: as fast as replies come (saturates the server)")
     bv.add_argument("--seed", type=seed, default=0, help="spreads the clients' start times")
+    bv.add_argument("--processes", type=int_at_least(0), default=0, help="the server's --processes (default 0)")
     bv.add_argument("--json", action="store_true")
     bv.set_defaults(func=cmd_bench_serve)
     br = bench_sub.add_parser("rules", help="labels + LTL monitors per simulation step")

@@ -44,7 +44,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     sc = scenario.load(args.scenario)
     config = ServerConfig(host=args.host, port=args.port, token=_token(args), idle_timeout=args.idle_timeout,
                           max_frame_bytes=args.max_frame_bytes, max_sessions=args.max_sessions,
-                          workers=args.workers)
+                          workers=args.workers, processes=args.processes)
     policy = args.policy if args.policy in ("rule", "keep") else Path(args.policy)
     server = DecisionServer(sc, policy, config)
     if not _loopback(args.host) and config.token is None:
@@ -83,5 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="longest line read [bytes]; longer ones get an error (default 1048576)")
     p.add_argument("--max-sessions", type=int_at_least(1), default=64, dest="max_sessions",
                    help="concurrent sessions (default 64)")
-    p.add_argument("--workers", type=int_at_least(1), default=8, help="threads that run the sessions' frames")
+    p.add_argument("--workers", type=int_at_least(1), default=8,
+                   help="threads that run the sessions' frames (per worker process with --processes)")
+    p.add_argument("--processes", type=int_at_least(0), default=0,
+                   help="spread the sessions over this many worker processes, to use several cores (default 0: "
+                        "threads of the server process)")
     p.set_defaults(func=cmd_serve)

@@ -61,6 +61,10 @@ class Hello(msgspec.Struct, tag="hello", tag_field="type", forbid_unknown_fields
     protocol: int
     token: Token | None = None
     client: Annotated[str, msgspec.Meta(max_length=256)] = ""
+    #: False (default): each ego's driver integrates its own vehicle model from the pose it sent (as in SUMO runs,
+    #: which apply that pose exactly); True: the pose the client reports replaces the model's state every step (a
+    #: real vehicle, which does not end exactly where it was sent)
+    closed_loop: bool = False
 
 
 class VehicleIn(msgspec.Struct, forbid_unknown_fields=True):

@@ -168,8 +168,9 @@ class Session:
     """One client's run of the scenario: world view, ego drivers, policy, rule book. `step` takes one validated
     frame and returns the control reply; a `FrameError` leaves everything as it was."""
 
-    def __init__(self, scenario: Scenario, make_policy: Callable[[], Any]) -> None:
+    def __init__(self, scenario: Scenario, make_policy: Callable[[], Any], closed_loop: bool = False) -> None:
         self.scenario = scenario
+        self.closed_loop = closed_loop  # the reported ego pose replaces the driver's model state each step
         self.world = FrameWorld(scenario)
         self.drivers = {v.id: PlannerDriver() for v in scenario.egos}
         self.policy = make_policy()
@@ -192,6 +193,13 @@ class Session:
         for vid in departed:
             if vid in self.drivers:
                 self.drivers[vid].attach(world, vid)  # type: ignore[arg-type]
+        if self.closed_loop:
+            for vid, drv in self.drivers.items():
+                st = world.states[vid]
+                if st.present and vid not in departed and drv.world is not None:
+                    back = drv.params.rear_axle_to_centre_dist  # the model's state is the rear axle
+                    drv.state = np.array([st.x - back * math.cos(st.psi), st.y - back * math.sin(st.psi), st.psi,
+                                          st.speed])
         verdicts = self.book.step(world)
         out = []
         for vid, drv in self.drivers.items():
@@ -275,7 +283,7 @@ class Connection:
         token = srv.config.token
         if token is not None and not hmac.compare_digest((msg.token or "").encode(), token.encode()):
             return encode(Error("$.token", "missing or wrong token", fatal=True)), True
-        self.session = Session(srv.scenario, srv.make_policy)
+        self.session = Session(srv.scenario, srv.make_policy, closed_loop=msg.closed_loop)
         sc = srv.scenario
         return encode(Welcome(
             protocol=PROTOCOL_VERSION, scenario=sc.name, net=str(sc.net), step_length=sc.step_length, seed=sc.seed,

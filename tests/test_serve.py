@@ -482,8 +482,19 @@ def test_cli_serve_starts_reports_its_port_and_rejects_bad_arguments(tmp_path):
         client = ServeClient("127.0.0.1", int(m.group(1)), token="abc")
         assert client.welcome.scenario == "oval_train" and client.welcome.policy == "rule"
         assert client.close() is not None
+        taken = subprocess.run(cmd[:-1] + [m.group(1)], capture_output=True, text=True, env=env, cwd=tmp_path,
+                               timeout=120)
+        assert taken.returncode == 2 and "cannot listen there" in taken.stderr  # the port is in use
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGTERM)  # a service manager's stop: a clean exit
+        assert proc.wait(timeout=30) == 0
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # (a background job
+    # of a shell ignores SIGINT and its children inherit that: give the server the default, as in a terminal)
+    try:
+        assert "serving oval_train" in proc.stdout.readline()
+    finally:
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
         assert proc.wait(timeout=30) == 130
 
 

@@ -17,6 +17,7 @@ import asyncio
 import hmac
 import logging
 import math
+import signal
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -502,14 +503,20 @@ class DecisionServer:
             self._dispatch = None
 
     def run(self, ready: Callable[[tuple[str, int]], None] | None = None) -> None:
-        """Serve until interrupted (KeyboardInterrupt propagates after the sockets are closed)."""
+        """Serve until SIGTERM (returns) or Ctrl-C (KeyboardInterrupt propagates), closing the sockets and worker
+        processes either way."""
 
         async def main() -> None:
+            stop = asyncio.Event()
+            try:
+                asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass  # (no signal handlers on this platform or outside the main thread: Ctrl-C only)
             addr = await self.start()
             if ready is not None:
                 ready(addr)
             try:
-                await asyncio.Event().wait()
+                await stop.wait()
             finally:
                 await self.close()
 

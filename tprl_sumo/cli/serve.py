@@ -53,13 +53,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     def ready(addr: tuple[str, int]) -> None:
         print(f"serving {sc.name} on {addr[0]}:{addr[1]} (policy {server.policy_name}, step "
-              f"{sc.step_length:g} s, protocol 1; Ctrl-C stops)", flush=True)
+              f"{sc.step_length:g} s, protocol 1; Ctrl-C or SIGTERM stops)", flush=True)
 
     try:
         server.run(ready)
     except OSError as exc:
         raise UserError(f"--host {args.host} --port {args.port}: cannot listen there ({exc.strerror or exc})") \
             from None
+    print("tprl serve: stopped (SIGTERM)", file=sys.stderr)
     return 0
 
 

@@ -125,18 +125,23 @@ class Probing:
 
 
 # ----------------------------------------------------------------------------------------------- parity
-@pytest.mark.parametrize("name", ["oval_train", "crossroad_test"])
-def test_served_rule_policy_reproduces_the_in_process_run(tmp_path, name):
+@pytest.mark.parametrize("name, steps, expected", [
+    ("oval_train", STEPS, [("ego", "command_accepted", "left")]),
+    ("crossroad_test", STEPS, [("ego", "command_accepted", "left")]),
+    # two egos, the second departing at 16 s: both driven by one session
+    ("oval_two_egos", 1300, [("ego_0", "command_accepted", "left"), ("ego_0", "command_accepted", "right")]),
+])
+def test_served_rule_policy_reproduces_the_in_process_run(tmp_path, name, steps, expected):
     sc = scenario.load(name)
-    ref, ref_commands = in_process(sc, RulePolicy, STEPS)
+    ref, ref_commands = in_process(sc, RulePolicy, steps)
     client = doc_client(tmp_path)
     with ServerThread(sc, "rule") as srv:
-        got = client.drive(srv.address[1], name, STEPS)
+        got = client.drive(srv.address[1], name, steps)
     assert_same_positions(ref, got)
     assert served_commands(got) == ref_commands
-    assert [c[2:] for c in ref_commands] == [("command_accepted", "left")]  # one accepted lane change in the run
-    executing = [e["plan"] is not None for _, _, egos in got for e in egos]
-    assert any(executing)
+    assert [c[1:] for c in ref_commands] == expected  # the lane changes of the run
+    assert any(e["plan"] is not None for _, _, egos in got for e in egos)
+    assert {e["id"] for _, _, egos in got for e in egos} == {v.id for v in sc.egos}
 
 
 def test_served_refusals_reproduce_the_in_process_run(tmp_path):

@@ -272,7 +272,9 @@ def test_error_replies_name_the_field_and_change_nothing(oval_server):
         (b'{"type":"step","time":TIME,"vehicles":[{"id":"target","x":1,"y":1,"speed":1,"colour":"red"}]}',
          "$.vehicles[0].colour"),
         (b'{"type":"step","time":TIME,"vehicles":[{"id":"nobody","x":1,"y":1,"speed":1}]}', "$.vehicles[0].id"),
-        (b'{"type":"step","time":TIME,"vehicles":[{"id":"target","x":900,"y":900,"speed":1}]}', "$.vehicles[0]"),
+        (b'{"type":"step","time":TIME,"vehicles":[{"id":"target","x":900,"y":900,"speed":0.2}]}', "$.vehicles[0]"),
+        (b'{"type":"step","time":TIME,"vehicles":[{"id":"target","x":1,"y":1,"speed":50}]}', "$.vehicles[0].speed"),
+        (b'{"type":"step","time":TIME,"vehicles":[{"id":"target","x":1,"y":1,"speed":-1}]}', "$.vehicles[0].speed"),
         (b'{"type":"step","time":TIME,"vehicles":{"id":"target"}}', "$.vehicles"),
         (b'{"type":"teleport"}', "$.type"),
         (b'{"type":"hello","protocol":1}', "$.type"),  # a second hello
@@ -293,8 +295,12 @@ def test_error_replies_name_the_field_and_change_nothing(oval_server):
         ref, _ = _step(clean, clean_frames.frame())
         clean_frames.took(ref)
         assert encode(ref) == encode(reply)  # the bad lines changed nothing
-    # a duplicated id, a time that does not follow, a driven ego without heading
+    # a duplicated id, a time that does not follow, a driven ego without heading, a jump along the route
     bad = frames.frame()
+    tx, ty, _ = frames.geom["target"].frame.pose_at(2.0 + 0.278 * bad.time + 3.0, 0.0)
+    jump = Step(time=bad.time, vehicles=[VehicleIn("target", tx, ty, 0.278), bad.vehicles[1]])
+    reply = _step(conn, jump)[0]
+    assert reply.field == "$.vehicles[0]" and "moved 3.0" in reply.message, reply
     dup = Step(time=bad.time, vehicles=[bad.vehicles[0], bad.vehicles[0]])
     assert _step(conn, dup)[0].field == "$.vehicles[1].id"
     assert _step(conn, Step(time=bad.time + 0.04, vehicles=bad.vehicles))[0].field == "$.time"

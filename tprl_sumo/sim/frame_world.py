@@ -26,6 +26,9 @@ __all__ = ["FrameWorld", "Reading", "FrameError", "MAX_ROUTE_OFFSET_LANES"]
 MAX_ROUTE_OFFSET_LANES = 10.0
 #: [s] a frame's time must be the previous frame's plus one step length, within this
 TIME_TOLERANCE = 1e-6
+#: a reported speed above max(SPEED_FACTOR x the vehicle's desired speed, desired + SPEED_MARGIN [m/s]) is refused
+SPEED_FACTOR = 10.0
+SPEED_MARGIN = 10.0
 
 
 class FrameError(ValueError):
@@ -120,6 +123,18 @@ class FrameWorld:
             if vid in self.controlled and st.present and r.psi is None:
                 raise FrameError(f"{at}.psi", f"required for {vid!r}: the server drives it (send the pose it "
                                               f"applied, front bumper x, y, heading psi [rad], speed)")
+            v_ref = st.spec.desired_speed
+            v_max = max(SPEED_FACTOR * v_ref, v_ref + SPEED_MARGIN)
+            if not -0.1 * v_ref <= r.speed <= v_max:
+                raise FrameError(f"{at}.speed", f"{r.speed!r} m/s is implausible for {vid!r} (desired speed "
+                                                f"{v_ref:g} m/s; expected -{0.1 * v_ref:.3g} to {v_max:.3g} m/s)")
+            if st.present:
+                fx, fy = st.front_xy
+                reach = v_max * dt + st.geometry.lane_width
+                jump = ((r.x - fx) ** 2 + (r.y - fy) ** 2) ** 0.5
+                if not jump <= reach:
+                    raise FrameError(f"{at}", f"{vid!r} moved {jump:.3f} m in one step (at most {reach:.3f} m: "
+                                              f"its top plausible speed times the step plus a lane width)")
             c = self._tracks[vid]
             s_hint = st.s + c.h if st.present else None
             _, d = st.geometry.to_frenet(r.x, r.y, s_hint)

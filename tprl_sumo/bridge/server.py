@@ -459,7 +459,8 @@ def _worker_main(conn: Any, scenario: Scenario, policy: str | Path, config: Serv
 class DecisionServer:
     """Serves `scenario` with `policy` (`rule`, `keep` or a RUN directory) on `config.host:config.port`.
 
-    `run()` blocks (Ctrl-C stops it); `ServerThread` runs one in the background (tests, the benchmark).
+    `run()` blocks (Ctrl-C or SIGTERM stops it); `ServerThread` runs one in the background (tests, the
+    benchmark).
     """
 
     def __init__(self, scenario: Scenario, policy: PolicySpec = "rule", config: ServerConfig | None = None) -> None:
@@ -474,6 +475,7 @@ class DecisionServer:
         self.address: tuple[str, int] | None = None
         self._dispatch: _InThreads | _InProcesses | None = None
         self._server: asyncio.Server | None = None
+        self._writers: set[asyncio.StreamWriter] = set()  # open connections (closed by `close`)
 
     async def start(self) -> tuple[str, int]:
         """Listen; returns the (host, port) bound (worker processes, if any, are up by then)."""
@@ -494,8 +496,11 @@ class DecisionServer:
             await self.close()
 
     async def close(self) -> None:
+        """Stop listening, drop every open connection, stop the workers."""
         if self._server is not None:
             self._server.close()
+            for w in list(self._writers):
+                w.transport.abort()  # (Server.wait_closed waits for open connections on Python >= 3.12)
             await self._server.wait_closed()
             self._server = None
         if self._dispatch is not None:
@@ -524,6 +529,7 @@ class DecisionServer:
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         cfg = self.config
+        self._writers.add(writer)
         try:
             if self.sessions >= cfg.max_sessions:
                 await self._send(writer, encode(Error("$", f"server full ({cfg.max_sessions} sessions); try again "
@@ -539,6 +545,7 @@ class DecisionServer:
         except (ConnectionError, OSError):
             pass  # the client went away
         finally:
+            self._writers.discard(writer)
             writer.close()
             try:
                 await writer.wait_closed()

@@ -44,7 +44,7 @@ from tprl_sumo.sim.observation import nearest_vehicles, paper_observation
 from tprl_sumo.sim.world import SumoDriver, World
 
 __all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size", "SCALED_SETTINGS",
-           "scaling_reference", "ego_sensing_range", "observation_scales"]
+           "scaling_reference", "ego_sensing_range", "observation_si", "observation_scales"]
 
 OBSERVATIONS = ("paper", "extended")
 
@@ -92,6 +92,17 @@ def ego_sensing_range(config: EnvConfig, spec: VehicleSpec, lane_width: float) -
     """An ego's sensing range [m]: `config.sensing_range` (a model-car value) scaled to the vehicle `spec` in
     lanes `lane_width` [m] wide (tprl_sumo.scaling, `EnvConfig.SCALING`)."""
     return Scale.of(spec.length, lane_width, spec.desired_speed).apply("travel", config.sensing_range)
+
+
+def observation_si(world: Any, vid: str, config: EnvConfig, sensing_range: float) -> np.ndarray:
+    """The unscaled observation of ego `vid` in `world` (a World or the decision server's FrameWorld) [SI units;
+    see tprl_sumo.sim.observation]; `sensing_range` [m] from `ego_sensing_range`."""
+    near = nearest_vehicles(world, vid, sensing_range)
+    vec = list(paper_observation(world, vid, sensing_range, near=near).astype(np.float64))
+    if config.observation == "extended":
+        for k in range(config.k_nearest):
+            vec += list(near[k]) if k < len(near) else [sensing_range, 0.0, 0.0]
+    return np.asarray(vec, dtype=np.float64)
 
 
 def observation_scales(config: EnvConfig, spec: VehicleSpec, lane_width: float) -> np.ndarray:
@@ -329,16 +340,8 @@ class TPRLParallelEnv(ParallelEnv):
 
     def observe_si(self, a: str) -> np.ndarray:
         """The unscaled observation of agent `a` (SI units; see tprl_sumo.sim.observation)."""
-        world = self._world
-        assert world is not None
-        cfg = self.config
-        r = self.sensing_range(a)
-        near = nearest_vehicles(world, a, r)
-        vec = list(paper_observation(world, a, r, near=near).astype(np.float64))
-        if cfg.observation == "extended":
-            for k in range(cfg.k_nearest):
-                vec += list(near[k]) if k < len(near) else [r, 0.0, 0.0]
-        return np.asarray(vec, dtype=np.float64)
+        assert self._world is not None
+        return observation_si(self._world, a, self.config, self.sensing_range(a))
 
     def _info(self, a: str, result) -> dict[str, Any]:
         """Numeric infos only (TorchRL's PettingZooWrapper turns them into tensors); the same keys every step.

@@ -112,7 +112,7 @@ class LearnedPolicy:
             else scenario.decision_period
         self.name = ctl.name
         self._start: int | None = None  # frame index of the first decision
-        self._sensing: dict[str, float] = {}
+        self._sensing: dict[str, tuple[float, np.ndarray]] = {}  # per ego: (sensing range [m], divisors)
 
     @staticmethod
     def load(path: str | Path, scenario: Scenario) -> Any:

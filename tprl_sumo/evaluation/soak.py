@@ -202,7 +202,9 @@ def _incomplete(result: dict[str, Any]) -> bool:
     """An episode that ran without error but whose egos did not drive all their laps before `max_time` (not
     unsafe: a stuck or slow ego is a finding of its own, listed apart)."""
     expected = result.get("laps_expected", result.get("ego_laps"))
-    return not result.get("error") and bool(expected) and int(result.get("laps_completed") or 0) < int(expected)
+    if result.get("error") or not expected:
+        return False
+    return int(result.get("laps_completed") or 0) < int(expected)
 
 
 def _die_with(parent: int | None) -> None:

@@ -466,8 +466,10 @@ def test_ctrl_c_leaves_a_resumable_run(tmp_path, workers):
     assert main(["train", "--out", str(full), *args]) == 0  # the uninterrupted reference, in this process
     out = tmp_path / "run"
     # like Ctrl-C in a terminal: SIGINT to the whole process group (trainer and env workers)
+    # (a shell's background job ignores SIGINT and its children inherit that, so a suite started with `&` would
+    # see a trainer that Ctrl-C cannot stop: give it the default disposition, as in a terminal)
     proc = subprocess.Popen(_cli("--out", str(out), *args), cwd=REPO, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while not ((out / "metrics.csv").exists() and len(rows(out)) >= 1):
         assert proc.poll() is None, proc.stderr.read()

@@ -206,6 +206,16 @@ def test_a_trial_killed_while_its_parameters_were_drawn_is_failed_not_requeued(t
     nxt = resumed.ask()
     assert nxt.number == 2 and "requeued_from" not in nxt.user_attrs and set(nxt.params) == set(space)
     assert nxt.params == plain.ask().params
+    # a queued trial (re-queued after an interruption) killed the same way keeps its parameters: queued again
+    resumed._requeue(nxt, "interrupted", "test")
+    whole = dict(nxt.params)
+    again = resumed.study.ask()  # takes the queued trial; as a kill left it: one of its two parameters written
+    again.suggest_float("ppo.clip", 0.1, 0.3)
+    third = study("cut")
+    assert third.recover() == {again.number: "interrupted"}
+    assert third.study.trials[again.number].user_attrs["unproposed"] is False
+    back = third.ask()
+    assert back.params == whole and back.user_attrs["requeued_from"] == nxt.number
 
 
 def test_a_write_that_finds_the_database_locked_is_tried_again(tmp_path):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -120,16 +121,19 @@ def _summary(ms: list[float]) -> dict[str, Any]:
 
 def _start_server(scenario: Scenario, policy: str, processes: int) -> tuple[subprocess.Popen, tuple[str, int]]:
     arg = str(scenario.path) if scenario.path else scenario.name
+    err = tempfile.TemporaryFile(mode="w+")  # (a pipe nobody reads would block the server once it is full)
     proc = subprocess.Popen([sys.executable, "-m", "tprl_sumo.cli", "serve", "--scenario", arg, "--policy", policy,
                              "--port", "0", "--processes", str(processes)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=err, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
     m = re.search(r" on ([\d.]+):(\d+) ", line)
     if not m:
         proc.kill()
-        err = proc.stderr.read() if proc.stderr else ""
-        raise UserError(f"tprl serve did not start: {line.strip()} {err.strip()}")
+        proc.wait()
+        err.seek(0)
+        raise UserError(f"tprl serve did not start: {line.strip()} {err.read().strip()}")
+    err.close()  # (the child keeps its own descriptor)
     return proc, (m.group(1), int(m.group(2)))
 
 

@@ -42,9 +42,14 @@ class ServeClient:
         self.sock = socket.create_connection((host, port), timeout=timeout)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.file = self.sock.makefile("rb")
-        reply = self.request(Hello(protocol=PROTOCOL_VERSION, token=token, client=name))
-        if not isinstance(reply, Welcome):
-            raise RuntimeError(f"expected a welcome, got {reply!r}")
+        try:
+            reply = self.request(Hello(protocol=PROTOCOL_VERSION, token=token, client=name))
+            if not isinstance(reply, Welcome):
+                raise RuntimeError(f"expected a welcome, got {reply!r}")
+        except BaseException:  # refused (full, token, protocol) or gone: do not leak the socket
+            self.file.close()
+            self.sock.close()
+            raise
         self.welcome = reply
 
     def send_raw(self, line: bytes) -> Any:

@@ -396,12 +396,22 @@ def _check_out(out: Path, source: Path, force: bool) -> None:
         if p.is_dir():
             raise UserError(f"--out: {p} is a directory")
     parent = out.parent if str(out.parent) else Path(".")
+    existing = parent
+    while not existing.exists() and existing != existing.parent:  # (created only when the export is written)
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"--out: cannot create the directory {parent}: {existing} is not a directory")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"--out: the directory {existing} is not writable")
+
+
+def _make_parent(out: Path) -> None:
+    """Create `--out`'s directory, once the export has passed its checks (a failed export leaves nothing)."""
+    parent = out.parent if str(out.parent) else Path(".")
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--out: cannot create the directory {parent} ({exc.strerror or exc})") from None
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"--out: the directory {parent} is not writable")
 
 
 def export_policy(source: str | Path, fmt: str, out: str | Path, *, ego: str | None = None,
@@ -433,6 +443,7 @@ def export_policy(source: str | Path, fmt: str, out: str | Path, *, ego: str | N
     meta = _sidecar(policy, sc, scenario_file, scaling, fmt, int(opset), out)
     side = sidecar_path(out)
     old = out.read_bytes() if out.is_file() else None  # (--force) put back if the sidecar cannot be written
+    _make_parent(out)
     try:
         atomic_write_bytes(out, data)
         try:

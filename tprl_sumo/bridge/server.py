@@ -256,6 +256,15 @@ class Connection:
 
     def handle(self, line: bytes) -> tuple[bytes, bool]:
         try:
+            return self._handle(line)
+        except Exception as exc:  # a bug of ours anywhere (hello, bye, encoding): end this session, not the server
+            log.exception("session failed")
+            self.session = None
+            return encode(Error("$", f"internal error, session closed: {type(exc).__name__}: {exc}", fatal=True)), \
+                True
+
+    def _handle(self, line: bytes) -> tuple[bytes, bool]:
+        try:
             msg = decode_client(line)
         except ProtocolError as exc:
             return encode(Error(exc.field, exc.message)), False
@@ -327,6 +336,7 @@ class _Worker:
         self.sessions = 0
         self.pending: dict[int, asyncio.Future] = {}
         self.send_lock = threading.Lock()
+        self.dead = False  # its pipe broke: it gets no new session
 
 
 class _InProcesses:
@@ -360,11 +370,19 @@ class _InProcesses:
             threading.Thread(target=self._read, args=(w,), name="tprl-serve-pipe", daemon=True).start()
 
     def open(self) -> tuple[_Worker, int]:
-        w = min(self.workers, key=lambda w: w.sessions)
-        w.sessions += 1
+        """A new session on the least loaded live worker (raises ConnectionError when none is left)."""
+        live = [w for w in self.workers if not w.dead]
+        if not live:
+            raise ConnectionError("every worker process of the server is gone")
+        w = min(live, key=lambda w: w.sessions)
         self._next += 1
-        with w.send_lock:
-            w.conn.send(("open", self._next))
+        try:
+            with w.send_lock:
+                w.conn.send(("open", self._next))
+        except (OSError, ValueError) as exc:
+            w.dead = True
+            raise ConnectionError(f"a worker process of the server is gone: {exc}") from exc
+        w.sessions += 1
         return w, self._next
 
     async def handle(self, handle: tuple[_Worker, int], line: bytes) -> tuple[bytes, bool]:
@@ -393,6 +411,7 @@ class _InProcesses:
             try:
                 _, sid, reply, close = w.conn.recv()
             except (EOFError, OSError):
+                w.dead = True  # no new session goes to it
                 break
             fut = w.pending.pop(sid, None)
             if fut is not None:
@@ -436,8 +455,11 @@ def _worker_main(conn: Any, scenario: Scenario, policy: str | Path, config: Serv
 
     def run(sid: int, line: bytes) -> None:
         c = sessions.get(sid)
-        reply, close = c.handle(line) if c is not None else (
-            encode(Error("$", "internal error: no such session", fatal=True)), True)
+        try:
+            reply, close = c.handle(line) if c is not None else (
+                encode(Error("$", "internal error: no such session", fatal=True)), True)
+        except Exception as exc:  # (Connection.handle answers its own errors; this is the last resort)
+            reply, close = encode(Error("$", f"internal error: {type(exc).__name__}: {exc}", fatal=True)), True
         with lock:
             conn.send(("reply", sid, reply, close))
 
@@ -483,8 +505,13 @@ class DecisionServer:
         """Listen; returns the (host, port) bound (worker processes, if any, are up by then)."""
         loop = asyncio.get_running_loop()
         self._dispatch = _InProcesses(self, loop) if self.config.processes else _InThreads(self)
-        self._server = await asyncio.start_server(self._client, self.config.host, self.config.port,
-                                                  limit=self.config.max_frame_bytes)
+        try:
+            self._server = await asyncio.start_server(self._client, self.config.host, self.config.port,
+                                                      limit=self.config.max_frame_bytes)
+        except BaseException:  # (a taken port): the worker processes must not outlive the failed start
+            self._dispatch.shutdown()
+            self._dispatch = None
+            raise
         sock = self._server.sockets[0].getsockname()
         self.address = (str(sock[0]), int(sock[1]))
         return self.address
@@ -563,7 +590,11 @@ class DecisionServer:
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         dispatch = self._dispatch
         assert dispatch is not None
-        handle: Any = dispatch.open()
+        try:
+            handle: Any = dispatch.open()
+        except ConnectionError as exc:  # no live worker process left: say so before closing
+            await self._send(writer, encode(Error("$", f"internal error: {exc}", fatal=True)))
+            return
         try:
             await self._lines(reader, writer, dispatch, handle)
         finally:

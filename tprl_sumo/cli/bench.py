@@ -90,6 +90,7 @@ def cmd_bench_export(args: argparse.Namespace) -> int:
     from tprl_sumo.bench.export import bench_export
 
     emit(bench_export(args.policy, batch=args.batch, calls=args.calls, repeats=args.repeats), args.json)
+    return 0
 
 
 def _speedup(text: str) -> str:

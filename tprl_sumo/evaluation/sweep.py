@@ -348,11 +348,18 @@ class _Study:
                       reason=f"{self.spec['metric']} is empty in every one of the last epochs")
             _retrying(self.study.tell, number, None, TrialState.FAIL)
         elif rc is None and set(t.params) != set(self.dists):
-            # killed while Optuna wrote its parameters: it never ran and was never a whole proposal, so it is
-            # not re-queued and does not count as one (the next ask proposes what it would have)
-            self._set(number, outcome="interrupted", unproposed=True,
+            # killed while Optuna wrote its parameters: it never ran. A fresh proposal was never whole: it is not
+            # re-queued and does not count as one (the next ask proposes what it would have). A queued trial
+            # (re-queued or a retry) keeps its queued parameters: queued again with its attributes.
+            frozen = _retrying(self.storage.get_trial, _trial_id(self.storage, number))
+            fixed: dict[str, Any] | None = frozen.system_attrs.get("fixed_params")
+            queued = fixed is not None and bool(_REQUEUE_ATTRS & set(t.user_attrs))
+            self._set(number, outcome="interrupted", unproposed=not queued,
                       reason="the sweep stopped while this trial's parameters were being drawn; it never ran")
             _retrying(self.study.tell, number, None, TrialState.FAIL)
+            if queued:
+                attrs = {k: t.user_attrs[k] for k in ("requeued_from", "retry_of") if k in t.user_attrs}
+                _retrying(self.study.enqueue_trial, dict(fixed or {}), attrs)
             state = "interrupted"
         elif rc is None or rc == 130 or state == "abandoned":
             self._requeue(t, "interrupted", "the sweep stopped while it ran")

@@ -16,6 +16,8 @@ from collections.abc import Iterator
 
 import pytest
 
+from tprl_sumo.child_process import stop_process
+
 
 @pytest.fixture(scope="session")
 def x_display() -> Iterator[str]:
@@ -48,12 +50,7 @@ def x_display() -> Iterator[str]:
     try:
         yield f":{number.decode().strip()}"
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
 
 
 @pytest.fixture(autouse=True)

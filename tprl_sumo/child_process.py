@@ -18,7 +18,7 @@ from typing import Any
 
 from tprl_sumo.errors import exit_status
 
-__all__ = ["ChildJob", "start_child"]
+__all__ = ["ChildJob", "start_child", "stop_process"]
 
 
 class ChildJob:
@@ -66,3 +66,15 @@ def _child_main(call: Callable[[], Any], log: str) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     sys.exit(code)
+
+
+def stop_process(proc: Any, timeout: float = 10.0) -> None:
+    """SIGTERM a `subprocess.Popen`, then SIGKILL it if it has not ended within `timeout` [s]; reaped either way."""
+    import subprocess
+
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

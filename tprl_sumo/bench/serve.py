@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from tprl_sumo.bridge.client import ServeClient
 from tprl_sumo.bridge.protocol import VehicleIn
+from tprl_sumo.child_process import stop_process
 from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import Outcome, Refusal
 from tprl_sumo.planning.driver import PlannerDriver
@@ -180,11 +181,7 @@ def bench_serve(scenario: Scenario, steps: int = 900, repeats: int = 10, clients
             rows.append({"clients": n, "plan": _summary(plan_ms), "other": _summary(other_ms),
                          "steps_per_s": round((len(plan_ms) + len(other_ms)) / wall, 1)})
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)
     return {"scenario": scenario.name, "policy": policy, "steps": len(frames), "repeats": repeats,
             "speedup": speedup, "frame_period_ms": None if period is None else round(period * 1e3, 3),
             "server_processes": processes,

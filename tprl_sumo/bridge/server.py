@@ -48,7 +48,7 @@ from tprl_sumo.bridge.protocol import (
     decode_client,
     encode,
 )
-from tprl_sumo.envs.core import EnvConfig, ego_sensing_range, observation_scales, observation_si, observation_size
+from tprl_sumo.envs.core import EnvConfig, observation_scales, observation_si, observation_size
 from tprl_sumo.envs.variants import sim_steps_per_env_step
 from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import Command, Outcome
@@ -112,7 +112,7 @@ class LearnedPolicy:
             else scenario.decision_period
         self.name = ctl.name
         self._start: int | None = None  # frame index of the first decision
-        self._sensing: dict[str, tuple[float, np.ndarray]] = {}  # per ego: (sensing range [m], divisors)
+        self._scales: dict[str, np.ndarray] = {}  # per ego: observation_scales
 
     @staticmethod
     def load(path: str | Path, scenario: Scenario) -> Any:
@@ -129,12 +129,10 @@ class LearnedPolicy:
         if (world.step_count - self._start) % self.every:
             return None
         st = world.states[vid]
-        hit = self._sensing.get(vid)
-        if hit is None:  # (sensing range [m], divisors) of this ego, as the env computes them
-            w = st.geometry.lane_width
-            hit = self._sensing[vid] = (ego_sensing_range(self.config, st.spec, w),
-                                        observation_scales(self.config, st.spec, w))
-        obs = (observation_si(world, vid, self.config, hit[0]) / hit[1]).astype(np.float32)
+        scales = self._scales.get(vid)
+        if scales is None:  # this ego's divisors, as the env computes them (the first: its sensing range [m])
+            scales = self._scales[vid] = observation_scales(self.config, st.spec, st.geometry.lane_width)
+        obs = (observation_si(world, vid, self.config, float(scales[0])) / scales).astype(np.float32)
         return int(self.policy.act(obs))
 
 
@@ -319,7 +317,7 @@ class _InThreads:
         return await asyncio.get_running_loop().run_in_executor(self.pool, conn.handle, line)
 
     def release(self, conn: Connection) -> None:
-        pass
+        """Nothing to free: the session lives in its Connection, which the connection's task drops."""
 
     def shutdown(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)

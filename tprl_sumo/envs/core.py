@@ -142,7 +142,6 @@ class TPRLParallelEnv(ParallelEnv):
         self.last_reason: dict[str, str] = {}
         self.commands_this_step: dict[str, tuple] = {}
         self._si_cache: dict[str, tuple[int, np.ndarray]] = {}
-        self._sensing: dict[str, float] = {}  # per agent [m], scaled to its vehicle (sensing_range)
         self._obs_scales: dict[str, np.ndarray] = {}  # per agent: observation_scales of its vehicle
         self.agents: list[str] = []
         self.period = scenario.decision_period
@@ -191,7 +190,6 @@ class TPRLParallelEnv(ParallelEnv):
             for vid in self.possible_agents:
                 self._world.drivers[vid] = self._make_driver(vid)
         self._drivers = dict(self._world.drivers)  # type: ignore[arg-type]
-        self._sensing = {}
         self._obs_scales = {}
         self._world.reset(sumo_seed)
         self._book = RuleBook.from_scenario(sc, robustness=self.config.rule_robustness)
@@ -314,11 +312,7 @@ class TPRLParallelEnv(ParallelEnv):
     def sensing_range(self, a: str) -> float:
         """Agent `a`'s sensing range [m]: `EnvConfig.sensing_range` scaled to its vehicle (tprl_sumo.scaling), so
         the scaled observation means the same at 20 m/s as on the 0.556 m/s model car."""
-        hit = self._sensing.get(a)
-        if hit is None:
-            st = self._world.states[a]  # type: ignore[union-attr]
-            hit = self._sensing[a] = ego_sensing_range(self.config, st.spec, st.geometry.lane_width)
-        return hit
+        return float(self._scales(a)[0])  # (r_s's divisor)
 
     def _scales(self, a: str) -> np.ndarray:
         hit = self._obs_scales.get(a)

@@ -16,8 +16,14 @@ from dataclasses import dataclass
 
 from tprl_sumo.geometry import sumo_angle
 from tprl_sumo.scenario import Scenario
-from tprl_sumo.sim.route import route_geometry
-from tprl_sumo.sim.world import Track, VehicleState, advance_route, place_driven, place_overridden
+from tprl_sumo.sim.world import (
+    VehicleState,
+    advance_route,
+    place_driven,
+    place_overridden,
+    sumo_lane_hint,
+    vehicle_states,
+)
 
 __all__ = ["FrameWorld", "Reading", "FrameError", "MAX_ROUTE_OFFSET_LANES"]
 
@@ -68,11 +74,7 @@ class FrameWorld:
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
-        self.states: dict[str, VehicleState] = {
-            v.id: VehicleState(id=v.id, spec=v, geometry=route_geometry(str(scenario.net_file), v.route, v.loop))
-            for v in scenario.vehicles
-        }
-        self._tracks = {vid: Track(st) for vid, st in self.states.items()}
+        self.states, self._tracks = vehicle_states(scenario)
         self._ego_ids = [v.id for v in scenario.egos]
         self.controlled: set[str] = set()  # vehicles the server drives (their pose comes from us)
         self._time: float | None = None
@@ -182,11 +184,7 @@ class FrameWorld:
         lane index, x, y [m] moved onto that lane's range, SUMO angle [deg], the position of the lane's edge in
         the vehicle's route (one lap), which a loop's route window starts at); the search radius is
         `match_range(vid)`."""
-        st = self.states[vid]
-        c = self._tracks[vid]
-        s_front, d_front = c.project(x, y, st.s + c.h)
-        lane = c.sumo_lane_at(x, y, s_front, d_front)
-        mx, my = lane.inside(x, y)
+        lane, mx, my = sumo_lane_hint(self.states[vid], self._tracks[vid], x, y)
         return lane.edge_id, lane.index, mx, my, sumo_angle(psi), lane.route_pos
 
     def match_range(self, vid: str) -> float:

@@ -21,7 +21,8 @@ from tprl_sumo.sim.route import RouteGeometry, SumoLane, route_geometry
 from tprl_sumo.sim.session import ROUTE_WINDOW, TRACI_ERRORS, SumoSession
 
 __all__ = ["World", "VehicleState", "EgoDriver", "SumoDriver", "BumperPose", "CollisionEvent", "boxes_overlap",
-           "Track", "place_overridden", "place_driven", "advance_route", "MOVE_EXACT_HINTED"]
+           "Track", "place_overridden", "place_driven", "advance_route", "sumo_lane_hint", "vehicle_states",
+           "MOVE_EXACT_HINTED"]
 
 #: moveToXY keepRoute: keep the exact position (bit 2) and match freely (no bit 1), so SUMO takes the lane our
 #: edge + lane hint names. Route matching (bit 1) only looks at the junction lanes of lane 0's connection and,
@@ -195,6 +196,22 @@ def place_driven(st: VehicleState, c: Track, fx: float, fy: float, s_front_hint:
     return (c.wrap(s_front - h) if c.closed else s_front - h), d
 
 
+def sumo_lane_hint(st: VehicleState, c: Track, fx: float, fy: float) -> tuple[SumoLane, float, float]:
+    """The SUMO lane an overridden vehicle with its front bumper at (fx, fy) [m] is placed on, and the point
+    moved onto that lane's range [m] (what moveToXY gets; see `World.step`)."""
+    s_front, d_front = c.project(fx, fy, st.s + c.h)
+    lane = c.sumo_lane_at(fx, fy, s_front, d_front)
+    x, y = lane.inside(fx, fy)
+    return lane, x, y
+
+
+def vehicle_states(sc: Scenario) -> tuple[dict[str, VehicleState], dict[str, Track]]:
+    """A fresh VehicleState and its Track per vehicle of `sc` (before departure)."""
+    states = {v.id: VehicleState(id=v.id, spec=v, geometry=route_geometry(str(sc.net_file), v.route, v.loop))
+              for v in sc.vehicles}
+    return states, {vid: Track(st) for vid, st in states.items()}
+
+
 def advance_route(st: VehicleState, c: Track, s: float, d: float, first: bool) -> None:
     """The vehicle's new route coordinates (s, d) [m]: progress since departure, lane, laps (plain floats: the
     same arithmetic as FrenetFrame.signed_gap and RouteGeometry.lane_index, inlined)."""
@@ -260,12 +277,7 @@ class World:
             self.session.reload(seed)
         else:
             self.session.start(seed)
-        sc = self.scenario
-        self.states = {
-            v.id: VehicleState(id=v.id, spec=v, geometry=route_geometry(str(sc.net_file), v.route, v.loop))
-            for v in sc.vehicles
-        }
-        self._tracks = {vid: Track(st) for vid, st in self.states.items()}
+        self.states, self._tracks = vehicle_states(self.scenario)
         self.collisions = []
         self.unconfirmed = []
         self.teleports = 0
@@ -321,9 +333,8 @@ class World:
                 # SUMO then gets the point moved onto the lane's range (by less than a centimetre on the nets
                 # here, for a step or two); our own state keeps the pose.
                 c = self._tracks[vid]
-                s_front, d_front = c.project(pose.x, pose.y, st.s + c.h)
-                lane = self._hinted[vid] = c.sumo_lane_at(pose.x, pose.y, s_front, d_front)
-                x, y = lane.inside(pose.x, pose.y)
+                lane, x, y = sumo_lane_hint(st, c, pose.x, pose.y)
+                self._hinted[vid] = lane
                 tv.moveToXY(vid, lane.edge_id, lane.index, x, y, sumo_angle(pose.psi), MOVE_EXACT_HINTED,
                             c.match_range)
                 tv.setPreviousSpeed(vid, max(pose.speed, 0.0))

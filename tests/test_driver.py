@@ -223,3 +223,22 @@ def test_emergency_brake_predicts_crossing_traffic() -> None:
     assert "predicted overlap with x" in eb.overlap_threat(ego, soon, r, r, times, 0.5, 2.0, "x")
     assert eb.overlap_threat(ego, late, r, r, times, 0.5, 2.0, "x") == ""
     assert eb.overlap_threat(ego, parallel, r, r, times, 0.5, 2.0, "x") == ""
+
+
+@pytest.mark.slow
+def test_a_target_waiting_at_the_crossing_does_not_stop_the_ego_for_good() -> None:
+    """Crossroad soak (seed 0) episode 141: the target waits at the figure-8 crossing for the ego to pass. The
+    driver took the target's lateral offset in the target's own route frame (0: centred in its lane) for one in
+    the ego's, saw it 'in its lane' 0.24 m ahead and braked (gap -0.23 m); both stood still for the rest of the
+    hour. In the ego's frame the target is 0.97 m to the side: the ego goes on and completes its lap."""
+    from tprl_sumo.randomize import draw_episode
+
+    sc, _ = draw_episode(scenario.load(CROSS), 0, 141)
+    drivers = {v.id: PlannerDriver(policy=RulePolicy()) for v in sc.egos}
+    with World(sc, drivers) as world:
+        world.reset(sc.seed)
+        _run_until(world, 125.0)  # the stop came at 114 s, at s = 51.95 m
+        ego = world.states["ego"]
+        assert ego.speed > 0.1 and ego.s > 53.0, (ego.s, ego.speed, drivers["ego"].brake.reason)
+        assert not world.collisions
+        assert all("to target" not in e.detail for e in drivers["ego"].events if e.kind == "emergency_brake")

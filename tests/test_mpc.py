@@ -39,7 +39,8 @@ Reference = Callable[[float, np.ndarray], np.ndarray]
 
 def closed_loop(tracker: MPCTracker, reference: Reference, x0: np.ndarray, duration: float,
                 path: FrenetFrame | None = None, prev_steer: float = 0.0) -> dict[str, np.ndarray]:
-    """Exact simulation at 0.02 s, MPC every control period, heading wrapped as SUMO would hand it over."""
+    """Exact simulation at 0.02 s, MPC every control period, heading wrapped as SUMO would hand it over; the
+    car is the tracker's (`tracker.params`)."""
     every = int(round(tracker.config.period / SIM_DT))
     x = np.array(x0, dtype=float)
     steer, accel = prev_steer, 0.0
@@ -54,7 +55,7 @@ def closed_loop(tracker: MPCTracker, reference: Reference, x0: np.ndarray, durat
             applied.append((accel, steer))
             statuses.append(sol.status)
             pred_v.append(sol.states[:, 3].min())
-        x = step(x, accel, steer, SIM_DT, P)
+        x = step(x, accel, steer, SIM_DT, tracker.params)
         xs.append(x.copy())
         if path is not None:
             lat.append(path.project(x[0], x[1], extend=True)[1])
@@ -391,6 +392,59 @@ def test_reset_forgets_previous_plan() -> None:
     assert sol.ok and sol.steer < 0.0
 
 
+
+# ---------------------------------------------------------------- where on the map, at what scale
+
+FULL = VehicleParams(length=4.5, width=1.8, wheelbase=2.7, rear_overhang=0.9, max_steer=0.6, max_steer_rate=0.6,
+                     max_accel=2.6, max_decel=4.5, emergency_decel=9.0, max_speed=42.5)
+
+
+def full_scale_config() -> MPCConfig:
+    """The MPC settings of a 4.5 m car at 28 m/s in 3.5 m lanes (`DriverConfig.for_vehicle`'s scaling)."""
+    from tprl_sumo.scaling import Scale, scaled
+
+    return scaled(MPCConfig(), Scale.of(4.5, 3.5, 28.0))
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (350.0, -100.0), (20000.0, 15000.0)])
+def test_solution_does_not_depend_on_where_the_map_puts_the_car(offset: tuple[float, float]) -> None:
+    """The same manoeuvre anywhere on the map gets the same inputs (the QP is posed relative to the car:
+    in world coordinates OSQP's relative tolerance grew with the distance from the map's origin)."""
+    def run(dx: float, dy: float) -> np.ndarray:
+        path = FrenetFrame(mpc_bench.arc_path((dx, dy), 0.3, [(60.0, 0.0), (200.0, 1 / 150.0)], ds=0.5))
+        tracker = MPCTracker(FULL, full_scale_config())
+        speeds = np.linspace(28.0, 23.0, H + 1)
+        return closed_loop(tracker, lambda t, x: reference_from_path(
+            path, path.project(x[0], x[1], extend=True)[0], speeds, DT, H), np.array([dx, dy, 0.3, 28.0]), 2.0)["u"]
+
+    # equal to OSQP's tolerance (in world coordinates the inputs differed by up to 2.4 m/s^2)
+    np.testing.assert_allclose(run(*offset), run(0.0, 0.0), rtol=0, atol=2e-3)
+
+
+def test_full_scale_car_follows_a_planned_slow_down_in_a_curve() -> None:
+    """A 4.5 m car at 28 m/s tracks a lane change that slows to 23 m/s in a 150 m curve 360 m from the map's
+    origin (soak highway_ring episode 56: the warm-started solve stopped at the tolerance with the car still at
+    28 m/s, 18 m ahead of the plan, and it left the road)."""
+    cfg = full_scale_config()
+    lane = FrenetFrame(mpc_bench.arc_path((330.0, -75.0), 1.0, [(20.0, 0.0), (300.0, 1 / 150.0)], ds=0.5))
+    t = np.arange(0.0, 6.01, 0.02)
+    v = np.maximum(28.0 - 4.2 * t, 23.0)  # the episode's plan: 28 -> 23 m/s in 1.2 s
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * 0.02)])
+    u = np.clip(t / 5.0, 0.0, 1.0)
+    d = 3.5 * (1.0 - u**3 * (10.0 - 15.0 * u + 6.0 * u * u))  # a quintic from the left lane to this one
+    traj = np.column_stack([lane.xy(s, d), lane.heading(s), v])
+    traj[:, 2] = np.unwrap(traj[:, 2] + np.arctan2(np.gradient(d), np.gradient(s)))
+    tracker = MPCTracker(FULL, cfg)
+    run = closed_loop(tracker, lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H), traj[0], 6.0)
+    ends = traj[1:len(run["x"]) + 1]
+    ex, ey = run["x"][:, 0] - ends[:, 0], run["x"][:, 1] - ends[:, 1]
+    c, sn = np.cos(ends[:, 2]), np.sin(ends[:, 2])
+    lon, lat = np.abs(ex * c + ey * sn), np.abs(ey * c - ex * sn)
+    # (the controller: lateral <= 6 mm, along the plan <= 0.16 m while braking near the car's limit)
+    assert lat.max() < 0.05 and lon.max() < 0.35, f"errors up to {lat.max():.3f} m across, {lon.max():.3f} m along"
+    assert abs(run["x"][-1, 3] - 23.0) < 0.1
+
+
 # ---------------------------------------------------------------- the QP handed to OSQP (fast assembly)
 
 def _reference_linearise(xs: np.ndarray, us: np.ndarray, dt: float, wb: float) -> tuple[np.ndarray, np.ndarray]:
@@ -429,14 +483,17 @@ def reference_qp(tracker: MPCTracker, plan: tuple[np.ndarray, np.ndarray] | None
                  reference: np.ndarray, prev_steer: float) -> dict[str, np.ndarray | None]:
     """The QP of one solve built from scratch: dense P (upper triangle) and A placed block by block per stage
     (no index maps, no fixed pattern), q, l, u and the warm start, with the formulas of the module docstring
-    written out as plain numpy (each number by the same operations as before the fast assembly).
-    ``plan`` = the tracker's previous ``(states, inputs)`` before the call."""
+    written out as plain numpy (each number by the same operations as before the fast assembly), positions
+    relative to the state's. ``plan`` = the tracker's previous ``(states, inputs)`` before the call."""
     cfg, prm, h, dt = tracker.config, tracker.params, tracker.config.horizon, tracker.config.dt
     two_pi = 2.0 * math.pi
     x0 = np.array(state, dtype=float)
     x0[3] = max(x0[3], 0.0)
     prev = min(max(float(prev_steer), -prm.max_steer), prm.max_steer)
     ref = np.array(reference, dtype=float)
+    origin = x0[:2].copy()  # positions relative to the state's
+    x0[:2] = 0.0
+    ref[:, :2] -= origin
     psi = ref[:, 2].copy()  # unwrapped onto the state's branch
     dpsi = np.diff(psi)
     ref[:, 2] = np.cumsum(np.concatenate([[psi[0] + two_pi * round((x0[2] - psi[0]) / two_pi)],
@@ -463,6 +520,7 @@ def reference_qp(tracker: MPCTracker, plan: tuple[np.ndarray, np.ndarray] | None
         turns = round((x0[2] - xs[0, 2]) / two_pi)
         if turns:
             xs[:, 2] += two_pi * turns
+        xs[:, :2] -= origin
         gap = xs[0] - x0
         if math.hypot(gap[0], gap[1]) > cfg.max_nominal_dev[0] or abs(gap[2]) > cfg.max_nominal_dev[1]:
             xs = us = None

@@ -294,7 +294,7 @@ class PlannerDriver:
             if len(seg):
                 d_lo, d_hi = min(d_lo, float(seg.min())), max(d_hi, float(seg.max()))
         p = self.params
-        neigh = [(o.id, r_s, o.d, o.speed, o.spec.length, o.spec.width) for o, r_s, _ in others]  # Neighbour rows
+        neigh = [(o.id, r_s, d, o.speed, o.spec.length, o.spec.width) for o, r_s, d in others]  # Neighbour rows
         reason = (self.brake.threat_rows(st.speed, p.emergency_decel, p.length, p.width, d_lo, d_hi, neigh, self.dt)
                   or self._crossing_threat(now, s_rear))
         was = self.brake.active
@@ -388,22 +388,24 @@ class PlannerDriver:
         return self._times
 
     def _others(self) -> list[tuple]:
-        """(state, r_s, r_d) of the other present vehicles within sensing range on the ego's road."""
+        """(state, r_s, d) of the other present vehicles within sensing range on the ego's road: d [m] is the
+        other's lateral position in the ego's route frame (not `state.d`, which is in the other's own route
+        frame: a vehicle on a crossing road has d ~ 0 in its own lane wherever it is across the ego's)."""
         assert self.world is not None
         me = self.world.states[self.vid]
         out = []
         for o in self.world.others(self.vid):
             rel = relative_to(me, o)
             if rel is not None and abs(rel[0]) <= self.config.sensing_range:
-                out.append((o, rel[0], rel[1]))
+                out.append((o, rel[0], me.d + rel[1]))
         return out
 
     def _alongside(self, others: list[tuple], lane: int) -> bool:
         """A vehicle in `lane` overlapping the ego longitudinally (with a margin): no lane change possible."""
         lo, hi = self.geometry.lane_bounds(lane)
-        for o, r_s, _ in others:
+        for o, r_s, d in others:
             half_w = 0.5 * o.spec.width
-            if o.d + half_w < lo or o.d - half_w > hi:
+            if d + half_w < lo or d - half_w > hi:
                 continue
             if abs(r_s) < 0.5 * (self.params.length + o.spec.length) + self.config.alongside_margin:
                 return True
@@ -414,16 +416,16 @@ class PlannerDriver:
         assert self.world is not None
         me_s = self.world.states[self.vid].s
         return [
-            predict_along_frame(self.frame, me_s + r_s, o.d, o.speed, now, cfg.prediction_horizon, cfg.prediction_dt,
+            predict_along_frame(self.frame, me_s + r_s, d, o.speed, now, cfg.prediction_horizon, cfg.prediction_dt,
                                 o.spec.length, o.spec.width, o.id)
-            for o, r_s, _ in others
+            for o, r_s, d in others
         ]
 
     def _leader(self, others: list[tuple], lane: int):
         lo, hi = self.geometry.lane_bounds(lane)
         best = None
-        for o, r_s, _ in others:
-            if r_s <= 0 or not (lo - 0.5 * o.spec.width < o.d < hi + 0.5 * o.spec.width):
+        for o, r_s, d in others:
+            if r_s <= 0 or not (lo - 0.5 * o.spec.width < d < hi + 0.5 * o.spec.width):
                 continue
             if best is None or r_s < best[1]:
                 best = (o, r_s)

@@ -531,11 +531,12 @@ class MPCTracker:
             xs[:, 2] += _TWO_PI * turns
         return xs, us, z
 
-    def _assemble(self, x0: FloatArray, ref: FloatArray, prev: float) -> FloatArray | None:
+    def _assemble(self, x0: FloatArray, ref: FloatArray, prev: float, origin: FloatArray) -> FloatArray | None:
         """Write the QP of one solve into the fixed-pattern data ``_q``, ``_l``, ``_u``, ``_Px``, ``_Ax``.
 
         ``x0`` (speed already >= 0), ``ref`` (a private copy: its headings are unwrapped in place) and
-        ``prev`` (clamped) as :meth:`solve` prepared them. Returns OSQP's warm start (``None``: none).
+        ``prev`` (clamped) as :meth:`solve` prepared them, positions relative to ``origin`` [m] (the state's
+        position in the world). Returns OSQP's warm start (``None``: none).
         """
         cfg, prm, h = self.config, self.params, self._h
         # heading continuity: unwrap the reference, then put it on the state's branch
@@ -545,6 +546,7 @@ class MPCTracker:
         # nominal trajectory for the linearisation
         shifted = self._shifted_previous(x0[2]) if cfg.warm_start else None
         if shifted is not None:
+            shifted[0][:, :2] -= origin  # the previous solution is kept in world coordinates
             dev_p, dev_psi = cfg.max_nominal_dev
             gap = shifted[0][0] - x0
             if math.hypot(gap[0], gap[1]) > dev_p or abs(gap[2]) > dev_psi:
@@ -623,7 +625,14 @@ class MPCTracker:
         if not math.isfinite(float(x0.sum()) + float(ref.sum())):  # any nan/inf makes the sum non-finite
             return self._fallback(x0, prev, "non-finite state or reference", t_start)
         x0[3] = max(x0[3], 0.0)
-        z_warm = self._assemble(x0, ref, prev)
+        # The QP is posed relative to the vehicle: OSQP's relative tolerance scales with the cost's linear term,
+        # which in world coordinates grows with the distance from the map's origin (and with it the error the
+        # solver accepts: at full scale, metres along the reference).
+        origin = x0[:2].copy()
+        x_rel = x0.copy()
+        x_rel[:2] = 0.0
+        ref[:, :2] -= origin
+        z_warm = self._assemble(x_rel, ref, prev, origin)
 
         ext = self._ext
         if ext is not None:  # what OSQP.update / warm_start / solve(raise_error=False) hand to the extension
@@ -661,6 +670,7 @@ class MPCTracker:
         # exact speed limit while the first input is held (v = v0 + a T is linear: a plain bound on a)
         hold = min(cfg.period, cfg.dt)
         inputs[0, 0] = min(inputs[0, 0], max(-prm.max_decel, (prm.max_speed - x0[3]) / hold))
+        states[:, :2] += origin
         states[0] = x0
         np.maximum(states[:, 3], 0.0, out=states[:, 3])  # v >= 0 holds to OSQP's tolerance; make it exact
         self._prev = (states, inputs)

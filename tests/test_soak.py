@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -211,6 +212,10 @@ def test_soak_resumes_and_refuses_other_arguments(tmp_path: Path, capsys) -> Non
         assert key in res["totals"] and (key == "rule_compliance_min" or all(key in e for e in res["episodes"]))
     assert res["totals"]["laps_completed"] == 2
     assert not (out / "episodes" / "00000").exists()  # safe episodes keep only their result
+    table = subprocess.run([sys.executable, str(ROOT / "tools" / "soak_table.py"), str(out)], capture_output=True,
+                           text=True, check=True).stdout.splitlines()  # the docs' table row of this soak
+    assert len(table) == 3 and table[2].startswith("| `oval_train` | 2 of 2 | 2 | ")
+    assert table[0].count("|") == table[1].count("|") == table[2].count("|")
     stamp = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
     capsys.readouterr()
     # the same command again: nothing re-run

@@ -98,6 +98,68 @@ def test_child_process_exit_status_and_log(tmp_path):
     assert "RuntimeError: boom" in log.read_text()
 
 
+def _gone(pid: int) -> bool:
+    """Process `pid` has ended (a zombie counts: the kernel has stopped it, only its reaping is left)."""
+    try:
+        return "State:\tZ" in Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return True
+
+
+def _poll(done, timeout: float) -> bool:
+    """`done()` within `timeout` [s], polling."""
+    import time
+
+    t0 = time.monotonic()
+    while not done() and time.monotonic() - t0 < timeout:
+        time.sleep(0.1)
+    return done()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_child_ends_with_its_sigkilled_parent(tmp_path):
+    """A driver SIGKILLed while its `start_child` child sleeps: the child must not go on (a sweep or reproduce
+    resume would run its job again beside it, into the same files)."""
+    import os
+    import signal
+
+    log = tmp_path / "child.log"
+    script = ("import sys, time\nfrom tprl_sumo.child_process import start_child\n"
+              "job = start_child(time.sleep, 600, log=sys.argv[1])\nprint(job.process.pid, flush=True)\njob.wait()")
+    driver = subprocess.Popen([sys.executable, "-c", script, str(log)], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(driver.stdout.readline())  # type: ignore[union-attr]
+    except BaseException:
+        driver.kill()
+        driver.wait()
+        raise
+
+    def logging() -> bool:  # its stdout is the log once `_child_main` is past the prctl
+        try:
+            return os.readlink(f"/proc/{child}/fd/1") == str(log)
+        except OSError:
+            return False
+
+    try:
+        assert _poll(logging, 120), "the child did not start"
+    finally:
+        driver.kill()
+        driver.wait()
+        driver.stdout.close()  # type: ignore[union-attr]
+    try:
+        assert _poll(lambda: _gone(child), 10), "the child outlived its SIGKILLed parent"
+    finally:
+        if not _gone(child):
+            os.kill(child, signal.SIGKILL)
+
+
+def test_a_child_whose_parent_already_ended_ends_at_once():
+    """The parent died before the child's prctl (the child was reparented): it ends rather than run on."""
+    res = subprocess.run([sys.executable, "-c", "from tprl_sumo.child_process import die_with_parent\n"
+                          "die_with_parent(-1)\nprint('ran on')"], capture_output=True, text=True, timeout=120)
+    assert (res.returncode, res.stdout) == ((1, "") if sys.platform.startswith("linux") else (0, "ran on\n"))
+
+
 def test_architecture_doc_names_every_module():
     """docs/architecture.md has one line per module: a new module without its line fails here."""
     root = Path(tprl_sumo.__file__).resolve().parent

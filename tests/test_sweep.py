@@ -353,11 +353,22 @@ def _trial_states(study: Path) -> list[tuple[int, str]]:
         return []  # the schema is being created, or a writer holds the lock: try again
 
 
+def _group_alive(pgid: int) -> list[int]:
+    """The processes of process group `pgid` that have not ended (zombies excluded), from /proc."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()  # after "pid (comm)": state, ppid, pgrp, ...
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                alive.append(int(stat.parent.name))
+    return alive
+
+
 @pytest.mark.slow
 def test_a_killed_sweep_resumes_keeping_its_finished_trials(tmp_path):
-    """SIGKILL the sweep (and its trial process) once a trial is complete and a later one runs; the same command
-    keeps the complete one, fails the running one as interrupted, retrains its parameters as a new trial and
-    reaches N = 3."""
+    """SIGKILL the sweep's driver alone once a trial is complete and a later one runs: its trial process ends
+    with it (Linux; it would otherwise train on beside the resume); the same command keeps the complete one,
+    fails the running one as interrupted, retrains its parameters as a new trial and reaches N = 3."""
     study = tmp_path / "study"
     args = _sweep(study, 3)
     err = tmp_path / "driver.err"
@@ -381,8 +392,17 @@ def test_a_killed_sweep_resumes_keeping_its_finished_trials(tmp_path):
                             f"{driver.poll()}, stderr {err.read_text()[-3000:]!r}, logs {logs}")
             time.sleep(0.2)
     finally:
-        os.killpg(driver.pid, signal.SIGKILL)
+        driver.kill()  # the driver only (a `kill -9 PID`): its trial process must end by itself
         driver.wait()
+    try:
+        if sys.platform.startswith("linux"):
+            t0 = time.monotonic()
+            while _group_alive(driver.pid) and time.monotonic() - t0 < 10:
+                time.sleep(0.1)
+            assert not _group_alive(driver.pid), "the trial process outlived its SIGKILLed sweep"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(driver.pid, signal.SIGKILL)  # whatever is left
     study_before = _study(study)
     kept_before = {t.number: t for t in study_before.trials if t.state == TrialState.COMPLETE}
     metrics_before = {n: StudyDir(study).trial(n).metrics.stat().st_mtime_ns for n in kept_before}

@@ -4,7 +4,8 @@ PPO and Double DQN x {no-skip, period-skip, tprl, tprl-mean} x seeds, trained on
 the crossroad, plus the rule-based and keep-lane references, then `tprl report`. Every job is a library call
 (`agents.training`, `evaluation.evaluate`) in its own child process (one SUMO per process) with its log in
 OUT/logs/. Re-running the same command continues: finished jobs are skipped, interrupted trainings resume
-from their last checkpoint.
+from their last checkpoint. A job's process ends with the driver, also a SIGKILLed one (on Linux,
+`child_process.start_child`), so a resume never runs a job beside its orphan.
 
 OUT/runs/<algo>_<variant>_s<seed>/   training run directories
 OUT/evals/<algo>_<variant>_s<seed>/  evaluations with greedy commands (argmax)

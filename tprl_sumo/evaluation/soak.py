@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import sys
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
@@ -207,27 +205,11 @@ def _incomplete(result: dict[str, Any]) -> bool:
     return int(result.get("laps_completed") or 0) < int(expected)
 
 
-def _die_with(parent: int | None) -> None:
-    """End this process when `parent` (the process that started it) ends, on Linux: a soak driver killed with
-    SIGKILL must not leave workers running episodes that its resume would run a second time, at the same
-    moment, into the same files. (On Ray, Ray ends a dead driver's tasks and their children itself.)"""
-    if parent is None or not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    import signal
-
-    PR_SET_PDEATHSIG = 1
-    libc = ctypes.CDLL(None, use_errno=True)
-    if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
-        return  # not fatal: the worker only loses this protection
-    if os.getppid() != parent:  # it ended before the prctl
-        os._exit(1)
-
-
-def _worker(cfg: dict[str, Any], out: str, indices: list[int], parent: int | None = None) -> None:
-    """A worker process: run its share of the episodes (module level: spawned children pickle it); with
-    `parent`, it ends when that process does."""
-    _die_with(parent)
+def _worker(cfg: dict[str, Any], out: str, indices: list[int]) -> None:
+    """A worker process: run its share of the episodes (module level: spawned children pickle it). Started by
+    `child_process.start_child`, it ends with the driver, even a SIGKILLed one: a resume must not run its
+    episodes a second time at the same moment into the same files. (On Ray, Ray ends a dead driver's tasks and
+    with them their children.)"""
     config = SoakConfig(**cfg)
     for k in indices:
         run_soak_episode(config, out, k)
@@ -307,7 +289,7 @@ def _run_chunk(cfg: dict[str, Any], out: str, indices: list[int], log: str, on_r
         path.parent.mkdir(parents=True, exist_ok=True)
         with path.open("a") as fh:
             fh.write(f"ray node {ray.get_runtime_context().get_node_id()}\n")
-    return run_logged(_worker, path, cfg=cfg, out=out, indices=indices, parent=os.getpid())
+    return run_logged(_worker, path, cfg=cfg, out=out, indices=indices)
 
 
 def _chunks(pending: list[int], slots: int, on_ray: bool) -> list[tuple[str, list[int]]]:

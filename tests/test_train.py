@@ -273,6 +273,25 @@ def test_egos_in_two_groups_are_refused_before_the_run_dir(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_a_ray_address_with_no_cluster_is_refused_before_anything_is_written(tmp_path, capsys):
+    """A closed local port as --ray: train, reproduce and sweep exit 2 naming --ray after one refused TCP
+    connection (ray.init would retry there for minutes), their directories as they were."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        addr = f"127.0.0.1:{s.getsockname()[1]}"  # closed once the block ends: nothing listens there
+    empty = tmp_path / "rep"
+    empty.mkdir()
+    for argv, out in ((["train", "--collectors", "2", "--out", str(tmp_path / "run"), *TINY], tmp_path / "run"),
+                      (["reproduce", "--budget", "tiny", "--out", str(tmp_path / "new")], tmp_path / "new"),
+                      (["reproduce", "--budget", "tiny", "--out", str(empty)], empty),
+                      (["sweep", "--study", str(tmp_path / "study"), "--trials", "1"], tmp_path / "study")):
+        assert main([*argv, "--ray", addr]) == 2, argv
+        assert f"--ray: no Ray cluster at {addr} (a TCP connection to {addr} failed" in capsys.readouterr().err
+        assert (list(out.iterdir()) == [] if out == empty else not out.exists()), argv
+
+
 def test_a_failed_start_leaves_no_run_dir_and_no_open_simulation(tmp_path, monkeypatch):
     import tprl_sumo.agents.ppo as ppo
 

@@ -43,8 +43,8 @@ from tprl_sumo.atomic import atomic_write_text
 from tprl_sumo.errors import UserError
 from tprl_sumo.layout import RunDir
 
-__all__ = ["RolloutWorker", "RolloutWorkers", "RolloutWorkerLost", "connect_ray", "build_collector", "collector_nodes",
-           "ray_result", "LOCAL_NODE", "RESTART_TIMEOUT_S"]
+__all__ = ["RolloutWorker", "RolloutWorkers", "RolloutWorkerLost", "check_ray_address", "connect_ray",
+           "build_collector", "collector_nodes", "ray_result", "LOCAL_NODE", "RESTART_TIMEOUT_S", "RAY_PROBE_TIMEOUT_S"]
 
 LOCAL_NODE = "local"
 
@@ -218,14 +218,53 @@ def ray_result(ref: Any, timeout: float | None = None) -> Any:
                           f"(the cluster needs one CPU per collector)") from exc
 
 
+#: [s] how long `check_ray_address` waits for a TCP connection to the cluster's HOST:PORT
+RAY_PROBE_TIMEOUT_S = 10.0
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    """(host, port) of a `--ray` address that names one: HOST:PORT, [IPv6]:PORT, ray://HOST:PORT, or 'auto' with
+    RAY_ADDRESS set (what Ray then joins); None for 'local', a bare 'auto' (Ray finds its own cluster) and what
+    does not parse (Ray's own error names it)."""
+    if address == "auto":
+        address = os.environ.get("RAY_ADDRESS") or "auto"
+    if address in ("auto", "local"):
+        return None
+    host, sep, port = address.split("://", 1)[-1].rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return None
+    return host, int(port)
+
+
+def check_ray_address(address: str) -> None:
+    """Refuse (`UserError` naming --ray) an address where nothing accepts a TCP connection within
+    `RAY_PROBE_TIMEOUT_S`. `ray.init` would retry its GCS connection there for minutes (20 attempts of up to
+    40 s each in Ray 2.x; more than 200 s measured for a closed port) and has no option to shorten that. Cheap
+    (no Ray import): callers run it before they write anything, `connect_ray` again before `ray.init`."""
+    import socket
+
+    target = _host_port(address)
+    if target is None:
+        return
+    try:
+        socket.create_connection(target, timeout=RAY_PROBE_TIMEOUT_S).close()
+    except OSError as exc:
+        raise UserError(f"--ray: no Ray cluster at {address} (a TCP connection to {target[0]}:{target[1]} failed "
+                        f"within {RAY_PROBE_TIMEOUT_S:.0f} s: {exc}); start one there (ray start --head), or use "
+                        f"--ray local for one on this machine") from exc
+
+
 def connect_ray(address: str) -> None:
-    """Join the Ray cluster at `address` ('auto': the running one; 'local': start one here; HOST:PORT)."""
+    """Join the Ray cluster at `address` ('auto': the running one; 'local': start one here; HOST:PORT); an
+    address with nothing listening fails within `RAY_PROBE_TIMEOUT_S` (`check_ray_address`)."""
     try:
         import ray
     except ImportError as exc:
         raise UserError("--ray: Ray is not installed; pip install 'tprl-sumo[ray]' (or pip install ray)") from exc
     if ray.is_initialized():
         return
+    check_ray_address(address)
     try:
         if address == "local":
             ray.init(include_dashboard=False, log_to_driver=False)

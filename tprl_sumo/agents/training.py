@@ -32,6 +32,10 @@ def train(config: TrainConfig, out: str | Path, resume: bool = False,
     Returns a summary: run dir, epochs done, last metrics row, best return, policy path, stopped_early."""
     config.validate()
     load_trainable_scenario(config)  # before the run dir is created: a bad scenario leaves nothing behind
+    if config.run.ray:
+        from tprl_sumo.agents.rollout_workers import check_ray_address
+
+        check_ray_address(config.run.ray)  # so does a cluster that is not there
     existed = Path(out).exists()
     run, ckpt = open_run_dir(out, config, resume)
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its per-buffer INFO lines would drown the bar

@@ -178,6 +178,10 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
             was = ", ".join(f"{k}={prev.get(k, prev.get('spec', {}).get(k))!r}" for k in diff)
             raise UserError(f"--out {out}: holds a reproduction with other settings ({', '.join(diff)}; it has "
                             f"{was}); resume it with the same options or choose another directory")
+    if ray_address is not None:
+        from tprl_sumo.agents.rollout_workers import check_ray_address
+
+        check_ray_address(ray_address)  # a cluster that is not there leaves DIR as it was
     (out / "logs").mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(spec, indent=1))
     jobs = plan_jobs(budget, out, algos, variants)

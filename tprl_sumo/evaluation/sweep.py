@@ -492,6 +492,10 @@ def sweep(base: TrainConfig, study_dir: str | Path, trials: int, *, space: dict[
     }
     d = StudyDir(Path(study_dir))
     resumed = _compare(d, spec)
+    if ray_address is not None:
+        from tprl_sumo.agents.rollout_workers import check_ray_address
+
+        check_ray_address(ray_address)  # a cluster that is not there leaves DIR as it was
     d.root.mkdir(parents=True, exist_ok=True)
     with _locked(d):
         if not resumed:

@@ -267,7 +267,11 @@ def test_reproduce_on_ray_is_resumable_after_the_driver_is_killed(ray_cluster, t
 def test_bench_scale_reports_throughput_and_efficiency():
     from tprl_sumo.bench.scale import bench_scale
 
-    res = bench_scale(max_collectors=2, steps_per_worker=300, batches=1)
+    res = bench_scale(max_collectors=2, steps_per_worker=300, rounds=3)
     assert [r["collectors"] for r in res["rows"]] == [1, 2]
     assert res["rows"][0]["efficiency"] == 1.0 and all(r["sim_steps_per_s"] > 0 for r in res["rows"])
     assert res["rows"][1]["nodes"] == "local"
+    two = res["rows"][1]
+    assert len(two["efficiency_rounds"]) == len(two["sim_steps_per_s_rounds"]) == 3
+    assert res["efficiency_at_max"] == two["efficiency"] == sorted(two["efficiency_rounds"])[1]  # the median
+    assert res["efficiency_at_max_rounds"] == two["efficiency_rounds"]

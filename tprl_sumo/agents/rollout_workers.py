@@ -333,7 +333,14 @@ class RolloutWorkers:
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         while True:
-            yield self._collect()
+            yield self._collect(self.k)
+
+    def collect_with(self, k: int) -> TensorDictBase:
+        """One batch from the first `k` workers alone, [k, T] (the others idle): `tprl bench scale` times 1..K
+        workers on one pool, so that no pool starts between its measurements."""
+        if not 1 <= k <= self.k:
+            raise ValueError(f"k must be in 1..{self.k} (got {k})")
+        return self._collect(k)
 
     # ----------------------------------------------------------------------------------------- internals
     def _start(self, i: int) -> Any:
@@ -361,14 +368,15 @@ class RolloutWorkers:
         reset = worker_seed(base, i, 0, "env") if b == 0 else None
         return reset, worker_seed(base, i, b, "act")
 
-    def _collect(self) -> TensorDictBase:
+    def _collect(self, k: int) -> TensorDictBase:
+        """A batch of the first k workers (all K in training)."""
         b = self._batch_in_epoch
         state = self._weights()
-        results: list[Any] = [None] * self.k
-        for i in range(self.k):  # all workers collect at once
+        results: list[Any] = [None] * k
+        for i in range(k):  # all workers collect at once
             reset, rng = self._seeds(i, b)
             self.handles[i].submit("collect", state, self.frames, reset, rng)
-        for i in range(self.k):
+        for i in range(k):
             try:
                 results[i] = self.handles[i].result()
             except _WorkerDied as exc:

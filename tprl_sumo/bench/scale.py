@@ -3,8 +3,17 @@
 Weak scaling, as training uses the workers: each of k workers collects the same number of env steps per
 batch (no-skip on the oval by default, an action every simulation step), so an ideal pool of k workers
 collects k times the steps of one in the same time. efficiency(k) = throughput(k) / (k x throughput(1)).
-Each k gets a fresh pool; one warm-up batch (process start, SUMO start, imports) is not timed, then
-`batches` timed ones. Target (issue 14): efficiency >= 0.85 at k = the number of cores, on an idle machine.
+
+On a machine shared with other jobs the load drifts, so a throughput of one worker measured a minute before
+that of K says little about their ratio. Hence: one pool of K workers is started and warmed up first (one
+untimed batch of all K: process start, SUMO start, imports), and k workers are its first k (the others idle
+meanwhile; a pool per k would need K(K+1)/2 processes, more CPUs than a K-CPU Ray cluster has). Then `rounds`
+rounds each time `batches` batches of every k back to back, k = 1..K in even rounds and K..1 in odd ones (a
+steady drift then favours no k). A round's efficiency of k is its throughput(k) / (k x its throughput(1)); a
+row reports the median over the rounds of its throughput and of its efficiency, and `efficiency_at_max` is the
+median efficiency at K. Each batch starts from fresh resets seeded from (seed, round, batch), the same for every
+k, so every k does the same work per worker. Target (issue 14): efficiency >= 0.85 at k = the number of cores,
+on an idle machine.
 """
 
 from __future__ import annotations
@@ -14,14 +23,25 @@ import statistics
 import time
 from typing import Any
 
+from tprl_sumo.errors import UserError
+
 __all__ = ["bench_scale"]
 
 
+def _load() -> float | None:
+    """The 1-minute load average (None where the OS has none): how busy the machine was around the run."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return None
+
+
 def bench_scale(max_collectors: int | None = None, ray_address: str | None = None, scenario: str = "oval_train",
-                variant: str = "no-skip", steps_per_worker: int = 2000, batches: int = 2,
+                variant: str = "no-skip", steps_per_worker: int = 2000, batches: int = 1, rounds: int = 5,
                 seed: int = 0) -> dict[str, Any]:
-    """Throughput [sim steps/s] of k = 1..max_collectors rollout workers (default: the cores), and their
-    efficiency against k x the one-worker throughput, local processes or (with `ray_address`) Ray actors."""
+    """Throughput [sim steps/s] of k = 1..max_collectors rollout workers (default: the cores) and their
+    efficiency against k x the one-worker throughput of the same round, local processes or (with
+    `ray_address`) Ray actors; see the module docstring for the rounds."""
     from tprl_sumo.agents.config import TrainConfig
     from tprl_sumo.agents.env_handle import build_env
     from tprl_sumo.agents.ppo import acting_policy
@@ -29,39 +49,53 @@ def bench_scale(max_collectors: int | None = None, ray_address: str | None = Non
     from tprl_sumo.agents.seeding import epoch_seed
 
     kmax = max_collectors or os.cpu_count() or 1
-    rows = []
-    for k in range(1, kmax + 1):
-        cfg = TrainConfig().with_overrides({"env.scenario": scenario, "env.variant": variant, "run.seed": seed,
-                                            "run.collectors": k, "run.ray": ray_address or "",
-                                            "run.progress": False})
-        envh = build_env(cfg)
-        policy = acting_policy(envh, cfg)
-        frames = k * (steps_per_worker // envh.sim_per_env_step or 1)
-        pool = RolloutWorkers(cfg, envh, policy, frames, acting_policy, ray_address)
+    for name, value in (("--max-collectors", kmax), ("--steps", steps_per_worker), ("--batches", batches),
+                        ("--rounds", rounds)):
+        if value < 1:
+            raise UserError(f"{name}: must be >= 1 (got {value})")
+    load_start = _load()
+    cfg = TrainConfig().with_overrides({"env.scenario": scenario, "env.variant": variant, "run.seed": seed,
+                                        "run.collectors": kmax, "run.ray": ray_address or "", "run.progress": False})
+    envh = build_env(cfg)
+    ks = list(range(1, kmax + 1))
+    thr: dict[int, list[float]] = {k: [] for k in ks}  # per k, per round [sim steps/s]
+    walls: dict[int, list[float]] = {k: [] for k in ks}  # per k, every timed batch [s]
+    nodes: dict[int, str] = {}
+    try:
+        frames = kmax * (steps_per_worker // envh.sim_per_env_step or 1)  # env steps of a batch of all K
+        pool = RolloutWorkers(cfg, envh, acting_policy(envh, cfg), frames, acting_policy, ray_address)
         try:
-            it = iter(pool)
             pool.set_seed(epoch_seed(seed, 0))
             pool.reset()
-            next(it)  # warm-up
-            walls, sims = [], []
-            for b in range(batches):
-                pool.set_seed(epoch_seed(seed, b + 1))
-                pool.reset()
-                t0 = time.perf_counter()
-                data = next(it)
-                walls.append(time.perf_counter() - t0)
-                sims.append(float(data["next", "sim_steps"].sum()) if envh.group is None else
-                            float(data["next", envh.group, "info", "sim_steps"].amax(-2).sum()))
-            thr = sum(sims) / sum(walls)
-            rows.append({"collectors": k, "sim_steps_per_s": thr, "batch_s_median": statistics.median(walls),
-                         "nodes": pool.node_summary})
+            pool.collect_with(kmax)  # warm-up: every worker started, its SUMO and collector built
+            for r in range(rounds):
+                for k in ks if r % 2 == 0 else ks[::-1]:
+                    wall = sims = 0.0
+                    for b in range(batches):
+                        pool.set_seed(epoch_seed(seed, 1 + r * batches + b))
+                        pool.reset()
+                        t0 = time.perf_counter()
+                        data = pool.collect_with(k)
+                        walls[k].append(time.perf_counter() - t0)
+                        wall += walls[k][-1]
+                        sims += (float(data["next", "sim_steps"].sum()) if envh.group is None else
+                                 float(data["next", envh.group, "info", "sim_steps"].amax(-2).sum()))
+                    thr[k].append(sims / wall)
+                    nodes[k] = pool.node_summary
         finally:
             pool.shutdown()
-            envh.close()
-    one = rows[0]["sim_steps_per_s"]
-    for r in rows:
-        r["efficiency"] = r["sim_steps_per_s"] / (r["collectors"] * one)
+    finally:
+        envh.close()
+    rows = []
+    for k in ks:
+        eff = [t / (k * one) for t, one in zip(thr[k], thr[1])]
+        rows.append({"collectors": k, "sim_steps_per_s": statistics.median(thr[k]),
+                     "batch_s_median": statistics.median(walls[k]), "nodes": nodes[k],
+                     "efficiency": statistics.median(eff), "sim_steps_per_s_rounds": thr[k],
+                     "efficiency_rounds": eff})
+    at_max = rows[-1]["efficiency"]
     return {"scenario": scenario, "variant": variant, "steps_per_worker": steps_per_worker, "batches": batches,
-            "ray": ray_address, "cores": os.cpu_count(), "rows": rows,
-            "efficiency_at_max": rows[-1]["efficiency"], "target_efficiency": 0.85,
-            "meets_target": rows[-1]["efficiency"] >= 0.85}
+            "rounds": rounds, "ray": ray_address, "cores": os.cpu_count(), "rows": rows,
+            "efficiency_at_max": at_max, "efficiency_at_max_rounds": rows[-1]["efficiency_rounds"],
+            "target_efficiency": 0.85, "meets_target": at_max >= 0.85,
+            "load_average_1min": {"start": load_start, "end": _load()}}

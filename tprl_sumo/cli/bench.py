@@ -76,13 +76,14 @@ def cmd_bench_scale(args: argparse.Namespace) -> int:
     from tprl_sumo.bench.scale import bench_scale
 
     res = bench_scale(max_collectors=args.max_collectors, ray_address=args.ray, steps_per_worker=args.steps,
-                      batches=args.batches)
+                      batches=args.batches, rounds=args.rounds)
     if args.json:
         print(json.dumps(res))
     else:
         for r in res["rows"]:
             print(f"{r['collectors']} collector(s): {r['sim_steps_per_s']:.0f} sim steps/s, efficiency "
-                  f"{r['efficiency']:.2f} ({r['nodes']})")
+                  f"{r['efficiency']:.2f} (rounds: {', '.join(f'{e:.2f}' for e in r['efficiency_rounds'])}; "
+                  f"{r['nodes']})")
     return 0
 
 
@@ -172,12 +173,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     bx.add_argument("--repeats", type=int, default=5, help="timed rounds (the figures are their median)")
     bx.add_argument("--json", action="store_true")
     bx.set_defaults(func=cmd_bench_export)
-    bsc = bench_sub.add_parser("scale", help="collection throughput with 1..K rollout workers, local or on Ray")
-    bsc.add_argument("--max-collectors", type=int, default=None, dest="max_collectors",
+    bsc = bench_sub.add_parser("scale", help="collection throughput with 1..K rollout workers, local or on Ray",
+                               description="One pool of K workers, warmed up; then R rounds, each timing every "
+                                           "k = 1..K back to back (its first k workers). Efficiency per round = "
+                                           "throughput(k) / (k x throughput(1)) of that round; the figures are "
+                                           "the medians over the rounds.")
+    bsc.add_argument("--max-collectors", type=int_at_least(1), default=None, dest="max_collectors",
                      help="largest K (default: the number of cores)")
     bsc.add_argument("--ray", metavar="ADDRESS", default=None, help="Ray actors at auto | local | HOST:PORT")
-    bsc.add_argument("--steps", type=int, default=2000, help="simulation steps per worker per batch")
-    bsc.add_argument("--batches", type=int, default=2, help="timed batches per K")
+    bsc.add_argument("--steps", type=int_at_least(1), default=2000, help="simulation steps per worker per batch")
+    bsc.add_argument("--batches", type=int_at_least(1), default=1, help="timed batches per k per round")
+    bsc.add_argument("--rounds", type=int_at_least(1), default=5,
+                     help="rounds, each timing every k once (the figures are their medians)")
     bsc.add_argument("--json", action="store_true")
     bsc.set_defaults(func=cmd_bench_scale)
     bv = bench_sub.add_parser("serve", help="decision server round trip per control step, 1 and 8 clients on "

@@ -47,16 +47,17 @@ STEPS = 800  # 16 s: the rule policy's first lane change (accepted at 11.1 s on 
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def doc_client(tmp_path: Path):
-    """The client of docs/bridge.md as a module (its code block between the serve-client markers)."""
+def doc_client(tmp_path: Path, marker: str = "serve-client", max_lines: int = 75):
+    """A client of docs/bridge.md as a module: its code block between the `marker` markers (serve-client: the
+    SUMO client of the parity tests; serve-minimal-client: the standard-library one)."""
     text = (ROOT / "docs" / "bridge.md").read_text(encoding="utf-8")
-    m = re.search(r"<!-- serve-client -->\n```python\n(.*?)```\n<!-- /serve-client -->", text, re.S)
-    assert m, "docs/bridge.md lost its client example"
+    m = re.search(rf"<!-- {marker} -->\n```python\n(.*?)```\n<!-- /{marker} -->", text, re.S)
+    assert m, f"docs/bridge.md lost its client example ({marker})"
     code = m.group(1)
-    assert len(code.splitlines()) <= 75
-    path = tmp_path / "client.py"
+    assert len(code.splitlines()) <= max_lines
+    path = tmp_path / f"{marker}.py"
     path.write_text(code, encoding="utf-8")
-    spec = importlib.util.spec_from_file_location("serve_client_example", path)
+    spec = importlib.util.spec_from_file_location(marker.replace("-", "_"), path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -142,6 +143,25 @@ def test_served_rule_policy_reproduces_the_in_process_run(tmp_path, name, steps,
     assert [c[1:] for c in ref_commands] == expected  # the lane changes of the run
     assert any(e["plan"] is not None for _, _, egos in got for e in egos)
     assert {e["id"] for _, _, egos in got for e in egos} == {v.id for v in sc.egos}
+
+
+def test_the_minimal_client_of_the_doc_drives_an_overtake(tmp_path, capsys):
+    """docs/bridge.md's standard-library client (its own straight-road simulator) against a server in this
+    process: a valid control reply for every frame, no error, and the rule policy's overtake of its target."""
+    client = doc_client(tmp_path, "serve-minimal-client", 45)
+    code = (tmp_path / "serve-minimal-client.py").read_text()
+    assert set(re.findall(r"^import (\w+)$", code, re.M)) == {"json", "socket", "sys"}  # the standard library
+    assert not re.search(r"^\s*(from \S+ )?import (?!json$|socket$|sys$)", code, re.M)
+    with ServerThread(_oval(), "rule") as srv:
+        replies = client.run(srv.address[1], STEPS)  # an error reply raises in the client
+    assert len(replies) == STEPS
+    for k, r in enumerate(replies, start=1):
+        control = decode_server(json.dumps(r).encode())
+        assert isinstance(control, Control) and math.isclose(control.time, k * 0.02)
+        assert [e.id for e in control.egos] == ["ego"]
+    said = capsys.readouterr().out
+    assert "left -> accepted" in said and "right -> accepted" in said and "'lane_changes_completed': 1" in said
+    assert any(e["plan"] is not None for r in replies for e in r["egos"])
 
 
 def test_served_refusals_reproduce_the_in_process_run(tmp_path):

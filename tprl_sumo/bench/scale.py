@@ -86,7 +86,7 @@ def bench_scale(max_collectors: int | None = None, ray_address: str | None = Non
             pool.shutdown()
     finally:
         envh.close()
-    rows = []
+    rows: list[dict[str, Any]] = []
     for k in ks:
         eff = [t / (k * one) for t, one in zip(thr[k], thr[1])]
         rows.append({"collectors": k, "sim_steps_per_s": statistics.median(thr[k]),

@@ -4,7 +4,8 @@ PPO and Double DQN x {no-skip, period-skip, tprl, tprl-mean} x seeds, trained on
 the crossroad, plus the rule-based and keep-lane references, then `tprl report`. Every job is a library call
 (`agents.training`, `evaluation.evaluate`) in its own child process (one SUMO per process) with its log in
 OUT/logs/. Re-running the same command continues: finished jobs are skipped, interrupted trainings resume
-from their last checkpoint.
+from their last checkpoint. A job's process ends with the driver, also a SIGKILLed one (on Linux,
+`child_process.start_child`), so a resume never runs a job beside its orphan.
 
 OUT/runs/<algo>_<variant>_s<seed>/   training run directories
 OUT/evals/<algo>_<variant>_s<seed>/  evaluations with greedy commands (argmax)
@@ -177,6 +178,10 @@ def reproduce(budget_name: str, out_dir: str | Path, workers: int | None = None,
             was = ", ".join(f"{k}={prev.get(k, prev.get('spec', {}).get(k))!r}" for k in diff)
             raise UserError(f"--out {out}: holds a reproduction with other settings ({', '.join(diff)}; it has "
                             f"{was}); resume it with the same options or choose another directory")
+    if ray_address is not None:
+        from tprl_sumo.agents.rollout_workers import check_ray_address
+
+        check_ray_address(ray_address)  # a cluster that is not there leaves DIR as it was
     (out / "logs").mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(spec, indent=1))
     jobs = plan_jobs(budget, out, algos, variants)

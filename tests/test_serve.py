@@ -633,17 +633,17 @@ def test_closed_loop_sessions_start_each_step_from_the_reported_pose(oval_server
             hello = b'{"type":"hello","protocol":1,"closed_loop":' + (b"true" if closed else b"false") + b"}"
             assert isinstance(decode_server(conn.handle(hello)[0]), Welcome)
             frames = Synthetic(oval_server.scenario)
-            for k in range(40):
+            for k in range(31):
                 msg = frames.frame()
                 if shifted and k == 30:  # the vehicle ended 2 cm to the left of where it was sent
                     ego = msg.vehicles[1]
                     msg.vehicles[1] = VehicleIn("ego", ego.x, ego.y + 0.02, ego.speed, psi=ego.psi)
                 reply, _ = _step(conn, msg)
                 frames.took(reply)
-            replies[closed, shifted] = reply.egos[0].pose
+            replies[closed, shifted] = reply.egos[0].pose  # the pose the server sends back for that frame
     def gap(a, b):
         return math.hypot(a.x - b.x, a.y - b.y)
 
     assert gap(replies[False, False], replies[False, True]) < 1e-3  # open loop: the model ignores the offset
-    assert gap(replies[True, False], replies[True, True]) > 0.01  # closed loop: it starts from the reported pose
+    assert gap(replies[True, False], replies[True, True]) > 0.015  # closed loop: it starts from the reported pose
     assert gap(replies[False, False], replies[True, False]) < 1e-9  # (every pose applied exactly: the same run)

@@ -219,3 +219,41 @@ def test_relative_to_memo_follows_the_states() -> None:
         target.x, target.y, _ = target.geometry.frame.pose_at(target.s, target.d)
         moved = observation.relative_to(ego, target)
         assert moved == observation._relative_to(ego, target) and moved != first
+
+
+@pytest.mark.parametrize("variant", ["no-skip", "period-skip", "tprl"])
+def test_step_agent_equals_step(variant: str) -> None:
+    """`TPRLParallelEnv.step_agent` (the single-agent env's path) gives the row `StepRow.of` makes of `step`'s
+    dicts, and the same refusal reasons, for one seed and one action stream across an episode end."""
+    from tprl_sumo.envs import make_parallel_env
+    from tprl_sumo.envs.torchrl_env import StepRow
+
+    env = make_parallel_env(OVAL, variant=variant, decision_period=25, max_time=12.0)
+    try:
+        runs = []
+        for fast in (False, True):
+            rng = random.Random(5)
+            env.reset(seed=11)
+            rows, reasons = [], []
+            for _ in range(1300 if variant != "tprl" else 60):
+                act = rng.randrange(3)
+                if fast:
+                    row = StepRow.of_step(env.step_agent("ego", act))
+                else:
+                    obs, rew, term, trunc, infos = env.step({"ego": act})
+                    row = StepRow.of(obs["ego"], infos["ego"], float(rew["ego"]), bool(term["ego"]),
+                                     bool(trunc["ego"]))
+                rows.append(row)
+                reasons.append(env.last_reason["ego"])
+                if row.done:
+                    env.reset()
+            runs.append((rows, reasons))
+        (slow_rows, slow_reasons), (fast_rows, fast_reasons) = runs
+        assert slow_reasons == fast_reasons
+        assert any(r.done for r in slow_rows) and any(r.refused for r in slow_rows)
+        for a, b in zip(slow_rows, fast_rows, strict=True):
+            assert a.observation.dtype == b.observation.dtype and np.array_equal(a.observation, b.observation)
+            assert a.rule_reward.dtype == b.rule_reward.dtype and np.array_equal(a.rule_reward, b.rule_reward)
+            assert a[2:] == b[2:] and [type(x) for x in a[2:]] == [type(x) for x in b[2:]]
+    finally:
+        env.close()

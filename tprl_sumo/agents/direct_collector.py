@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from typing import Protocol
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
@@ -34,11 +34,40 @@ from tprl_sumo.envs.torchrl_env import StepRow, TPRLSingleAgentEnv
 __all__ = ["DirectCollector", "make_collector", "COLLECTORS"]
 
 
+class Acting(Protocol):
+    """A policy acting on one observation at a time: the action and its per-step outputs, then the batch's."""
+
+    def act_one(self, obs: torch.Tensor) -> tuple[int, tuple[torch.Tensor, ...]]: ...
+
+    def stack_outputs(self, steps: list[tuple[torch.Tensor, ...]]) -> dict: ...
+
+
+class _TensorDictActing:
+    """`act_one` / `stack_outputs` over any TensorDict policy module (e.g. DDQN's acting policy): its output
+    TensorDict per step, the written keys stacked per key."""
+
+    def __init__(self, policy: torch.nn.Module, keys: list) -> None:
+        self.policy, self.keys = policy, keys
+        self._td = TensorDict({}, batch_size=[])  # the policy's input, reused every step
+
+    def act_one(self, obs: torch.Tensor) -> tuple[int, tuple[torch.Tensor, ...]]:
+        self._td.set("observation", obs)
+        out = self.policy(self._td)
+        return int(out.get("action").reshape(-1)[0].item()), tuple(out.get(k) for k in self.keys)
+
+    def stack_outputs(self, steps: list[tuple[torch.Tensor, ...]]) -> dict:
+        return {k: torch.stack(col) for k, col in zip(self.keys, zip(*steps), strict=True)}
+
+
 class DirectCollector:
     """Yields batches of `frames_per_batch` env steps of `envh`'s single-agent env acted on by `policy`.
 
     The interface the trainers use of TorchRL's `Collector`: `set_seed`, `reset`, iteration,
     `update_policy_weights_` (a no-op: the policy is the trainer's own module) and `shutdown`.
+
+    A policy with `act_one(obs) -> (action, outputs)` and `stack_outputs` (`agents.ppo.SampleCategorical`) acts
+    without a TensorDict or a module call per step; its forward time goes to `meter.policy_s` here (its
+    forward hooks, the trainer's `PolicyTimer`, do not fire). Other policies are called as modules.
     """
 
     def __init__(self, envh: EnvHandle, policy: torch.nn.Module, frames_per_batch: int) -> None:
@@ -49,13 +78,14 @@ class DirectCollector:
         self.meter = envh.meter
         self.policy = policy
         self.frames = int(frames_per_batch)
-        self._td = TensorDict({}, batch_size=[])  # the policy's input, reused every step
         # as Collector is built: one reset, one policy call on it (the outputs' keys; the same torch RNG draw)
         self._root: StepRow | None = self._reset()
-        self._td.set("observation", torch.from_numpy(self._root.observation))
+        td = TensorDict({"observation": torch.from_numpy(self._root.observation)}, batch_size=[])
         with torch.no_grad():  # (as Collector: acting builds no autograd graph)
-            out = self.policy(self._td)
-        self._keys = [k for k in out.keys() if k != "observation"]  # what it writes: logits, action, ...
+            out = self.policy(td)
+        keys = [k for k in out.keys() if k != "observation"]  # what it writes: logits, action, ...
+        self._timed = hasattr(policy, "act_one")
+        self._acting: Acting = policy if self._timed else _TensorDictActing(policy, keys)  # type: ignore[assignment]
 
     # ------------------------------------------------------------------------------------ Collector API
     def set_seed(self, seed: int) -> None:
@@ -84,40 +114,51 @@ class DirectCollector:
         return row
 
     def _collect(self) -> TensorDictBase:
+        """T env steps. Every distinct row is kept once, in order (the first root, each step's next row, each
+        reset's row); step t's root and next are indices into them."""
         T = self.frames
-        roots: list[StepRow] = []
-        nexts: list[StepRow] = []
-        acted: list[dict[str, torch.Tensor]] = []
-        td, env, meter = self._td, self.env, self.meter
         root = self._root if self._root is not None else self._reset()
-        keys = self._keys
-        for _ in range(T):
-            td.set("observation", torch.from_numpy(root.observation))
-            with torch.no_grad():
-                out = self.policy(td)
-            action = int(out.get("action").reshape(-1)[0].item())
-            acted.append({k: out.get(k) for k in keys})
-            t0 = time.perf_counter()
-            nxt = env.step_row(action)
-            meter.env_s += time.perf_counter() - t0
-            if meter.on_row is not None:
-                meter.on_row(nxt)
-            roots.append(root)
-            nexts.append(nxt)
-            root = self._reset() if nxt.done else nxt
+        rows = [root]
+        root_at, next_at = [0] * T, [0] * T
+        acted: list[tuple[torch.Tensor, ...]] = []
+        env, meter, act = self.env, self.meter, self._acting.act_one
+        timed, pc = self._timed, time.perf_counter
+        with torch.no_grad():  # (as Collector: acting builds no autograd graph)
+            for t in range(T):
+                root_at[t] = len(rows) - 1
+                t0 = pc()
+                action, out = act(torch.from_numpy(root.observation))
+                t1 = pc()
+                if timed:
+                    meter.policy_s += t1 - t0
+                acted.append(out)
+                nxt = env.step_row(action)
+                meter.env_s += pc() - t1
+                if meter.on_row is not None:
+                    meter.on_row(nxt)
+                rows.append(nxt)
+                next_at[t] = len(rows) - 1
+                if nxt.done:
+                    root = self._reset()
+                    rows.append(root)
+                else:
+                    root = nxt
         self._root = root
-        return self._batch(roots, nexts, acted)
+        return self._batch(rows, root_at, next_at, acted)
 
-    def _batch(self, roots: list[StepRow], nexts: list[StepRow],
-               acted: list[dict[str, torch.Tensor]]) -> TensorDictBase:
-        """One TensorDict [T] in `Collector`'s layout from the per-step rows."""
-        T = len(roots)
-        batch = TensorDict(StepRow.stack(roots), batch_size=[T])
-        nxt = StepRow.stack(nexts)
-        nxt["reward"] = torch.from_numpy(np.array([[r.reward] for r in nexts], dtype=np.float32))
+    def _batch(self, rows: list[StepRow], root_at: list[int], next_at: list[int],
+               acted: list[tuple[torch.Tensor, ...]]) -> TensorDictBase:
+        """One TensorDict [T] in `Collector`'s layout from the rows and the policy's per-step outputs."""
+        T = len(root_at)
+        cols = StepRow.stack(rows, with_reward=True)
+        ri, ni = torch.tensor(root_at), torch.tensor(next_at)
+        reward = cols.pop("reward")
+        batch = TensorDict({k: v[ri] for k, v in cols.items()}, batch_size=[T])
+        nxt = {k: v[ni] for k, v in cols.items()}
+        nxt["reward"] = reward[ni]
         batch.set("next", TensorDict(nxt, batch_size=[T]))
-        for key in acted[0]:
-            batch.set(key, torch.stack([a[key] for a in acted]))
+        for key, value in self._acting.stack_outputs(acted).items():
+            batch.set(key, value)
         return batch
 
 

@@ -78,11 +78,35 @@ class SampleCategorical(TensorDictModuleBase):
         self.in_keys = [k("observation")]
         self.out_keys = [k("logits"), k("action"), k("action_log_prob")]
 
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(logits, log-probabilities, sampled action) of observations [..., n_obs] (the caller holds no_grad).
+
+        One multinomial draw per observation row from torch's global generator: the random stream of `forward`.
+        """
+        logits = self._forward(obs)
+        logp = torch.log_softmax(logits, dim=-1)
+        action = torch.multinomial(logp.reshape(-1, logp.shape[-1]).exp(), 1).reshape(logp.shape[:-1])
+        return logits, logp, action
+
+    def act_one(self, obs: torch.Tensor) -> tuple[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """One observation [n_obs] -> (action, per-step outputs for `stack_outputs`), without TensorDicts.
+
+        `agents.direct_collector`'s path: no-skip acts 20000 times an epoch and the TensorDict in and out,
+        the module call and the gather per step cost about as much as the MLP. Same draws as `forward`.
+        """
+        logits, logp, action = self.sample(obs)
+        return int(action), (logits, logp, action)
+
+    def stack_outputs(self, steps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+                      ) -> dict[str | tuple[str, ...], torch.Tensor]:
+        """`act_one`'s outputs of T steps as `forward` would have written them, stacked [T, ...] per out key."""
+        logits, logp, action = (torch.stack(col) for col in zip(*steps))
+        return {self.out_keys[0]: logits, self.out_keys[1]: action,
+                self.out_keys[2]: logp.gather(-1, action.unsqueeze(-1)).squeeze(-1)}  # (a selection: same bits)
+
     def forward(self, tensordict):
         with torch.no_grad():
-            logits = self._forward(tensordict.get(self.in_keys[0]))
-            logp = torch.log_softmax(logits, dim=-1)
-            action = torch.multinomial(logp.reshape(-1, logp.shape[-1]).exp(), 1).reshape(logp.shape[:-1])
+            logits, logp, action = self.sample(tensordict.get(self.in_keys[0]))
             tensordict.set(self.out_keys[0], logits)
             tensordict.set(self.out_keys[1], action)
             tensordict.set(self.out_keys[2], logp.gather(-1, action.unsqueeze(-1)).squeeze(-1))

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
@@ -43,8 +43,8 @@ from tprl_sumo.scenario import LabelParams, Scenario, VehicleSpec
 from tprl_sumo.sim.observation import nearest_vehicles, paper_observation
 from tprl_sumo.sim.world import SumoDriver, World
 
-__all__ = ["TPRLParallelEnv", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size", "SCALED_SETTINGS",
-           "scaling_reference", "ego_sensing_range", "observation_si", "observation_scales"]
+__all__ = ["TPRLParallelEnv", "AgentStep", "VARIANTS", "EnvConfig", "make_parallel_env", "observation_size",
+           "SCALED_SETTINGS", "scaling_reference", "ego_sensing_range", "observation_si", "observation_scales"]
 
 OBSERVATIONS = ("paper", "extended")
 
@@ -115,6 +115,32 @@ def observation_scales(config: EnvConfig, spec: VehicleSpec, lane_width: float) 
     if config.observation == "extended":
         base += [r, w, spec.desired_speed] * config.k_nearest
     return np.asarray(base, dtype=np.float64)
+
+
+class AgentStep(NamedTuple):
+    """One agent's values after an env step (`TPRLParallelEnv.step_agent`): its infos' numbers without the dict."""
+
+    observation: np.ndarray  # float32, scaled (the step's observation)
+    rule_reward: list[float]  # this step's sum per rule, in `rule_names` order
+    progress: float  # [m]
+    emergency_brakes: int
+    refused: bool
+    sim_steps: int
+    reward: float
+    terminated: bool
+    truncated: bool
+
+
+class _StepOutcome(NamedTuple):
+    """What an env step did, before the observations (`TPRLParallelEnv._step_core`): the agents it stepped,
+    their command results and simulation step counts, rewards, terminations and truncations."""
+
+    agents: list[str]
+    results: dict[str, Any]
+    counts: dict[str, int]
+    rewards: dict[str, float]
+    terminations: dict[str, bool]
+    truncations: dict[str, bool]
 
 
 class TPRLParallelEnv(ParallelEnv):
@@ -219,39 +245,70 @@ class TPRLParallelEnv(ParallelEnv):
         """One simulation step; returns the per-step reward of each ego (rules + progress)."""
         assert self._world is not None and self._book is not None
         world = self._world
-        eb_before = {a: _brakes(self._drivers[a]) for a in self.possible_agents}
+        drivers = self._drivers
+        agents = self.possible_agents
+        eb_before = [_brakes(drivers[a]) for a in agents]
         world.step()
         self._sim_steps += 1
         step_rewards = self._book.step(world)
         for hook in self.step_hooks:
             hook(self, step_rewards)
         self.commands_this_step = {}
+        record = self.config.record_step_rewards
         out = {}
-        for a in self.possible_agents:
-            acc = self._acc[a]
+        for a, eb in zip(agents, eb_before):
             sr = step_rewards.get(a)
             if sr is None:
                 out[a] = 0.0
                 continue
             out[a] = sr.total
-            if self.config.record_step_rewards:
+            if record:
                 self.step_rewards[a].append(sr.total)
+            acc = self._acc[a]
             acc.add_rules(sr.per_rule, sr.progress)
-            acc.period_brakes += _brakes(self._drivers[a]) - eb_before[a]
+            acc.period_brakes += _brakes(drivers[a]) - eb
         return out
 
     def step(self, actions: dict[str, int]):
+        """PettingZoo's step: per agent the observation, reward, termination, truncation and info dicts."""
+        out = self._step_core(actions)
+        obs = {a: self._observe(a) for a in out.agents}
+        infos = {a: self._info(a, out.results.get(a)) for a in out.agents}
+        for a in out.agents:
+            infos[a]["sim_steps"] = out.counts[a]
+        self._retire(out)
+        return obs, out.rewards, out.terminations, out.truncations, infos
+
+    def step_agent(self, agent: str, action: int) -> AgentStep:
+        """`step({agent: action})` (any other agent stays) returning only `agent`'s values the TorchRL env reads,
+        without the dicts: the single-agent env's path (no-skip steps 20000 times an epoch). The same side
+        effects as `step` (`last_reason`, the observation cache)."""
+        out = self._step_core({agent: action})
+        if agent not in out.agents:
+            raise KeyError(f"step_agent: {agent!r} is not an active agent (done: call reset() first)")
+        _, accepted, _ = self._command_fields(agent, out.results.get(agent))
+        acc = self._acc[agent]
+        row = AgentStep(self._observe(agent), [acc.period_rules.get(n, 0.0) for n in self.rule_names],
+                        acc.period_progress, acc.period_brakes, accepted is False, out.counts[agent],
+                        out.rewards[agent], out.terminations[agent], out.truncations[agent])
+        self._retire(out)
+        return row
+
+    def _step_core(self, actions: dict[str, int]) -> _StepOutcome:
+        """Send the commands, advance the simulation by one env step of the variant, sum the rewards."""
         assert self._world is not None, "call reset() first"
         world = self._world
         cfg = self.config
         variant = cfg.variant
+        agents = self.agents
+        states = world.states
+        done_laps = self._done_laps
         results: dict[str, Any] = {}
         self.commands_this_step = results  # read by step hooks during the first simulation step of this env step
-        for a in self.agents:
+        for a in agents:
             acc = self._acc[a]
             acc.begin()
-            st = world.states[a]
-            if not st.present or self._done_laps(a):
+            if not states[a].present or done_laps(a):
                 continue
             act = int(actions.get(a, 0))
             send = variant != "period-skip" or self._env_steps % self.period == 0
@@ -262,35 +319,35 @@ class TPRLParallelEnv(ParallelEnv):
                 results[a] = (act, None, "not sent" if not send else "stay")
         self._env_steps += 1
         n_steps = sim_steps_per_env_step(variant, self.period)
-        totals = {a: 0.0 for a in self.agents}
-        counts = {a: 0 for a in self.agents}
+        totals = {a: 0.0 for a in agents}
+        counts = {a: 0 for a in agents}
+        tprl, gamma = variant == "tprl", cfg.gamma
         for _ in range(n_steps):
-            active = [a for a in self.agents if world.states[a].present and not self._done_laps(a)]
+            active = [a for a in agents if states[a].present and not done_laps(a)]
             r = self._advance()
             for a in active:
-                weight = cfg.gamma ** counts[a] if variant == "tprl" else 1.0
+                weight = gamma ** counts[a] if tprl else 1.0
                 totals[a] += weight * r[a]
                 counts[a] += 1
-            if world.episode_over() or any(self._done_laps(a) for a in self.agents):
+            if world.episode_over() or any(done_laps(a) for a in agents):
                 break
         rewards = {}
-        for a in self.agents:
+        for a in agents:
             if variant == "tprl-mean" and counts[a]:
                 rewards[a] = totals[a] / counts[a]
             else:
                 rewards[a] = totals[a]
         over = world.episode_over()
         truncated_all = over and not world.egos_done()
-        terminations = {a: self._done_laps(a) for a in self.agents}
-        truncations = {a: bool(truncated_all and not terminations[a]) for a in self.agents}
-        obs = {a: self._observe(a) for a in self.agents}
-        infos = {a: self._info(a, results.get(a)) for a in self.agents}
-        for a in self.agents:
-            infos[a]["sim_steps"] = counts[a]
-        self.agents = [a for a in self.agents if not (terminations[a] or truncations[a])]
+        terminations = {a: done_laps(a) for a in agents}
+        truncations = {a: bool(truncated_all and not terminations[a]) for a in agents}
+        return _StepOutcome(list(agents), results, counts, rewards, terminations, truncations)
+
+    def _retire(self, out: _StepOutcome) -> None:
+        """Agents terminated or truncated in the step `out` leave `agents`; the last one ends the rule book."""
+        self.agents = [a for a in out.agents if not (out.terminations[a] or out.truncations[a])]
         if not self.agents and self._book is not None:
             self._book.finish()
-        return obs, rewards, terminations, truncations, infos
 
     def _done_laps(self, a: str) -> bool:
         laps = self.scenario.episode.ego_laps
@@ -348,9 +405,7 @@ class TPRLParallelEnv(ParallelEnv):
         st = world.states[a]
         acc = self._acc[a]
         drv = self._drivers[a]
-        command, accepted, reason = result if result is not None else (0, None, "")
-        self.last_reason[a] = reason
-        code = 0 if accepted is not False else REFUSAL_CODES.get(reason, len(REFUSAL_CODES) + 1)
+        command, accepted, code = self._command_fields(a, result)
         return {
             "active": bool(st.present and not self._done_laps(a)),
             "laps": int(st.laps),
@@ -366,6 +421,14 @@ class TPRLParallelEnv(ParallelEnv):
             "refusal": int(code),
             "sim_steps": 0,
         }
+
+    def _command_fields(self, a: str, result: tuple | None) -> tuple[int, bool | None, int]:
+        """(command, accepted, refusal code) of agent `a`'s command `result` of this step; its reason becomes
+        `last_reason[a]`."""
+        command, accepted, reason = result if result is not None else (0, None, "")
+        self.last_reason[a] = reason
+        code = 0 if accepted is not False else REFUSAL_CODES.get(reason, len(REFUSAL_CODES) + 1)
+        return command, accepted, code
 
     # ---------------------------------------------------------------------------------------------- access
     @property

@@ -10,9 +10,8 @@ SUMO per worker process (libsumo allows one simulation per process).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -21,7 +20,7 @@ from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tprl_sumo import scenario as scenario_mod
-from tprl_sumo.envs.core import TPRLParallelEnv, make_parallel_env, observation_size
+from tprl_sumo.envs.core import AgentStep, TPRLParallelEnv, make_parallel_env, observation_size
 from tprl_sumo.errors import UserError
 from tprl_sumo.planning.commands import N_COMMANDS
 from tprl_sumo.scenario import Scenario
@@ -29,12 +28,17 @@ from tprl_sumo.scenario import Scenario
 __all__ = ["StepRow", "TPRLSingleAgentEnv", "make_torchrl_env", "make_multiagent_env"]
 
 
-@dataclass(frozen=True)
-class StepRow:
+#: StepRow's (1,)-shaped entries: float32 and bool
+_FLOAT1 = ("progress", "emergency_brakes", "sim_steps")
+_BOOL1 = ("refused", "done", "terminated", "truncated")
+
+
+class StepRow(NamedTuple):
     """One env step's values for the single-agent keys, as NumPy arrays and Python numbers.
 
     The single source of the TorchRL env's per-step fields: `tensors()` for its TensorDicts, `stack` for a
-    whole rollout at once (`agents.direct_collector`). `reward` is 0 for a reset row (which has none).
+    whole rollout at once (`agents.direct_collector`). `reward` is 0 for a reset row (which has none). A named
+    tuple: no-skip makes 20000 an epoch, and `stack` reads its columns with one zip.
     """
 
     observation: np.ndarray  # float32 (n_obs,), scaled
@@ -59,27 +63,34 @@ class StepRow:
                    float(info.get("emergency_brakes", 0)), bool(info.get("refused", False)),
                    float(info.get("sim_steps", 0)), reward, terminated, truncated)
 
-    _FLOAT1 = ("progress", "emergency_brakes", "sim_steps")
-    _BOOL1 = ("refused", "done", "terminated", "truncated")
+    @classmethod
+    def of_step(cls, step: AgentStep) -> StepRow:
+        """The row of the core's `step_agent` result: the values `of` makes of `step`'s dicts."""
+        rule = np.asarray(step.rule_reward or [0.0], dtype=np.float32)
+        return cls(step.observation, rule, float(step.progress), float(step.emergency_brakes), bool(step.refused),
+                   float(step.sim_steps), float(step.reward), bool(step.terminated), bool(step.truncated))
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """The fields as the env's tensors (no reward): float32 vectors and (1,) float32 / bool entries."""
         out = {"observation": torch.from_numpy(self.observation), "rule_reward": torch.from_numpy(self.rule_reward)}
-        for k in self._FLOAT1:
+        for k in _FLOAT1:
             out[k] = torch.tensor([getattr(self, k)], dtype=torch.float32)
-        for k in self._BOOL1:
+        for k in _BOOL1:
             out[k] = torch.tensor([getattr(self, k)], dtype=torch.bool)
         return out
 
     @classmethod
-    def stack(cls, rows: list[StepRow]) -> dict[str, torch.Tensor]:
-        """The fields of `rows` stacked along a new first axis [T, ...] (no reward), as `tensors()` would."""
-        out = {"observation": torch.from_numpy(np.stack([r.observation for r in rows])),
-               "rule_reward": torch.from_numpy(np.stack([r.rule_reward for r in rows]))}
-        for k in cls._FLOAT1:
-            out[k] = torch.from_numpy(np.array([[getattr(r, k)] for r in rows], dtype=np.float32))
-        for k in cls._BOOL1:
-            out[k] = torch.from_numpy(np.array([[getattr(r, k)] for r in rows], dtype=np.bool_))
+    def stack(cls, rows: list[StepRow], with_reward: bool = False) -> dict[str, torch.Tensor]:
+        """The fields of `rows` stacked along a new first axis [T, ...] as `tensors()` would make them (and the
+        reward, float32 [T, 1], when `with_reward`)."""
+        cols = dict(zip(cls._fields, zip(*rows), strict=True))
+        cols["done"] = tuple(a or b for a, b in zip(cols["terminated"], cols["truncated"], strict=True))
+        out = {"observation": torch.from_numpy(np.stack(cols["observation"])),
+               "rule_reward": torch.from_numpy(np.stack(cols["rule_reward"]))}
+        for keys, dtype in ((_FLOAT1 + (("reward",) if with_reward else ()), np.float32),
+                            (_BOOL1, np.bool_)):
+            for k in keys:
+                out[k] = torch.from_numpy(np.array(cols[k], dtype=dtype).reshape(-1, 1))
         return out
 
 
@@ -125,9 +136,7 @@ class TPRLSingleAgentEnv(EnvBase):
 
     def step_row(self, action: int) -> StepRow:
         """One env step of the core with `action`; its values as plain arrays (no tensors)."""
-        obs, rew, term, trunc, infos = self.pz.step({self.agent: action})
-        a = self.agent
-        return StepRow.of(obs[a], infos[a], float(rew[a]), bool(term[a]), bool(trunc[a]))
+        return StepRow.of_step(self.pz.step_agent(self.agent, action))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         return TensorDict(self.reset_row().tensors(), batch_size=self.batch_size, device=self.device)

@@ -18,6 +18,8 @@ TorchRL's `Collector` over a `ParallelEnv` / `PettingZooWrapper`.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import time
 from collections.abc import Iterator
 from typing import Protocol
@@ -104,7 +106,13 @@ class DirectCollector:
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         while True:
-            yield self._collect()
+            # Python's cyclic garbage collector paused: the rows and outputs kept (~100k objects an epoch for
+            # no-skip) would set off full collections over the whole process (~0.3 s each, 1-2 an epoch) and
+            # young-generation passes every few hundred steps. They are freed by reference counting when
+            # `_collect` returns (nothing in a rollout makes reference cycles), before collection resumes.
+            with _gc_paused():
+                batch = self._collect()
+            yield batch
 
     # ----------------------------------------------------------------------------------------- rollout
     def _reset(self) -> StepRow:
@@ -123,17 +131,19 @@ class DirectCollector:
         acted: list[tuple[torch.Tensor, ...]] = []
         env, meter, act = self.env, self.meter, self._acting.act_one
         timed, pc = self._timed, time.perf_counter
-        with torch.no_grad():  # (as Collector: acting builds no autograd graph)
+        env_s = policy_s = 0.0  # [s] added to the meter at the end (a Module: its attribute writes are slow)
+        # acting builds no autograd graph (as Collector); `act_one`'s outputs are only stacked (into normal
+        # tensors, outside), so they can be inference tensors: a few us less per step
+        with torch.inference_mode() if timed else torch.no_grad():
             for t in range(T):
                 root_at[t] = len(rows) - 1
                 t0 = pc()
                 action, out = act(torch.from_numpy(root.observation))
                 t1 = pc()
-                if timed:
-                    meter.policy_s += t1 - t0
+                policy_s += t1 - t0
                 acted.append(out)
                 nxt = env.step_row(action)
-                meter.env_s += pc() - t1
+                env_s += pc() - t1
                 if meter.on_row is not None:
                     meter.on_row(nxt)
                 rows.append(nxt)
@@ -143,6 +153,9 @@ class DirectCollector:
                     rows.append(root)
                 else:
                     root = nxt
+        meter.env_s += env_s
+        if timed:
+            meter.policy_s += policy_s
         self._root = root
         return self._batch(rows, root_at, next_at, acted)
 
@@ -160,6 +173,18 @@ class DirectCollector:
         for key, value in self._acting.stack_outputs(acted).items():
             batch.set(key, value)
         return batch
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off inside (if it was on), back on after; collection resumes then."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def make_collector(envh: EnvHandle, policy: torch.nn.Module, frames_per_batch: int, kind: str = "direct"):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import subprocess
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,24 +56,27 @@ def mlp_inference(net: nn.Module):
     `load_state_dict`. Layers other than Linear / Tanh / ReLU / ELU fall back to `net` itself.
     """
     layers = list(net.children()) if isinstance(net, nn.Sequential) else None
-    ops: list = []
+    # (function, the Linear's parameter dict or None): the live weight and bias are read from the module's own
+    # dict at each call (training and load_state_dict update them in place, a new Parameter replaces the entry),
+    # without `Module.__getattr__`'s fallback lookup
+    ops: list[tuple[Callable[..., torch.Tensor], dict | None]] = []
     for layer in layers or []:
         if type(layer) is nn.Linear:
-            ops.append(lambda x, m=layer: torch.nn.functional.linear(x, m.weight, m.bias))
+            ops.append((torch.nn.functional.linear, layer._parameters))
         elif type(layer) is nn.Tanh:
-            ops.append(torch.tanh)
+            ops.append((torch.tanh, None))
         elif type(layer) is nn.ReLU and not layer.inplace:
-            ops.append(torch.relu)
+            ops.append((torch.relu, None))
         elif type(layer) is nn.ELU and not layer.inplace:
-            ops.append(lambda x, a=layer.alpha: torch.nn.functional.elu(x, a))
+            ops.append((functools.partial(torch.nn.functional.elu, alpha=layer.alpha), None))
         else:
             return net
     if not ops:
         return net
 
     def forward(x: torch.Tensor) -> torch.Tensor:
-        for op in ops:
-            x = op(x)
+        for fn, p in ops:
+            x = fn(x) if p is None else fn(x, p["weight"], p["bias"])
         return x
 
     return forward

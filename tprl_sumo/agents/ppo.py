@@ -94,13 +94,16 @@ class SampleCategorical(TensorDictModuleBase):
         `agents.direct_collector`'s path: no-skip acts 20000 times an epoch and the TensorDict in and out,
         the module call and the gather per step cost about as much as the MLP. Same draws as `forward`.
         """
-        logits, logp, action = self.sample(obs)
+        logits = self._forward(obs)
+        logp = torch.log_softmax(logits, dim=-1)
+        action = torch.multinomial(logp.reshape(1, -1).exp(), 1)  # `sample`'s draw; [1, 1], flattened when stacked
         return int(action), (logits, logp, action)
 
     def stack_outputs(self, steps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
                       ) -> dict[str | tuple[str, ...], torch.Tensor]:
         """`act_one`'s outputs of T steps as `forward` would have written them, stacked [T, ...] per out key."""
-        logits, logp, action = (torch.stack(col) for col in zip(*steps))
+        logits, logp, action = (torch.stack(col) for col in zip(*steps, strict=True))
+        action = action.reshape(-1)
         return {self.out_keys[0]: logits, self.out_keys[1]: action,
                 self.out_keys[2]: logp.gather(-1, action.unsqueeze(-1)).squeeze(-1)}  # (a selection: same bits)
 

@@ -19,6 +19,7 @@ wrap with `use_mask=True`). At `max_time` every remaining agent is truncated.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar, NamedTuple
@@ -302,7 +303,7 @@ class TPRLParallelEnv(ParallelEnv):
         variant = cfg.variant
         agents = self.agents
         states = world.states
-        done_laps = self._done_laps
+        done_laps = self._done_laps_of(states)
         results: dict[str, Any] = {}
         self.commands_this_step = results  # read by step hooks during the first simulation step of this env step
         for a in agents:
@@ -350,9 +351,19 @@ class TPRLParallelEnv(ParallelEnv):
             self._book.finish()
 
     def _done_laps(self, a: str) -> bool:
+        return self._done_laps_of(self._world.states)(a)  # type: ignore[union-attr]
+
+    def _done_laps_of(self, states: dict[str, Any]) -> Callable[[str], bool]:
+        """`_done_laps` over `states` with the lap target looked up once (the env step asks per simulation step)."""
         laps = self.scenario.episode.ego_laps
-        st = self._world.states[a]  # type: ignore[union-attr]
-        return laps is not None and st.departed_at is not None and st.laps >= laps
+        if laps is None:
+            return lambda a: False
+
+        def done(a: str) -> bool:
+            st = states[a]
+            return st.departed_at is not None and st.laps >= laps
+
+        return done
 
     # ---------------------------------------------------------------------------------------- observation
     def _observe(self, a: str) -> np.ndarray:

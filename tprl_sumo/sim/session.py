@@ -111,6 +111,7 @@ class SumoSession:
         self._open = False
         self.seed = scenario.seed
         self.step_count = 0
+        self._time: float | None = None  # SUMO's time, read once per step (see `time`)
         if backend == "libsumo":
             import libsumo
 
@@ -177,6 +178,7 @@ class SumoSession:
         if self.backend == "libsumo":
             _ACTIVE = self
         self.step_count = 0
+        self._time = None
 
     def reload(self, seed: int | None = None) -> None:
         """Restart the scenario from t=0 in place (`libsumo.load`, cheaper than close + start)."""
@@ -186,16 +188,22 @@ class SumoSession:
         self.seed = self.scenario.seed if seed is None else int(seed)
         self.traci.load(self._args(self.seed))
         self.step_count = 0
+        self._time = None
 
     def step(self) -> None:
         """Advance one simulation step."""
         self.traci.simulationStep()
         self.step_count += 1
+        self._time = None
 
     @property
     def time(self) -> float:
-        """Simulated time [s]."""
-        return self.traci.simulation.getTime()
+        """Simulated time [s]: SUMO's, asked once per step (the World, the drivers, the rule book and the env each
+        read it every step) and kept until the session steps, starts or reloads."""
+        t = self._time
+        if t is None:
+            t = self._time = self.traci.simulation.getTime()
+        return t
 
     def close(self) -> None:
         """Close SUMO (flushes FCD output) and remove temporary files. Safe to call twice."""

@@ -347,7 +347,7 @@ class World:
     def _refresh(self) -> list[CollisionEvent]:
         tv = self.traci.vehicle
         sim = self.traci.simulation
-        now = sim.getTime()
+        now = self.session.time
         for vid in sim.getDepartedIDList():
             if vid in self.states:
                 st = self.states[vid]

@@ -99,10 +99,12 @@ def observation_si(world: Any, vid: str, config: EnvConfig, sensing_range: float
     """The unscaled observation of ego `vid` in `world` (a World or the decision server's FrameWorld) [SI units;
     see tprl_sumo.sim.observation]; `sensing_range` [m] from `ego_sensing_range`."""
     near = nearest_vehicles(world, vid, sensing_range)
-    vec = list(paper_observation(world, vid, sensing_range, near=near).astype(np.float64))
-    if config.observation == "extended":
-        for k in range(config.k_nearest):
-            vec += list(near[k]) if k < len(near) else [sensing_range, 0.0, 0.0]
+    paper = paper_observation(world, vid, sensing_range, near=near).astype(np.float64)
+    if config.observation != "extended":
+        return paper  # (the paper observation, every step of no-skip: no list round trip)
+    vec = list(paper)
+    for k in range(config.k_nearest):
+        vec += list(near[k]) if k < len(near) else [sensing_range, 0.0, 0.0]
     return np.asarray(vec, dtype=np.float64)
 
 

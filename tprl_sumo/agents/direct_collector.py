@@ -22,7 +22,7 @@ import contextlib
 import gc
 import time
 from collections.abc import Iterator
-from typing import Protocol
+from typing import Protocol, cast
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -87,7 +87,7 @@ class DirectCollector:
             out = self.policy(td)
         keys = [k for k in out.keys() if k != "observation"]  # what it writes: logits, action, ...
         self._timed = hasattr(policy, "act_one")
-        self._acting: Acting = policy if self._timed else _TensorDictActing(policy, keys)  # type: ignore[assignment]
+        self._acting: Acting = cast(Acting, policy) if self._timed else _TensorDictActing(policy, keys)
 
     # ------------------------------------------------------------------------------------ Collector API
     def set_seed(self, seed: int) -> None:

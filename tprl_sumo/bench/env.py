@@ -4,13 +4,17 @@ Each repeat measures, one simulation after the other (libsumo runs one per proce
 
 1. bare SUMO: `simulationStep` only, no Python per step (the ceiling);
 2. the World with planner drivers that ask the rule policy themselves (`PlannerDriver(policy=RulePolicy())`),
-   split into SUMO's step, the driver (of which planning and MPC) and the rest of the World;
+   split into SUMO's step, the driver (of which planning and MPC) and the rest of the World; then, untimed,
+   the same drive again with SUMO's writes recorded (moveToXY, setPreviousSpeed, setRoute), and those writes
+   replayed from the same start with nothing but `simulationStep` in between: the *override floor*, what SUMO
+   itself costs per step with the egos overridden, whatever Python drives them;
 3. the same rule-policy drive through the env that training and evaluation use: a `TPRLParallelEnv`, variant
    `no-skip`, the rule policy choosing every step's action as `tprl evaluate rule` does; on top of the World
    this adds the rule book (labels + LTL monitors + rewards), observations and infos.
 
 All three start once every vehicle has departed. Keys `sim_steps_per_s`, `ratio`, `breakdown_us_per_step` are
-the World run (2), `env_*` the env run (3); ratios are to bare SUMO of the same repeats.
+the World run (2), `env_*` the env run (3); ratios are to bare SUMO of the same repeats, `ratio_to_floor` to
+the override floor.
 """
 
 from __future__ import annotations
@@ -76,7 +80,9 @@ def _world_run(scenario: Scenario, steps: int) -> tuple[float, float, dict[str, 
         mpc_n = sum(len(d.mpc_ms) for d in drivers.values())
         mpc_s = sum(sum(d.mpc_ms) for d in drivers.values()) / 1e3
         driver_s = sum(c.total for c in ctl.values())
+        floor = _override_floor(world, egos, steps)
         parts = {
+            "override_floor_us": 1e6 / floor,
             "sumo_step_us": sumo_step.total / steps * 1e6,
             "driver_us": driver_s / steps * 1e6,
             "planner_us": plan_s / steps * 1e6,
@@ -89,6 +95,52 @@ def _world_run(scenario: Scenario, steps: int) -> tuple[float, float, dict[str, 
     finally:
         world.close()
     return bare, steps / wall, parts
+
+
+#: the TraCI vehicle calls by which the World writes an overridden ego's state into SUMO
+_OVERRIDE_WRITES = ("moveToXY", "setPreviousSpeed", "setRoute")
+
+
+def _override_floor(world: World, egos: list[str], steps: int) -> float:
+    """SUMO's steps/s with the egos overridden and no Python stack: the World's rule-policy drive of `steps`
+    steps run again (untimed) with its SUMO writes recorded, then those writes replayed from the same start
+    (the same seed and departures: SUMO is deterministic), each step's writes then `simulationStep`."""
+    tv = world.traci.vehicle
+    originals = {name: getattr(tv, name) for name in _OVERRIDE_WRITES}
+    calls: list[list[tuple[Any, tuple]]] = []
+
+    def recording(fn):
+        def call(*args):
+            calls[-1].append((fn, args))
+            return fn(*args)
+        return call
+
+    world.drivers.update({vid: PlannerDriver(policy=RulePolicy()) for vid in egos})
+    world.reset_until_departed()
+    for name, fn in originals.items():
+        setattr(tv, name, recording(fn))
+    try:
+        for _ in range(steps):
+            calls.append([])
+            world.step()
+    finally:
+        for name, fn in originals.items():
+            setattr(tv, name, fn)
+    driven = {vid: tv.getPosition(vid) for vid in tv.getIDList()}
+    world.drivers.update({vid: PlannerDriver(policy=RulePolicy()) for vid in egos})
+    world.reset_until_departed()
+    sumo_step = world.session.traci.simulationStep
+    t0 = time.perf_counter()
+    for writes in calls:
+        for fn, args in writes:
+            fn(*args)
+        sumo_step()
+    floor = steps / (time.perf_counter() - t0)
+    replayed = {vid: tv.getPosition(vid) for vid in tv.getIDList()}
+    if replayed != driven:  # the floor would then time another drive than the World's
+        raise RuntimeError(f"bench env: the replayed SUMO writes did not reproduce the drive ({driven} driven, "
+                           f"{replayed} replayed)")
+    return floor
 
 
 def _env_run(scenario: Scenario, steps: int) -> tuple[float, dict[str, Any]]:
@@ -210,6 +262,8 @@ def bench_env(scenario: Scenario, steps: int = 20000, repeats: int = 3) -> dict[
         "sim_steps_per_s": round(f, 1),
         "bare_sumo_steps_per_s": round(b, 1),
         "ratio": round(f / b, 4),
+        "override_floor_steps_per_s": round(1e6 / med["override_floor_us"], 1),
+        "ratio_to_floor": round(f * med["override_floor_us"] / 1e6, 4),
         "per_step_us": round(1e6 / f, 2),
         "breakdown_us_per_step": med,
         "full_runs": [round(x, 1) for x in full],

@@ -242,3 +242,27 @@ def test_a_target_waiting_at_the_crossing_does_not_stop_the_ego_for_good() -> No
         assert ego.speed > 0.1 and ego.s > 53.0, (ego.s, ego.speed, drivers["ego"].brake.reason)
         assert not world.collisions
         assert all("to target" not in e.detail for e in drivers["ego"].events if e.kind == "emergency_brake")
+
+
+@pytest.mark.slow
+def test_a_lane_change_slowed_by_the_brake_keeps_to_its_path() -> None:
+    """highway_ring soak (seed 0) episode 489: the emergency brake took the ego from 28 to 5 m/s early in a lane
+    change. Tracked on the plan's clock, the reference ran ~100 m ahead of the car, and the MPC cut across the
+    inside of the curve: 154 steps off the road, 12 m at worst. With the plan re-timed to where the car is on
+    its path, the ego stays on the road and completes the change later."""
+    from tprl_sumo.envs.episode import off_road
+    from tprl_sumo.randomize import draw_episode
+
+    sc, _ = draw_episode(scenario.load("highway_ring"), 0, 489)
+    drivers = {v.id: PlannerDriver(policy=RulePolicy()) for v in sc.egos}
+    offroad = 0
+    with World(sc, drivers) as world:
+        world.reset(sc.seed)
+        while world.time < 27.0:
+            world.step()
+            ego = world.states["ego"]
+            offroad += ego.present and off_road(ego)
+    events = [(e.kind, e.detail) for e in drivers["ego"].events]
+    assert ("emergency_brake", "predicted overlap with car_2 in 1.7 s") in events  # the brake of the episode
+    assert offroad == 0
+    assert ("lane_change_completed", "lane 1") in events[events.index(("command_accepted", "right"), 3):]

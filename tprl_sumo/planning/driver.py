@@ -69,6 +69,7 @@ class DriverConfig:
     alongside_margin: float = 0.05  # [m] quick 'unsafe' check: a vehicle overlapping the target lane alongside
     completion_d_tol: float = 0.06  # [m] lane change complete when this close to the target lane centre ...
     completion_heading_tol: float = 0.08  # [rad] ... and this aligned with the lane
+    plan_lag_tol: float = 0.25  # [s] behind its plan's clock by more than this, the ego's plan is re-timed
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     brake: EmergencyBrakeConfig = field(default_factory=EmergencyBrakeConfig)
@@ -81,7 +82,7 @@ class DriverConfig:
         "completion_heading_tol": "heading",
     }
     UNSCALED: ClassVar[tuple[str, ...]] = ("mpc_every", "follow_headway", "prediction_horizon", "prediction_dt",
-                                           "planner", "mpc", "brake", "scale_free")
+                                           "plan_lag_tol", "planner", "mpc", "brake", "scale_free")
 
     def for_vehicle(self, spec: VehicleSpec, lane_width: float, leader_decel: float | None = None) -> DriverConfig:
         """These settings for one vehicle on lanes `lane_width` [m] wide: scaled to it unless `scale_free` is
@@ -281,6 +282,8 @@ class PlannerDriver:
                 self._solution = None
         # MPC at its own rate
         if self._solution is None or self._steps - self._solve_step >= cfg.mpc_every:
+            if self.trajectory is not None:
+                self._retime(now, s_rear)
             ref = self._reference(now, s_rear, others)
             sol = self.mpc.solve(self.state, ref, self.steer)
             self.mpc_ms.append(sol.solve_ms)
@@ -317,6 +320,22 @@ class PlannerDriver:
         return BumperPose(x + front * math.cos(psi), y + front * math.sin(psi), psi, v)
 
     # ------------------------------------------------------------------------------------------ internals
+    def _retime(self, now: float, s_rear: float) -> None:
+        """Shift the plan's clock by the time the ego has fallen behind it (an emergency brake during the lane
+        change, a speed it could not reach): the MPC tracks the plan at times `now + k dt`, and a reference far
+        ahead of the car pulls it straight at a point up the road, across the inside of a curve (soak
+        highway_ring episode 489: braked to 5 m/s in a 28 m/s plan, it left the road by 12 m). The plan's path
+        is kept; from where the ego is on it, the plan's own speeds and timing follow."""
+        tr = self.trajectory
+        assert tr is not None
+        along = tr.s - tr.s[0]
+        if self.frame.closed:
+            along = along % self.frame.length
+        t_here = float(np.interp(self.frame.signed_gap(float(tr.s[0]), s_rear), along, tr.t))
+        lag = now - t_here
+        if lag > self.config.plan_lag_tol:
+            self.trajectory = replace(tr, t=tr.t + lag)
+
     def _crossing_threat(self, now: float, s_rear: float) -> str:
         """Footprint prediction against every vehicle physically near, each along its own lane (junctions)."""
         assert self.world is not None

@@ -12,6 +12,7 @@ accepted or refused with a reason; completion of a lane change is reported in `e
 
 from __future__ import annotations
 
+import bisect
 import math
 import weakref
 from dataclasses import dataclass, field, replace
@@ -150,6 +151,7 @@ class PlannerDriver:
         self._times_key: tuple[float, float] | None = None
         self._state: np.ndarray | None = None
         self._times: np.ndarray = np.empty(0)
+        self._times_list: list[float] = []  # _times as floats
 
     # ----------------------------------------------------------------------------------------------- setup
     def attach(self, world: World, vid: str) -> None:
@@ -333,13 +335,13 @@ class PlannerDriver:
         decel = self.params.emergency_decel
         # `overlap_threat` reports the first predicted overlap only when it is due within the stopping time plus
         # the slack: the prediction stops there (the same first hit, or none, as over the whole horizon)
-        m = int(np.searchsorted(times, v / decel + self.brake.config.predict_slack, side="right"))
+        # (bisect on the same floats: np.searchsorted's side="right" index, without its per-call cost)
+        m = bisect.bisect_right(self._times_list, v / decel + self.brake.config.predict_slack)
         if m == 0:
             return ""
-        times = times[:m]
-        t_list = times.tolist()
+        t_list = self._times_list[:m]
         if self.trajectory is not None:
-            ego_pose = self.trajectory.sample(now + times).tolist()  # rear axle [x, y, psi, v]
+            ego_pose = self.trajectory.sample(now + times[:m]).tolist()  # rear axle [x, y, psi, v]
         else:
             ego_pose = self.frame.path_points([s_rear + v * t for t in t_list],
                                               self.geometry.lane_centre_d(self.lane), 0.05)
@@ -384,6 +386,7 @@ class PlannerDriver:
         key = (dt, horizon)
         if self._times_key != key:
             self._times = dt * np.arange(1, int(horizon / dt) + 1)
+            self._times_list = self._times.tolist()
             self._times_key = key
         return self._times
 

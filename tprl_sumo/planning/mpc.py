@@ -347,6 +347,15 @@ class MPCTracker:
         self._u_lo = np.array([-prm.max_decel, -prm.max_steer])
         self._u_hi = np.array([prm.max_accel, prm.max_steer])
         self._v_brake = prm.max_decel * cfg.dt * k1  # speed comfortable braking removes by stage k
+        # views into _l, _u, _q written by every solve (made once: a slice and a reshape cost as much as the
+        # arithmetic on these 20-element rows)
+        self._off = self._l[r_dyn0:r_box0].reshape(h, NX).T  # (4, H) dynamics offsets
+        self._lo_dyn, self._hi_dyn = self._l[r_dyn0:r_box0], self._u[r_dyn0:r_box0]
+        self._hi_v = self._u[r_v0:]
+        qx = self._q[NX:self._iu0].reshape(h, NX)
+        self._q_xy_t, self._q_psi_v_out = qx[:, :2].T, qx[:, 2:]
+        self._q_in = self._q[self._iu0:].reshape(h, NU)
+        self._rate_bound = self._first_rate_bound()
 
         # Set up with a representative nominal (straight, half speed, slight steer) so every numeric entry
         # is meaningful for OSQP's scaling; the first solve overwrites all of them.
@@ -566,9 +575,9 @@ class MPCTracker:
         # off = (xbar + inc) - xbar - sum_e jac_e * source_e, the sum as numpy's reduceat adds a row of the
         # (H, 11) layout: first + ((second + third) + fourth) for x+ and y+, first + (second + third) for psi+
         lo, hi = self._l, self._u
-        r_dyn0, r_box0, r_rate0, r_v0 = self._rows
+        r_rate0 = self._rows[2]
         xbar = xs_nom.T
-        off = lo[r_dyn0:r_box0].reshape(h, NX).T  # (4, H) view: written in place
+        off = self._off  # (4, H) view of lo: written in place
         np.add(xbar, inc, out=off)
         off -= xbar
         t_v = jac[2:5] * xbar[3]  # (x+, y+, psi+) / v times v
@@ -584,24 +593,22 @@ class MPCTracker:
 
         lo[:NX] = x0
         hi[:NX] = x0
-        hi[r_dyn0:r_box0] = lo[r_dyn0:r_box0]
-        dd0 = self._first_rate_bound()
+        self._hi_dyn[:] = self._lo_dyn
+        dd0 = self._rate_bound
         lo[r_rate0] = prev - dd0
         hi[r_rate0] = prev + dd0
         # above max_speed (e.g. handed over fast), allow what comfortable braking can reach
-        np.maximum(prm.max_speed, x0[3] - self._v_brake, out=hi[r_v0:])
+        np.maximum(prm.max_speed, x0[3] - self._v_brake, out=self._hi_v)
 
         # cost: stage k = 1..H on x_k, inputs on u_k
         pr = ref[1:]
         blocks = self._pos_blocks(pr[:, 2])
         self._Px[self._p_var_pos] = blocks.ravel()
-        q = self._q
-        qx = q[NX:self._iu0].reshape(h, NX)  # views into q
         # -(b_xx x + b_xy y), -(b_xy x + b_yy y)
-        np.negative(blocks[:2] * pr[:, 0] + blocks[1:] * pr[:, 1], out=qx[:, :2].T)
-        np.multiply(self._q_psi_v, pr[:, 2:], out=qx[:, 2:])
-        np.multiply(self._q_u, u_ref, out=q[self._iu0:].reshape(h, NU))
-        q[self._iu0 + 1] -= 2.0 * self._w_rate * prev
+        np.negative(blocks[:2] * pr[:, 0] + blocks[1:] * pr[:, 1], out=self._q_xy_t)
+        np.multiply(self._q_psi_v, pr[:, 2:], out=self._q_psi_v_out)
+        np.multiply(self._q_u, u_ref, out=self._q_in)
+        self._q[self._iu0 + 1] -= 2.0 * self._w_rate * prev
         return z_warm
 
     def solve(self, state: ArrayLike, reference: ArrayLike, prev_steer: float = 0.0) -> MPCSolution:
@@ -665,7 +672,7 @@ class MPCTracker:
         inputs = z[self._iu0:].reshape(h, NU).copy()
         # OSQP meets the constraints to eps: clip so the applied input is strictly within the limits
         np.minimum(np.maximum(inputs, self._u_lo, out=inputs), self._u_hi, out=inputs)
-        dd0 = self._first_rate_bound()
+        dd0 = self._rate_bound
         inputs[0, 1] = min(max(inputs[0, 1], prev - dd0), prev + dd0)
         # exact speed limit while the first input is held (v = v0 + a T is linear: a plain bound on a)
         hold = min(cfg.period, cfg.dt)

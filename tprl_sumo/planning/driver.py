@@ -13,6 +13,7 @@ accepted or refused with a reason; completion of a lane change is reported in `e
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 import weakref
 from dataclasses import dataclass, field, replace
@@ -152,6 +153,9 @@ class PlannerDriver:
         self._state: np.ndarray | None = None
         self._times: np.ndarray = np.empty(0)
         self._times_list: list[float] = []  # _times as floats
+        self._traj_times: tuple[Trajectory | None, list[float]] = (None, [])  # see _trajectory_times
+        self._footprint_key: tuple | None = None  # see _footprints
+        self._footprint: tuple = ()
 
     # ----------------------------------------------------------------------------------------------- setup
     def attach(self, world: World, vid: str) -> None:
@@ -291,10 +295,13 @@ class PlannerDriver:
         # emergency brake (independent of the plan)
         d_lo = d_hi = st.d
         if self.trajectory is not None:
-            k = np.searchsorted(self.trajectory.t, [now, now + cfg.brake.corridor_horizon])
-            seg = self.trajectory.d[k[0] : max(k[1], k[0] + 1)]
+            # (bisect_left on the times as floats: np.searchsorted's index; ufunc reduce: what .min() calls)
+            t_list = self._trajectory_times()
+            k0 = bisect.bisect_left(t_list, now)
+            k1 = bisect.bisect_left(t_list, now + cfg.brake.corridor_horizon)
+            seg = self.trajectory.d[k0 : max(k1, k0 + 1)]
             if len(seg):
-                d_lo, d_hi = min(d_lo, float(seg.min())), max(d_hi, float(seg.max()))
+                d_lo, d_hi = min(d_lo, float(np.minimum.reduce(seg))), max(d_hi, float(np.maximum.reduce(seg)))
         p = self.params
         neigh = [(o.id, r_s, d, o.speed, o.spec.length, o.spec.width) for o, r_s, d in others]  # Neighbour rows
         reason = (self.brake.threat_rows(st.speed, p.emergency_decel, p.length, p.width, d_lo, d_hi, neigh, self.dt)
@@ -345,24 +352,11 @@ class PlannerDriver:
         else:
             ego_pose = self.frame.path_points([s_rear + v * t for t in t_list],
                                               self.geometry.lane_centre_d(self.lane), 0.05)
-        # covering circles of the footprints (as `footprint_circles`: n slices, one circle each), plain floats
-        p = self.params
-        n_c = 3
-        seg = p.length / n_c
-        lon_e = [-float(p.rear_overhang) + seg * (i + 0.5) for i in range(n_c)]  # type: ignore[arg-type]
-        r_e = math.hypot(seg / 2.0, p.width / 2.0)
+        lon_e, r_e, ext_e = self._footprint_circles()
         ego_c: list[list[tuple[float, float]] | None] = [None] * m  # made when needed
-        ext_e = max(abs(a) for a in lon_e)
         margin = self.brake.config.predict_margin
         for o in near:
-            seg_o = o.spec.length / n_c
-            lon_o = [-0.5 * o.spec.length + seg_o * (i + 0.5) for i in range(n_c)]
-            reach = r_e + math.hypot(seg_o / 2.0, o.spec.width / 2.0) + margin
-            reach2 = reach * reach
-            # no two circles come within reach while the poses' reference points are farther apart than the
-            # circles' offsets plus reach (triangle inequality; 1 nm keeps rounding on the safe side): skip those
-            far = ext_e + max(abs(a) for a in lon_o) + reach + 1e-9
-            far2 = far * far
+            lon_o, reach2, far2 = _pair_reach(o.spec.length, o.spec.width, r_e, ext_e, margin)
             s_o, v_o = o.s, o.speed
             path = o.geometry.frame.path_points([s_o + v_o * t for t in t_list], o.d)
             for k, (x, y, psi) in enumerate(path):
@@ -380,6 +374,26 @@ class PlannerDriver:
                             # the first overlap, due within the stopping time plus the slack (as overlap_threat)
                             return f"predicted overlap with {o.id} in {t_list[k]:.1f} s"
         return ""
+
+    def _footprint_circles(self) -> tuple[list[float], float, float]:
+        """The ego's covering circles (as `footprint_circles`: n slices, one circle each): offsets along the
+        heading from the rear axle [m], radius [m], the largest |offset| [m]; made once per vehicle size."""
+        p = self.params
+        key = (p.length, p.rear_overhang, p.width)
+        if self._footprint_key != key:
+            lon_e = _slices(p.length, -float(p.rear_overhang))  # type: ignore[arg-type]
+            self._footprint = (lon_e, math.hypot(p.length / _N_CIRCLES / 2.0, p.width / 2.0),
+                               max(abs(a) for a in lon_e))
+            self._footprint_key = key
+        return self._footprint
+
+    def _trajectory_times(self) -> list[float]:
+        """The executing trajectory's times [s] as floats (made once per trajectory)."""
+        traj = self.trajectory
+        if self._traj_times[0] is not traj:
+            assert traj is not None
+            self._traj_times = (traj, traj.t.tolist())
+        return self._traj_times[1]
 
     def _predict_times(self, dt: float, horizon: float) -> np.ndarray:
         """The emergency brake's prediction times dt, 2 dt, ... up to `horizon` [s] (computed once per setting)."""
@@ -508,6 +522,29 @@ class PlannerDriver:
         xy = self.frame.xy(s, np.full(n, d))
         psi = np.asarray(self.frame.heading(s + 0.05), dtype=float)
         return np.column_stack([xy, psi, np.full(n, v)])
+
+
+_N_CIRCLES = 3  # covering circles per footprint in the crossing prediction
+
+
+def _slices(length: float, back: float) -> list[float]:
+    """Centres of `_N_CIRCLES` equal slices of a footprint `length` [m] long, from `back` [m] (<= 0) behind
+    the reference point, as offsets along the heading [m] (as `footprint_circles`)."""
+    seg = length / _N_CIRCLES
+    return [back + seg * (i + 0.5) for i in range(_N_CIRCLES)]
+
+
+@functools.lru_cache(maxsize=64)
+def _pair_reach(length: float, width: float, r_e: float, ext_e: float, margin: float
+                ) -> tuple[list[float], float, float]:
+    """Another vehicle's circle offsets along its heading [m] (about its centre), the squared distance [m^2]
+    of two circle centres that touch (with the margin), and the squared distance [m^2] of the two reference
+    points beyond which no circles touch (triangle inequality; 1 nm keeps rounding on the safe side). Pure
+    in its arguments (cached: the same floats every step; callers must not modify the list)."""
+    lon_o = _slices(length, -0.5 * length)
+    reach = r_e + math.hypot(length / _N_CIRCLES / 2.0, width / 2.0) + margin
+    far = ext_e + max(abs(a) for a in lon_o) + reach + 1e-9
+    return lon_o, reach * reach, far * far
 
 
 def _circles(x: float, y: float, psi: float, lon: list[float]) -> list[tuple[float, float]]:

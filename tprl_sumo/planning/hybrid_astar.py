@@ -320,7 +320,10 @@ class Trajectory:
     def sample(self, t: np.ndarray | float) -> FloatArray:
         """States [x, y, psi, v] (..., 4) at times t [s] (linear interpolation, held outside the time range)."""
         t = np.asarray(t, dtype=float)
-        return np.stack([np.interp(t, self.t, a) for a in (self.x, self.y, self.psi, self.v)], axis=-1)
+        out = np.empty(t.shape + (4,))  # (np.stack of the four costs more than the interpolations)
+        for i, a in enumerate((self.x, self.y, self.psi, self.v)):
+            out[..., i] = np.interp(t, self.t, a)
+        return out
 
 
 @dataclass

@@ -423,7 +423,7 @@ class MPCTracker:
         kap = np.divide(tan_d, wb, out=w[2])
         th = 0.5 * kap * s
         th2 = th * th
-        if float(np.abs(th).max()) < 0.2:  # always, for the model cars: |th| <= 0.09 at max steer, 1 m/s
+        if float(np.maximum.reduce(np.abs(th))) < 0.2:  # always, for the model cars: |th| <= 0.09 at max steer, 1 m/s
             g = 1.0 - th2 * (1.0 / 6.0 - th2 / 120.0)  # sin(th)/th, error < 2e-8
             dg = th * (th2 / 30.0 - 1.0 / 3.0)  # g'(th), error < 4e-7
         else:
@@ -629,7 +629,9 @@ class MPCTracker:
             raise ValueError(f"reference must have shape (H+1, 4) = ({h + 1}, 4), got {ref.shape!r}")
         prev = float(prev_steer)
         prev = min(max(prev, -prm.max_steer), prm.max_steer) if math.isfinite(prev) else 0.0
-        if not math.isfinite(float(x0.sum()) + float(ref.sum())):  # any nan/inf makes the sum non-finite
+        # any nan/inf makes the sum non-finite (the ufunc reductions are what .sum() / .all() / .max() call,
+        # without their Python-level wrappers)
+        if not math.isfinite(float(np.add.reduce(x0)) + float(np.add.reduce(ref, axis=None))):
             return self._fallback(x0, prev, "non-finite state or reference", t_start)
         x0[3] = max(x0[3], 0.0)
         # The QP is posed relative to the vehicle: OSQP's relative tolerance scales with the cost's linear term,
@@ -666,7 +668,7 @@ class MPCTracker:
             except Exception as exc:  # the control loop must never die on a solver error
                 return self._fallback(x0, prev, f"OSQP raised {type(exc).__name__}: {exc}", t_start)
             status, iters, z = str(res.info.status), int(res.info.iter), res.x
-        if status not in ("solved", "solved inaccurate") or z is None or not np.isfinite(z).all():
+        if status not in ("solved", "solved inaccurate") or z is None or not np.logical_and.reduce(np.isfinite(z)):
             return self._fallback(x0, prev, f"OSQP status '{status}'", t_start, iters)
         states = z[:self._iu0].reshape(h + 1, NX).copy()
         inputs = z[self._iu0:].reshape(h, NU).copy()

@@ -29,7 +29,7 @@ from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig
 from tprl_sumo.planning.vehicle import VehicleParams, step_scalar
 from tprl_sumo.scaling import REFERENCE, Scale, scaled
 from tprl_sumo.scenario import VehicleSpec
-from tprl_sumo.sim.drivers import idm_accel, take_control
+from tprl_sumo.sim.drivers import take_control
 from tprl_sumo.sim.observation import relative_to
 from tprl_sumo.sim.route import RouteGeometry
 from tprl_sumo.sim.world import BumperPose, World
@@ -483,8 +483,18 @@ class PlannerDriver:
         s_ref = [s_rear + s_rel]
         v_ref = [v]
         # (min(max(x, lo), hi) as conditional expressions: the same value, without the builtin calls)
+        # `idm_accel` inlined, its per-call constants hoisted (the same operations on the same floats; max(a, b)
+        # as `b if b > a else a`, which keeps a NaN first argument as max does)
+        v0_safe = 1e-6 if 1e-6 > v0 else v0
+        brake_term = 2.0 * math.sqrt(a_max * b)
         for _ in range(H):
-            acc = idm_accel(v, v0, gap, v - v_lead if gap is not None else 0.0, a_max, b, t_headway, s0)
+            free = 1.0 - (v / v0_safe) ** 4
+            if gap is None:
+                acc = a_max * free
+            else:
+                push = v * t_headway + v * (v - v_lead) / brake_term
+                s_star = s0 + (push if push > 0.0 else 0.0)
+                acc = a_max * (free - (s_star / (1e-3 if 1e-3 > gap else gap)) ** 2)
             acc = -b if -b > acc else acc
             acc = a_max if acc > a_max else acc
             v_new = v + acc * dt

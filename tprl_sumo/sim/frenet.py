@@ -110,52 +110,14 @@ class FrenetFrame:
         """
         s0 = self._py[5]
         n = self._n_seg
+        segs = self._segs
         closed = self.closed
         centre = bisect.bisect_right(s0, s_hint % self.length if closed else s_hint) - 1
         centre = min(max(centre, 0), n - 1)
         # the window centre-3 .. centre+3, in that order; the first strictly closer segment wins (by 1e-15).
         # On a loop, segment k is k mod n and the centre is kept in [0, n) (shifting a window by n visits the
         # same segments in the same order), so k + _PAD indexes the padded list directly.
-        if closed:
-            lo, hi, off = centre - 3, centre + 4, _PAD
-        else:
-            lo, hi, off = max(centre - 3, 0), min(centre + 4, n), 0
-        best_d2 = math.inf
-        best_k = 0
-        best_t = best_d = 0.0
-        for ax, ay, ux, uy, ln in self._segs[lo + off:hi + off]:
-            rx = x - ax
-            ry = y - ay
-            t = rx * ux + ry * uy
-            if t < 0.0:
-                t = 0.0
-            elif t > ln:
-                t = ln
-            ex = rx - t * ux
-            ey = ry - t * uy
-            dist2 = ex * ex + ey * ey
-            if dist2 < best_d2 - 1e-15:
-                best_d2, best_k, best_t, best_d = dist2, lo, t, ux * ry - uy * rx
-            lo += 1
-        if not (abs(best_k - centre) < 3 or (not closed and (best_k == 0 or best_k == n - 1))):
-            best_k, best_t, best_d = self._walk(x, y, best_k % n if closed else best_k)
-        j = best_k % n if closed else best_k
-        s = s0[j] + best_t
-        if closed and s >= self.length:
-            s -= self.length
-        return s, best_d
-
-    def _walk(self, x: float, y: float, centre: int) -> tuple[int, float, float]:
-        """`project_point`'s search re-centred at `centre` until the closest segment is inside its window:
-        (segment, distance along it [m], signed offset [m]). Consecutive windows share 4 of their 7 segments;
-        each segment's numbers are computed once per call (the same arithmetic, so the same result as
-        evaluating every window afresh; this walk is taken when the hint is several segments off, e.g. another
-        vehicle located from the ego's s)."""
-        n = self._n_seg
-        segs = self._segs
-        closed = self.closed
-        seen: dict[int, tuple[float, float, float]] = {}
-        for _ in range(63):  # (the first window was project_point's)
+        for _ in range(64):
             best_d2 = math.inf
             best_k = 0
             best_t = best_d = 0.0
@@ -165,26 +127,27 @@ class FrenetFrame:
                 lo, hi = max(centre - 3, 0), min(centre + 4, n)
             off = _PAD if closed else 0
             for k in range(lo, hi):
-                key = k % n
-                hit = seen.get(key)
-                if hit is None:
-                    ax, ay, ux, uy, ln = segs[k + off]
-                    rx = x - ax
-                    ry = y - ay
-                    t = rx * ux + ry * uy
-                    if t < 0.0:
-                        t = 0.0
-                    elif t > ln:
-                        t = ln
-                    ex = rx - t * ux
-                    ey = ry - t * uy
-                    hit = seen[key] = (ex * ex + ey * ey, t, ux * ry - uy * rx)
-                if hit[0] < best_d2 - 1e-15:
-                    best_d2, best_k, best_t, best_d = hit[0], k, hit[1], hit[2]
+                ax, ay, ux, uy, ln = segs[k + off]
+                rx = x - ax
+                ry = y - ay
+                t = rx * ux + ry * uy
+                if t < 0.0:
+                    t = 0.0
+                elif t > ln:
+                    t = ln
+                ex = rx - t * ux
+                ey = ry - t * uy
+                dist2 = ex * ex + ey * ey
+                if dist2 < best_d2 - 1e-15:
+                    best_d2, best_k, best_t, best_d = dist2, k, t, ux * ry - uy * rx
             if abs(best_k - centre) < 3 or (not closed and (best_k == 0 or best_k == n - 1)):
                 break
             centre = best_k % n if closed else best_k
-        return best_k, best_t, best_d
+        j = best_k % n if closed else best_k
+        s = s0[j] + best_t
+        if closed and s >= self.length:
+            s -= self.length
+        return s, best_d
 
     def _segment_at(self, s: float) -> tuple[int, float]:
         """The polyline segment holding arc length s (wrapped on loops, clamped on open paths) and the distance

@@ -63,6 +63,21 @@ _JAC_ROWS = np.array([0, 2, 5, 8, 1, 3, 6, 9, 4, 7, 10])
 _SWAP_SIGN = np.array([[-1.0], [1.0]])  # [a; b][::-1] * _SWAP_SIGN = [-b; a]
 
 
+def _const(value: float) -> FloatArray:
+    """A read-only 0-d float64 array of ``value``: the per-solve arithmetic takes its constants this way because
+    numpy 2 sends a Python float operand through its weak-scalar promotion (~0.3 us more per operation on the
+    20-element rows here). The operand's value is the same float64, so every result is the same."""
+    arr = np.array(float(value))
+    arr.flags.writeable = False
+    return arr
+
+
+_ZERO, _HALF, _ONE, _TWO = _const(0.0), _const(0.5), _const(1.0), _const(2.0)
+_SIXTH, _THIRD, _C30, _C120 = _const(1.0 / 6.0), _const(1.0 / 3.0), _const(30.0), _const(120.0)
+_TINY = _const(1e-6)
+_TWO_PI_0 = _const(_TWO_PI)
+
+
 @dataclass
 class MPCConfig:
     """Horizon, weights and solver settings of :class:`MPCTracker` (weights are per squared SI unit)."""
@@ -197,7 +212,7 @@ def _unwrap_near(psi: FloatArray, psi0: float, out: FloatArray | None = None) ->
     d = np.empty_like(psi)
     d[0] = psi[0] + _TWO_PI * round((psi0 - psi[0]) / _TWO_PI)
     steps = psi[1:] - psi[:-1]
-    d[1:] = steps - _TWO_PI * np.rint(steps / _TWO_PI)
+    d[1:] = steps - _TWO_PI_0 * np.rint(steps / _TWO_PI_0)
     return np.add.accumulate(d, out=out)
 
 
@@ -356,6 +371,9 @@ class MPCTracker:
         self._q_xy_t, self._q_psi_v_out = qx[:, :2].T, qx[:, 2:]
         self._q_in = self._q[self._iu0:].reshape(h, NU)
         self._rate_bound = self._first_rate_bound()
+        # the per-solve constants as 0-d arrays (see _const)
+        self._dt0, self._wb0 = _const(cfg.dt), _const(prm.wheelbase)
+        self._w_diff0, self._v_max0 = _const(cfg.w_lon - cfg.w_lat), _const(prm.max_speed)
 
         # Set up with a representative nominal (straight, half speed, slight steer) so every numeric entry
         # is meaningful for OSQP's scaling; the first solve overwrites all of them.
@@ -384,6 +402,7 @@ class MPCTracker:
         needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution")
         self._ext = ext if ext is not None and all(hasattr(ext, k) for k in needed) else None
         self._inf = float(self._solver.constant("OSQP_INFTY"))
+        self._inf_lo, self._inf_hi = _const(-self._inf), _const(self._inf)
 
     @staticmethod
     def _csc_with_map(rows: NDArray[np.int_], cols: NDArray[np.int_], m: int, n: int
@@ -413,19 +432,19 @@ class MPCTracker:
         Rows that share a formula are computed by one stacked operation; every entry takes the same
         floating-point operations in the same order as the per-row formula in its comment (exactly those values).
         """
-        dt, wb = self.config.dt, self.params.wheelbase
+        dt, wb = self._dt0, self._wb0
         n = xs.shape[0]
         psi, v = xs[:, 2], xs[:, 3]
         a, d = us[:, 0], us[:, 1]
-        s = v * dt + 0.5 * a * dt * dt
+        s = v * dt + _HALF * a * dt * dt
         tan_d = np.tan(d)
         w = np.empty((3, n))  # [d x+/d s, d y+/d s, kappa]
         kap = np.divide(tan_d, wb, out=w[2])
-        th = 0.5 * kap * s
+        th = _HALF * kap * s
         th2 = th * th
         if float(np.maximum.reduce(np.abs(th))) < 0.2:  # always, for the model cars: |th| <= 0.09 at max steer, 1 m/s
-            g = 1.0 - th2 * (1.0 / 6.0 - th2 / 120.0)  # sin(th)/th, error < 2e-8
-            dg = th * (th2 / 30.0 - 1.0 / 3.0)  # g'(th), error < 4e-7
+            g = _ONE - th2 * (_SIXTH - th2 / _C120)  # 1 - th2 (1/6 - th2/120) = sin(th)/th, error < 2e-8
+            dg = th * (th2 / _C30 - _THIRD)  # th (th2/30 - 1/3) = g'(th), error < 4e-7
         else:
             small = np.abs(th) < 1e-4
             th_safe = np.where(small, 1.0, th)
@@ -438,16 +457,16 @@ class MPCTracker:
         gcs = g * cs  # [g c, g sn]
         dth = np.empty((3, n))  # [d x+/d th, d y+/d th, 2 = d psi+/d th]
         np.multiply(s, dg * cs + gcs[::-1] * _SWAP_SIGN, out=dth[:2])  # s (dg c - g sn), s (dg sn + g c)
-        np.add(gcs, dth[:2] * 0.5 * kap, out=w[:2])  # g c + dth_x 0.5 kap, g sn + dth_y 0.5 kap
+        np.add(gcs, dth[:2] * _HALF * kap, out=w[:2])  # g c + dth_x 0.5 kap, g sn + dth_y 0.5 kap
         dth[2] = 2.0
-        dk_th = 0.5 * s * (1.0 + tan_d * tan_d) / wb  # d th / d delta
+        dk_th = _HALF * s * (_ONE + tan_d * tan_d) / wb  # 0.5 s (1 + tan^2) / L = d th / d delta
         jac = np.empty((11, n))
         inc = np.empty((4, n))
         np.multiply(s * g, cs, out=inc[:2])  # sg c, sg sn
         np.multiply(inc[1::-1], _SWAP_SIGN, out=jac[:2])  # x+/psi = -sg sn, y+/psi = sg c
         np.multiply(w, self._dt_factors, out=jac[2:8].reshape(2, 3, n))  # /v = w dt, /a = w dt^2/2
         np.multiply(dth, dk_th, out=jac[8:])  # /delta = dth_x dk_th, dth_y dk_th, 2 dk_th
-        np.multiply(th, 2.0, out=inc[2])
+        np.multiply(th, _TWO, out=inc[2])
         np.multiply(a, dt, out=inc[3])
         return jac, inc
 
@@ -465,7 +484,6 @@ class MPCTracker:
         Per stage ``w = 2 stage_w``: ``w (w_lon c c + w_lat s s)``, ``w ((w_lon - w_lat) c s)``,
         ``w (w_lon s s + w_lat c c)`` (the products left to right). Returns the tracker's scratch array.
         """
-        cfg = self.config
         cs = np.empty((2, len(psi_ref)))
         np.cos(psi_ref, out=cs[0])
         np.sin(psi_ref, out=cs[1])
@@ -475,7 +493,7 @@ class MPCTracker:
         diag = out[::2]  # (x,x), (y,y)
         np.add(kk[0], kk[1, ::-1], out=diag)
         np.multiply(self._w2, diag, out=diag)
-        np.multiply((cfg.w_lon - cfg.w_lat) * cs[0], cs[1], out=out[1])
+        np.multiply(self._w_diff0 * cs[0], cs[1], out=out[1])
         np.multiply(self._w2, out[1], out=out[1])
         return out
 
@@ -494,13 +512,12 @@ class MPCTracker:
 
     def _reference_inputs(self, ref: FloatArray) -> FloatArray:
         """Feed-forward ``[a, delta]`` ``(H, 2)`` implied by consecutive reference samples."""
-        prm = self.params
         dr = ref[1:] - ref[:-1]
         ds = np.hypot(dr[:, 0], dr[:, 1])
-        kap = np.where(ds > 1e-6, dr[:, 2] / np.maximum(ds, 1e-6), 0.0)
+        kap = np.where(ds > _TINY, dr[:, 2] / np.maximum(ds, _TINY), _ZERO)
         u = np.empty((self._h, NU))
-        np.divide(dr[:, 3], self.config.dt, out=u[:, 0])
-        np.arctan(prm.wheelbase * kap, out=u[:, 1])
+        np.divide(dr[:, 3], self._dt0, out=u[:, 0])
+        np.arctan(self._wb0 * kap, out=u[:, 1])
         # (np.minimum/np.maximum: np.clip costs ~5x more on tiny arrays)
         np.minimum(np.maximum(u, self._u_lo, out=u), self._u_hi, out=u)
         return u
@@ -522,7 +539,7 @@ class MPCTracker:
         # extend by one linearly extrapolated state (only a linearisation point: exactness not needed)
         if shift == 1.0:  # the usual case, control period = dt
             xs[:h] = states[1:]
-            np.subtract(2.0 * states[-1], states[-2], out=xs[h])
+            np.subtract(_TWO * states[-1], states[-2], out=xs[h])
             us[:h - 1] = inputs[1:]
             us[h - 1] = inputs[-1]
         else:
@@ -547,7 +564,7 @@ class MPCTracker:
         ``prev`` (clamped) as :meth:`solve` prepared them, positions relative to ``origin`` [m] (the state's
         position in the world). Returns OSQP's warm start (``None``: none).
         """
-        cfg, prm, h = self.config, self.params, self._h
+        cfg, h = self.config, self._h
         # heading continuity: unwrap the reference, then put it on the state's branch
         _unwrap_near(ref[:, 2], x0[2], out=ref[:, 2])
         u_ref = self._reference_inputs(ref)
@@ -598,7 +615,7 @@ class MPCTracker:
         lo[r_rate0] = prev - dd0
         hi[r_rate0] = prev + dd0
         # above max_speed (e.g. handed over fast), allow what comfortable braking can reach
-        np.maximum(prm.max_speed, x0[3] - self._v_brake, out=self._hi_v)
+        np.maximum(self._v_max0, x0[3] - self._v_brake, out=self._hi_v)
 
         # cost: stage k = 1..H on x_k, inputs on u_k
         pr = ref[1:]
@@ -646,8 +663,8 @@ class MPCTracker:
         ext = self._ext
         if ext is not None:  # what OSQP.update / warm_start / solve(raise_error=False) hand to the extension
             lo, hi = self._l, self._u
-            np.maximum(lo, -self._inf, out=lo)  # a no-op unless a bound is beyond OSQP_INFTY
-            np.minimum(hi, self._inf, out=hi)
+            np.maximum(lo, self._inf_lo, out=lo)  # a no-op unless a bound is beyond OSQP_INFTY
+            np.minimum(hi, self._inf_hi, out=hi)
             ext.update_data_vec(q=self._q, l=lo, u=hi)
             ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
             if z_warm is not None:
@@ -681,7 +698,7 @@ class MPCTracker:
         inputs[0, 0] = min(inputs[0, 0], max(-prm.max_decel, (prm.max_speed - x0[3]) / hold))
         states[:, :2] += origin
         states[0] = x0
-        np.maximum(states[:, 3], 0.0, out=states[:, 3])  # v >= 0 holds to OSQP's tolerance; make it exact
+        np.maximum(states[:, 3], _ZERO, out=states[:, 3])  # v >= 0 holds to OSQP's tolerance; make it exact
         self._prev = (states, inputs)
         self._fallback_age = 0
         return MPCSolution(

@@ -12,6 +12,8 @@ accepted or refused with a reason; completion of a lane change is reported in `e
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 import weakref
 from dataclasses import dataclass, field, replace
@@ -27,7 +29,7 @@ from tprl_sumo.planning.safety import EmergencyBrake, EmergencyBrakeConfig
 from tprl_sumo.planning.vehicle import VehicleParams, step_scalar
 from tprl_sumo.scaling import REFERENCE, Scale, scaled
 from tprl_sumo.scenario import VehicleSpec
-from tprl_sumo.sim.drivers import idm_accel, take_control
+from tprl_sumo.sim.drivers import take_control
 from tprl_sumo.sim.observation import relative_to
 from tprl_sumo.sim.route import RouteGeometry
 from tprl_sumo.sim.world import BumperPose, World
@@ -151,6 +153,10 @@ class PlannerDriver:
         self._times_key: tuple[float, float] | None = None
         self._state: np.ndarray | None = None
         self._times: np.ndarray = np.empty(0)
+        self._times_list: list[float] = []  # _times as floats
+        self._traj_times: tuple[Trajectory | None, list[float]] = (None, [])  # see _trajectory_times
+        self._footprint_key: tuple | None = None  # see _footprints
+        self._footprint: tuple = ()
 
     # ----------------------------------------------------------------------------------------------- setup
     def attach(self, world: World, vid: str) -> None:
@@ -292,10 +298,13 @@ class PlannerDriver:
         # emergency brake (independent of the plan)
         d_lo = d_hi = st.d
         if self.trajectory is not None:
-            k = np.searchsorted(self.trajectory.t, [now, now + cfg.brake.corridor_horizon])
-            seg = self.trajectory.d[k[0] : max(k[1], k[0] + 1)]
+            # (bisect_left on the times as floats: np.searchsorted's index; ufunc reduce: what .min() calls)
+            t_list = self._trajectory_times()
+            k0 = bisect.bisect_left(t_list, now)
+            k1 = bisect.bisect_left(t_list, now + cfg.brake.corridor_horizon)
+            seg = self.trajectory.d[k0 : max(k1, k0 + 1)]
             if len(seg):
-                d_lo, d_hi = min(d_lo, float(seg.min())), max(d_hi, float(seg.max()))
+                d_lo, d_hi = min(d_lo, float(np.minimum.reduce(seg))), max(d_hi, float(np.maximum.reduce(seg)))
         p = self.params
         neigh = [(o.id, r_s, d, o.speed, o.spec.length, o.spec.width) for o, r_s, d in others]  # Neighbour rows
         reason = (self.brake.threat_rows(st.speed, p.emergency_decel, p.length, p.width, d_lo, d_hi, neigh, self.dt)
@@ -352,34 +361,21 @@ class PlannerDriver:
         decel = self.params.emergency_decel
         # `overlap_threat` reports the first predicted overlap only when it is due within the stopping time plus
         # the slack: the prediction stops there (the same first hit, or none, as over the whole horizon)
-        m = int(np.searchsorted(times, v / decel + self.brake.config.predict_slack, side="right"))
+        # (bisect on the same floats: np.searchsorted's side="right" index, without its per-call cost)
+        m = bisect.bisect_right(self._times_list, v / decel + self.brake.config.predict_slack)
         if m == 0:
             return ""
-        times = times[:m]
-        t_list = times.tolist()
+        t_list = self._times_list[:m]
         if self.trajectory is not None:
-            ego_pose = self.trajectory.sample(now + times).tolist()  # rear axle [x, y, psi, v]
+            ego_pose = self.trajectory.sample(now + times[:m]).tolist()  # rear axle [x, y, psi, v]
         else:
             ego_pose = self.frame.path_points([s_rear + v * t for t in t_list],
                                               self.geometry.lane_centre_d(self.lane), 0.05)
-        # covering circles of the footprints (as `footprint_circles`: n slices, one circle each), plain floats
-        p = self.params
-        n_c = 3
-        seg = p.length / n_c
-        lon_e = [-float(p.rear_overhang) + seg * (i + 0.5) for i in range(n_c)]  # type: ignore[arg-type]
-        r_e = math.hypot(seg / 2.0, p.width / 2.0)
+        lon_e, r_e, ext_e = self._footprint_circles()
         ego_c: list[list[tuple[float, float]] | None] = [None] * m  # made when needed
-        ext_e = max(abs(a) for a in lon_e)
         margin = self.brake.config.predict_margin
         for o in near:
-            seg_o = o.spec.length / n_c
-            lon_o = [-0.5 * o.spec.length + seg_o * (i + 0.5) for i in range(n_c)]
-            reach = r_e + math.hypot(seg_o / 2.0, o.spec.width / 2.0) + margin
-            reach2 = reach * reach
-            # no two circles come within reach while the poses' reference points are farther apart than the
-            # circles' offsets plus reach (triangle inequality; 1 nm keeps rounding on the safe side): skip those
-            far = ext_e + max(abs(a) for a in lon_o) + reach + 1e-9
-            far2 = far * far
+            lon_o, reach2, far2 = _pair_reach(o.spec.length, o.spec.width, r_e, ext_e, margin)
             s_o, v_o = o.s, o.speed
             path = o.geometry.frame.path_points([s_o + v_o * t for t in t_list], o.d)
             for k, (x, y, psi) in enumerate(path):
@@ -398,11 +394,32 @@ class PlannerDriver:
                             return f"predicted overlap with {o.id} in {t_list[k]:.1f} s"
         return ""
 
+    def _footprint_circles(self) -> tuple[list[float], float, float]:
+        """The ego's covering circles (as `footprint_circles`: n slices, one circle each): offsets along the
+        heading from the rear axle [m], radius [m], the largest |offset| [m]; made once per vehicle size."""
+        p = self.params
+        key = (p.length, p.rear_overhang, p.width)
+        if self._footprint_key != key:
+            lon_e = _slices(p.length, -float(p.rear_overhang))  # type: ignore[arg-type]
+            self._footprint = (lon_e, math.hypot(p.length / _N_CIRCLES / 2.0, p.width / 2.0),
+                               max(abs(a) for a in lon_e))
+            self._footprint_key = key
+        return self._footprint
+
+    def _trajectory_times(self) -> list[float]:
+        """The executing trajectory's times [s] as floats (made once per trajectory)."""
+        traj = self.trajectory
+        if self._traj_times[0] is not traj:
+            assert traj is not None
+            self._traj_times = (traj, traj.t.tolist())
+        return self._traj_times[1]
+
     def _predict_times(self, dt: float, horizon: float) -> np.ndarray:
         """The emergency brake's prediction times dt, 2 dt, ... up to `horizon` [s] (computed once per setting)."""
         key = (dt, horizon)
         if self._times_key != key:
             self._times = dt * np.arange(1, int(horizon / dt) + 1)
+            self._times_list = self._times.tolist()
             self._times_key = key
         return self._times
 
@@ -485,8 +502,18 @@ class PlannerDriver:
         s_ref = [s_rear + s_rel]
         v_ref = [v]
         # (min(max(x, lo), hi) as conditional expressions: the same value, without the builtin calls)
+        # `idm_accel` inlined, its per-call constants hoisted (the same operations on the same floats; max(a, b)
+        # as `b if b > a else a`, which keeps a NaN first argument as max does)
+        v0_safe = 1e-6 if 1e-6 > v0 else v0
+        brake_term = 2.0 * math.sqrt(a_max * b)
         for _ in range(H):
-            acc = idm_accel(v, v0, gap, v - v_lead if gap is not None else 0.0, a_max, b, t_headway, s0)
+            free = 1.0 - (v / v0_safe) ** 4
+            if gap is None:
+                acc = a_max * free
+            else:
+                push = v * t_headway + v * (v - v_lead) / brake_term
+                s_star = s0 + (push if push > 0.0 else 0.0)
+                acc = a_max * (free - (s_star / (1e-3 if 1e-3 > gap else gap)) ** 2)
             acc = -b if -b > acc else acc
             acc = a_max if acc > a_max else acc
             v_new = v + acc * dt
@@ -524,6 +551,29 @@ class PlannerDriver:
         xy = self.frame.xy(s, np.full(n, d))
         psi = np.asarray(self.frame.heading(s + 0.05), dtype=float)
         return np.column_stack([xy, psi, np.full(n, v)])
+
+
+_N_CIRCLES = 3  # covering circles per footprint in the crossing prediction
+
+
+def _slices(length: float, back: float) -> list[float]:
+    """Centres of `_N_CIRCLES` equal slices of a footprint `length` [m] long, from `back` [m] (<= 0) behind
+    the reference point, as offsets along the heading [m] (as `footprint_circles`)."""
+    seg = length / _N_CIRCLES
+    return [back + seg * (i + 0.5) for i in range(_N_CIRCLES)]
+
+
+@functools.lru_cache(maxsize=64)
+def _pair_reach(length: float, width: float, r_e: float, ext_e: float, margin: float
+                ) -> tuple[list[float], float, float]:
+    """Another vehicle's circle offsets along its heading [m] (about its centre), the squared distance [m^2]
+    of two circle centres that touch (with the margin), and the squared distance [m^2] of the two reference
+    points beyond which no circles touch (triangle inequality; 1 nm keeps rounding on the safe side). Pure
+    in its arguments (cached: the same floats every step; callers must not modify the list)."""
+    lon_o = _slices(length, -0.5 * length)
+    reach = r_e + math.hypot(length / _N_CIRCLES / 2.0, width / 2.0) + margin
+    far = ext_e + max(abs(a) for a in lon_o) + reach + 1e-9
+    return lon_o, reach * reach, far * far
 
 
 def _circles(x: float, y: float, psi: float, lon: list[float]) -> list[tuple[float, float]]:

@@ -82,21 +82,29 @@ def _kill_a_worker_mid_epoch(out: Path, after_s: float) -> dict:
     """Wait until the workers of `out` are up, then SIGKILL worker 1 `after_s` later (during collection)."""
     seen: dict = {}
     path = RunDir(out).collectors
-    for _ in range(600):
+    for _ in range(3000):  # (Ray actors importing torch and SUMO on a loaded 2-core machine: up to minutes)
         if path.is_file():
             break
         time.sleep(0.1)
+    else:
+        seen["error"] = f"{path} was not written within 300 s"
+        return seen
     info = json.loads(path.read_text())
     time.sleep(after_s)
     pid = info["workers"][1]["pid"]
-    os.kill(pid, signal.SIGKILL)
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except ProcessLookupError:  # the epoch was over before the kill: the test says so instead of passing
+        seen["gone"] = pid
+        return seen
     seen["killed"] = pid
     return seen
 
 
 @pytest.mark.parametrize("on_ray", [False, True], ids=["local", "ray"])
 def test_a_worker_killed_mid_epoch_is_replaced_and_the_metrics_do_not_change(on_ray, request, tmp_path):
-    over = {"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1}
+    # (8,000 steps: ~2 s of collection per worker, so that the kill 0.3 s after the workers are up lands in it)
+    over = {"env.variant": "no-skip", "run.steps_per_epoch": 8000, "run.epochs": 1}
     if on_ray:
         over["run.ray"] = request.getfixturevalue("ray_cluster").address
     cfg = config(**over)
@@ -104,11 +112,11 @@ def test_a_worker_killed_mid_epoch_is_replaced_and_the_metrics_do_not_change(on_
     train(cfg, ref)
     out = tmp_path / "killed"
     result: dict = {}
-    killer = threading.Thread(target=lambda: result.update(_kill_a_worker_mid_epoch(out, 1.0)))
+    killer = threading.Thread(target=lambda: result.update(_kill_a_worker_mid_epoch(out, 0.3)))
     killer.start()
     train(cfg, out)
     killer.join()
-    assert "killed" in result
+    assert "killed" in result, f"no worker was killed mid-epoch: {result}"
     after = json.loads(RunDir(out).collectors.read_text())
     assert after["workers"][1]["pid"] != result["killed"]  # a new process took its place
     assert metrics(out) == metrics(ref)
@@ -130,7 +138,8 @@ def test_a_node_that_leaves_mid_epoch_is_replaced_and_the_metrics_do_not_change(
     node; that node is removed (its processes killed, no graceful drain) during the epoch's collection. The
     worker is replaced on the node left free, and the epoch's metrics equal those of an uninterrupted local run."""
     cluster = ray_cluster
-    over = {"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1}
+    # (8,000 steps: ~2 s of collection per worker, so that the kill 0.3 s after the workers are up lands in it)
+    over = {"env.variant": "no-skip", "run.steps_per_epoch": 8000, "run.epochs": 1}
     ref = tmp_path / "ref"
     train(config(**over), ref)
     cluster.add_node(num_cpus=1)

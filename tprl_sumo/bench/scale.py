@@ -37,11 +37,14 @@ def _load() -> float | None:
 
 
 def bench_scale(max_collectors: int | None = None, ray_address: str | None = None, scenario: str = "oval_train",
-                variant: str = "no-skip", steps_per_worker: int = 2000, batches: int = 1, rounds: int = 5,
+                variant: str = "no-skip", steps_per_worker: int | None = None, batches: int = 1, rounds: int = 5,
                 seed: int = 0) -> dict[str, Any]:
     """Throughput [sim steps/s] of k = 1..max_collectors rollout workers (default: the cores) and their
     efficiency against k x the one-worker throughput of the same round, local processes or (with
-    `ray_address`) Ray actors; see the module docstring for the rounds."""
+    `ray_address`) Ray actors; see the module docstring for the rounds. `steps_per_worker` defaults to what a
+    worker collects per epoch in a default training with max_collectors collectors (run.steps_per_epoch / K):
+    a batch then costs what an epoch's collection costs, fixed costs per batch (weights out, samples back)
+    included in the proportion training sees them."""
     from tprl_sumo.agents.config import TrainConfig
     from tprl_sumo.agents.env_handle import build_env
     from tprl_sumo.agents.ppo import acting_policy
@@ -49,6 +52,8 @@ def bench_scale(max_collectors: int | None = None, ray_address: str | None = Non
     from tprl_sumo.agents.seeding import epoch_seed
 
     kmax = max_collectors or os.cpu_count() or 1
+    if steps_per_worker is None:
+        steps_per_worker = max(1, TrainConfig().run.steps_per_epoch // kmax)
     for name, value in (("--max-collectors", kmax), ("--steps", steps_per_worker), ("--batches", batches),
                         ("--rounds", rounds)):
         if value < 1:

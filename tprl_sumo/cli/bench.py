@@ -181,7 +181,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsc.add_argument("--max-collectors", type=int_at_least(1), default=None, dest="max_collectors",
                      help="largest K (default: the number of cores)")
     bsc.add_argument("--ray", metavar="ADDRESS", default=None, help="Ray actors at auto | local | HOST:PORT")
-    bsc.add_argument("--steps", type=int_at_least(1), default=2000, help="simulation steps per worker per batch")
+    bsc.add_argument("--steps", type=int_at_least(1), default=None,
+                     help="simulation steps per worker per batch (default: a worker's share of a default "
+                          "training epoch at K collectors, 20000 / K)")
     bsc.add_argument("--batches", type=int_at_least(1), default=1, help="timed batches per k per round")
     bsc.add_argument("--rounds", type=int_at_least(1), default=5,
                      help="rounds, each timing every k once (the figures are their medians)")

@@ -76,6 +76,7 @@ _ZERO, _HALF, _ONE, _TWO = _const(0.0), _const(0.5), _const(1.0), _const(2.0)
 _SIXTH, _THIRD, _C30, _C120 = _const(1.0 / 6.0), _const(1.0 / 3.0), _const(30.0), _const(120.0)
 _TINY = _const(1e-6)
 _TWO_PI_0 = _const(_TWO_PI)
+_SOLVERS = ("osqp", "daqp")
 
 
 @dataclass
@@ -124,6 +125,12 @@ class MPCConfig:
     max_nominal_dev: tuple[float, float] = (0.3, 0.5)
     """Largest (position [m], heading [rad]) gap between the state and the shifted previous solution for the
     latter to be the linearisation point; otherwise the reference is used."""
+    solver: str = "osqp"
+    """QP solver: ``"osqp"`` (the sparse QP over states and inputs, the default) or ``"daqp"`` (the condensed
+    QP over the inputs alone -- states eliminated through the same linearised dynamics -- solved by DAQP's dual
+    active-set method; needs the ``daqp`` package). ``eps_abs``, ``eps_rel``, ``polish``,
+    ``check_termination`` and ``time_limit`` are OSQP's; DAQP takes ``max_iter`` as its iteration cap (active-set
+    iterations) and solves to its own tolerances (~1e-6 on the constraints, the optimum exactly otherwise)."""
 
     #: how each setting follows the vehicle and net (tprl_sumo.scaling): weights per squared error of what the
     #: errors scale as, so that the balance of the cost terms is the same at every scale
@@ -133,7 +140,7 @@ class MPCConfig:
     }
     UNSCALED: ClassVar[tuple[str, ...]] = (
         "horizon", "dt", "control_period", "w_steer", "w_steer_rate", "terminal_factor", "eps_abs", "eps_rel",
-        "max_iter", "polish", "warm_start", "check_termination", "time_limit",
+        "max_iter", "polish", "warm_start", "check_termination", "time_limit", "solver",
     )
 
     def __post_init__(self) -> None:
@@ -160,6 +167,8 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.max_iter must be an int >= 1, got {self.max_iter!r}")
         if self.time_limit < 0.0:
             raise ValueError(f"MPCConfig.time_limit must be >= 0 [s], got {self.time_limit!r}")
+        if self.solver not in _SOLVERS:
+            raise ValueError(f"MPCConfig.solver must be one of {', '.join(map(repr, _SOLVERS))}, got {self.solver!r}")
 
     @property
     def period(self) -> float:
@@ -229,7 +238,12 @@ class MPCTracker:
         self._iu0 = NX * (h + 1)  # index of u_0[0] in z
         self._prev: tuple[FloatArray, FloatArray] | None = None  # last predicted states, inputs
         self._fallback_age = 0  # consecutive fallbacks since the last good solve
-        self._build_problem()
+        self._qp = None  # DAQP's workspace (solver "daqp"), else None
+        self._build_common()
+        if cfg.solver == "daqp":
+            self._build_condensed()
+        else:
+            self._build_problem()
 
     # ------------------------------------------------------------------ set-up (once)
     @overload
@@ -247,6 +261,19 @@ class MPCTracker:
 
     def _ui(self, k: int | NDArray[np.int_], j: int) -> NDArray[np.int_] | int:
         return self._iu0 + NU * k + j
+
+    def _build_common(self) -> None:
+        """Constants of the per-call arithmetic both QP forms share (linearisation, bounds, fallbacks)."""
+        cfg, prm, h = self.config, self.params, self._h
+        k1 = np.arange(1, h + 1)
+        self._dt_factors = np.array([cfg.dt, 0.5 * cfg.dt * cfg.dt]).reshape(2, 1, 1)  # d s / d v, d s / d a
+        self._u_lo = np.array([-prm.max_decel, -prm.max_steer])
+        self._u_hi = np.array([prm.max_accel, prm.max_steer])
+        self._v_brake = prm.max_decel * cfg.dt * k1  # speed comfortable braking removes by stage k
+        self._rate_bound = self._first_rate_bound()
+        # the per-solve constants as 0-d arrays (see _const)
+        self._dt0, self._wb0 = _const(cfg.dt), _const(prm.wheelbase)
+        self._w_diff0, self._v_max0 = _const(cfg.w_lon - cfg.w_lat), _const(prm.max_speed)
 
     def _build_problem(self) -> None:
         """Sparsity patterns, index maps into the CSC data, constant entries and bounds; OSQP setup."""
@@ -342,7 +369,6 @@ class MPCTracker:
         # the same positions for the stacked Jacobian (11, H) of _jacobian: row _JAC_ROWS[e] is entry e
         self._a_jac_pos = np.empty((len(self._jac_pattern), h), dtype=np.int64)
         self._a_jac_pos[_JAC_ROWS] = self._a_var_pos.reshape(h, -1).T
-        self._dt_factors = np.array([cfg.dt, 0.5 * cfg.dt * cfg.dt]).reshape(2, 1, 1)  # d s / d v, d s / d a
         self._pattern = {"P": (P.indices.copy(), P.indptr.copy()), "A": (A.indices.copy(), A.indptr.copy())}
 
         # ---- constant bounds
@@ -359,9 +385,6 @@ class MPCTracker:
         # linear-cost factors: q = factor * reference value
         self._q_psi_v = -2.0 * np.column_stack([cfg.w_heading * stage_w, cfg.w_speed * stage_w])
         self._q_u = np.array([-2.0 * cfg.w_accel, -2.0 * cfg.w_steer])
-        self._u_lo = np.array([-prm.max_decel, -prm.max_steer])
-        self._u_hi = np.array([prm.max_accel, prm.max_steer])
-        self._v_brake = prm.max_decel * cfg.dt * k1  # speed comfortable braking removes by stage k
         # views into _l, _u, _q written by every solve (made once: a slice and a reshape cost as much as the
         # arithmetic on these 20-element rows)
         self._off = self._l[r_dyn0:r_box0].reshape(h, NX).T  # (4, H) dynamics offsets
@@ -370,10 +393,6 @@ class MPCTracker:
         qx = self._q[NX:self._iu0].reshape(h, NX)
         self._q_xy_t, self._q_psi_v_out = qx[:, :2].T, qx[:, 2:]
         self._q_in = self._q[self._iu0:].reshape(h, NU)
-        self._rate_bound = self._first_rate_bound()
-        # the per-solve constants as 0-d arrays (see _const)
-        self._dt0, self._wb0 = _const(cfg.dt), _const(prm.wheelbase)
-        self._w_diff0, self._v_max0 = _const(cfg.w_lon - cfg.w_lat), _const(prm.max_speed)
 
         # Set up with a representative nominal (straight, half speed, slight steer) so every numeric entry
         # is meaningful for OSQP's scaling; the first solve overwrites all of them.
@@ -557,14 +576,15 @@ class MPCTracker:
             xs[:, 2] += _TWO_PI * turns
         return xs, us, z
 
-    def _assemble(self, x0: FloatArray, ref: FloatArray, prev: float, origin: FloatArray) -> FloatArray | None:
-        """Write the QP of one solve into the fixed-pattern data ``_q``, ``_l``, ``_u``, ``_Px``, ``_Ax``.
+    def _nominal(self, x0: FloatArray, ref: FloatArray, origin: FloatArray
+                 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray | None]:
+        """Feed-forward inputs and the linearisation point of one solve: ``(u_ref, xs_nom, us_nom, z)``.
 
-        ``x0`` (speed already >= 0), ``ref`` (a private copy: its headings are unwrapped in place) and
-        ``prev`` (clamped) as :meth:`solve` prepared them, positions relative to ``origin`` [m] (the state's
-        position in the world). Returns OSQP's warm start (``None``: none).
+        Unwraps ``ref``'s headings in place onto the state's branch first. The nominal is the previous solution
+        shifted by one period (``z``: both in the sparse QP's variable order, OSQP's warm start) when there is
+        one close enough to ``x0``, else the reference and its feed-forward (``z`` None).
         """
-        cfg, h = self.config, self._h
+        cfg = self.config
         # heading continuity: unwrap the reference, then put it on the state's branch
         _unwrap_near(ref[:, 2], x0[2], out=ref[:, 2])
         u_ref = self._reference_inputs(ref)
@@ -577,13 +597,22 @@ class MPCTracker:
             gap = shifted[0][0] - x0
             if math.hypot(gap[0], gap[1]) > dev_p or abs(gap[2]) > dev_psi:
                 shifted = None
-        z_warm: FloatArray | None
         if shifted is not None:
-            xs_nom, us_nom, z_warm = shifted
-        else:
-            xs_nom, us_nom = ref, u_ref
+            return u_ref, shifted[0], shifted[1], shifted[2]
+        return u_ref, ref, u_ref, None
+
+    def _assemble(self, x0: FloatArray, ref: FloatArray, prev: float, origin: FloatArray) -> FloatArray | None:
+        """Write the QP of one solve into the fixed-pattern data ``_q``, ``_l``, ``_u``, ``_Px``, ``_Ax``.
+
+        ``x0`` (speed already >= 0), ``ref`` (a private copy: its headings are unwrapped in place) and
+        ``prev`` (clamped) as :meth:`solve` prepared them, positions relative to ``origin`` [m] (the state's
+        position in the world). Returns OSQP's warm start (``None``: none).
+        """
+        cfg, h = self.config, self._h
+        u_ref, xs_nom, us_nom, z_warm = self._nominal(x0, ref, origin)
+        if z_warm is None and cfg.warm_start:
             # OSQP's own warm start would be the last solution, possibly far away (reset, teleport)
-            z_warm = np.concatenate([ref.ravel(), u_ref.ravel()]) if cfg.warm_start else None
+            z_warm = np.concatenate([ref.ravel(), u_ref.ravel()])
         xs_nom = xs_nom[:h]
         jac, inc = self._jacobian(xs_nom, us_nom)
 
@@ -658,6 +687,8 @@ class MPCTracker:
         x_rel = x0.copy()
         x_rel[:2] = 0.0
         ref[:, :2] -= origin
+        if self._qp is not None:
+            return self._solve_condensed(x0, x_rel, ref, prev, origin, t_start)
         z_warm = self._assemble(x_rel, ref, prev, origin)
 
         ext = self._ext
@@ -689,7 +720,15 @@ class MPCTracker:
             return self._fallback(x0, prev, f"OSQP status '{status}'", t_start, iters)
         states = z[:self._iu0].reshape(h + 1, NX).copy()
         inputs = z[self._iu0:].reshape(h, NU).copy()
-        # OSQP meets the constraints to eps: clip so the applied input is strictly within the limits
+        return self._accept(x0, states, inputs, prev, origin, "solved" if status == "solved" else "solved_inaccurate",
+                            iters, t_start)
+
+    def _accept(self, x0: FloatArray, states: FloatArray, inputs: FloatArray, prev: float, origin: FloatArray,
+                status: str, iters: int, t_start: float) -> MPCSolution:
+        """The solution of a successful solve from the solver's ``states`` ``(H+1, 4)`` (relative to
+        ``origin``) and ``inputs`` ``(H, 2)`` (both private copies, changed in place)."""
+        cfg, prm = self.config, self.params
+        # the solver meets the constraints to its tolerance: clip so the applied input is strictly within the limits
         np.minimum(np.maximum(inputs, self._u_lo, out=inputs), self._u_hi, out=inputs)
         dd0 = self._rate_bound
         inputs[0, 1] = min(max(inputs[0, 1], prev - dd0), prev + dd0)
@@ -698,14 +737,203 @@ class MPCTracker:
         inputs[0, 0] = min(inputs[0, 0], max(-prm.max_decel, (prm.max_speed - x0[3]) / hold))
         states[:, :2] += origin
         states[0] = x0
-        np.maximum(states[:, 3], _ZERO, out=states[:, 3])  # v >= 0 holds to OSQP's tolerance; make it exact
+        np.maximum(states[:, 3], _ZERO, out=states[:, 3])  # v >= 0 holds to the solver's tolerance; make it exact
         self._prev = (states, inputs)
         self._fallback_age = 0
         return MPCSolution(
-            accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states,
-            status="solved" if status == "solved" else "solved_inaccurate",
+            accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states, status=status,
             solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters, dt=cfg.dt,
         )
+
+    # ------------------------------------------------------------------ condensed QP, solved by DAQP
+    def _build_condensed(self) -> None:
+        """Constant parts of the condensed QP over the inputs ``u = [a_0..a_{H-1}, d_0..d_{H-1}]``; DAQP set-up.
+
+        The states follow from the inputs through the linearised dynamics, ``x_k = free_k + T_k u``: the speed
+        row is ``v_k = v_0 + dt sum_{j<k} a_j`` (its sensitivity ``T_v`` is constant), heading and position are
+        cumulative sums of the per-stage increments, so each sensitivity row is the running sum of the
+        Jacobian-weighted rows of the one below it (see :meth:`_solve_condensed`). Constant here: ``T_v``, the
+        input cost and the speed cost's Hessian (``T_v`` is), the constraint matrix (steer-rate rows and the
+        speed rows ``T_v`` over the accelerations) and the input boxes.
+        """
+        try:
+            import daqp
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ImportError("MPCConfig(solver='daqp') needs the 'daqp' package (pip install daqp)") from exc
+        cfg, prm, h = self.config, self.params, self._h
+        n = NU * h
+        stage_w = np.ones(h)
+        stage_w[-1] = cfg.terminal_factor
+        w_rate = cfg.w_steer_rate / cfg.dt**2
+        self._w_rate = w_rate
+        # sensitivities of the states x_0..x_H (rows) to u: [x, y, psi, v]; row 0 (x_0) stays zero
+        self._sens = np.zeros((NX, h + 1, n))
+        t_v = self._sens[3, :, :h]
+        t_v[:] = np.tril(np.full((h + 1, h), cfg.dt), -1)  # d v_k / d a_j = dt for j < k
+        self._t_v_stage = t_v[:h].copy()  # d v_m / d a for the stages m = 0..H-1 that drive psi, x, y
+        self._incr_psi = np.zeros((h, n))  # per-stage increments of psi's sensitivities
+        self._incr_xy = np.zeros((2, h, n))
+        self._incr_psi_flat = self._incr_psi.reshape(-1)
+        self._incr_xy_flat = self._incr_xy.reshape(2, -1)
+        ks = np.arange(h)
+        self._diag_a = ks * n + ks  # flat positions of (stage m, a_m), (stage m, d_m) in an (H, 2H) array
+        self._diag_d = self._diag_a + h
+        # cost: sum_k w (e)^2 over the stages k = 1..H = 0.5 u' (E'E + H_const) u + f' u with E the weighted
+        # (rotated) position and heading sensitivities; square roots of 2 w stage_w
+        self._sq_pos = np.sqrt(2.0 * np.array([[cfg.w_lon], [cfg.w_lat]]) * stage_w)  # (2, H)
+        self._sq_psi = np.sqrt(2.0 * cfg.w_heading * stage_w)[:, None]
+        self._w_v = 2.0 * cfg.w_speed * stage_w
+        self._tv_w = (t_v[1:] * self._w_v[:, None]).T.copy()  # T_v' diag(2 w_speed stage_w), (H, H)
+        self._E = np.empty((3, h, n))
+        self._E2 = self._E.reshape(3 * h, n)
+        self._free = np.empty((NX, h + 1))  # states of zero input deviation: x_k = free_k + T_k u
+        self._off_c = np.empty((NX, h))
+        self._resid = np.empty((3, h))
+        self._hess = np.empty((n, n))
+        self._grad = np.empty(n)
+        h_const = np.zeros((n, n))
+        h_const[:h, :h] = 2.0 * cfg.w_accel * np.eye(h) + t_v[1:].T @ (self._w_v[:, None] * t_v[1:])
+        diag_d = np.full(h, 2.0 * (cfg.w_steer + 2.0 * w_rate))
+        diag_d[-1] = 2.0 * (cfg.w_steer + w_rate)
+        h_const[h:, h:] = np.diag(diag_d) + np.diag(np.full(h - 1, -2.0 * w_rate), 1) \
+            + np.diag(np.full(h - 1, -2.0 * w_rate), -1)
+        self._h_const = h_const
+        self._q_a, self._q_d = _const(-2.0 * cfg.w_accel), _const(-2.0 * cfg.w_steer)
+        # constraints: simple bounds on u (the first 2H), then H-1 steer-rate rows, then H speed rows
+        a_rows = np.zeros((2 * h - 1, n))
+        j = np.arange(1, h)
+        a_rows[j - 1, h + j] = 1.0
+        a_rows[j - 1, h + j - 1] = -1.0
+        a_rows[h - 1:, :h] = t_v[1:]
+        m = n + a_rows.shape[0]
+        self._bu, self._bl = np.empty(m), np.empty(m)
+        self._bu[:h], self._bl[:h] = prm.max_accel, -prm.max_decel
+        self._bu[h:n], self._bl[h:n] = prm.max_steer, -prm.max_steer
+        dd = prm.max_steer_rate * cfg.dt
+        self._bu[n:n + h - 1], self._bl[n:n + h - 1] = dd, -dd
+        self._r_v = n + h - 1  # first speed row
+        self._bu[self._r_v:], self._bl[self._r_v:] = prm.max_speed, 0.0
+        self._box = (float(prm.max_steer), float(-prm.max_steer))
+        self._sense0 = np.zeros(m, dtype=np.intc)
+        self._a_rows = a_rows
+        model = daqp.Model()
+        model.settings = {"iter_limit": cfg.max_iter}
+        flag, _ = model.setup(h_const.copy(), np.zeros(n), a_rows, self._bu.copy(), self._bl.copy(),
+                              self._sense0.copy())
+        if flag < 0:  # a bug in this module (the constant Hessian is positive definite)
+            raise AssertionError(f"DAQP set-up of the condensed MPC failed (exitflag {flag})")
+        self._qp = model
+
+    def _solve_condensed(self, x0: FloatArray, x_rel: FloatArray, ref: FloatArray, prev: float,
+                         origin: FloatArray, t_start: float) -> MPCSolution:
+        """One solve of the condensed QP (``MPCConfig.solver == "daqp"``); arguments as :meth:`_assemble`'s plus
+        the world state ``x0`` (for the fallback and the solution) and ``t_start``.
+
+        Same nominal, linearisation, cost and constraints as the sparse QP; the states are eliminated by the
+        forward recursion ``x_{k+1} = x_k + J_k [psi_k, v_k, a_k, d_k] + c_k`` (``c_k`` the affine offset, as
+        the sparse QP's dynamics rows), the input boxes are DAQP's simple bounds, the first steer-rate bound is
+        folded into the box of ``d_0``. DAQP keeps its working set from the previous solve (a hot start).
+        """
+        cfg, h = self.config, self._h
+        u_ref, xs_nom, us_nom, _ = self._nominal(x_rel, ref, origin)
+        xbar = xs_nom[:h].T
+        jac, inc = self._jacobian(xs_nom[:h], us_nom)
+        # affine offsets c = f(xbar, ubar) - J [psi, v, a, d]bar, per stage (4, H)
+        off = self._off_c
+        np.add(xbar, inc, out=off)
+        off -= xbar
+        t_v = jac[2:5] * xbar[3]
+        t_ad = jac[5:].reshape(2, 3, h) * us_nom.T[:, None, :]
+        t_v += t_ad[0]
+        t_v += t_ad[1]
+        off[:3] -= t_v
+        off[:2] -= jac[:2] * xbar[2]
+        off[3] -= inc[3]
+        # free response (u = 0): v, then psi (driven by v), then x, y (driven by psi and v)
+        free = self._free
+        free[:, 0] = x_rel
+        free[3, 1:] = off[3]
+        np.add.accumulate(free[3], out=free[3])
+        v_st, psi_st = free[3, :h], free[2, :h]
+        np.multiply(jac[4], v_st, out=free[2, 1:])
+        free[2, 1:] += off[2]
+        np.add.accumulate(free[2], out=free[2])
+        np.multiply(jac[:2], psi_st, out=free[:2, 1:])
+        free[:2, 1:] += jac[2:4] * v_st
+        free[:2, 1:] += off[:2]
+        np.add.accumulate(free[:2], axis=1, out=free[:2])
+        # sensitivities, the same recursion on T (a_m, d_m enter stage m's increment directly; the diagonal
+        # of the inherited terms is zero: psi_m and v_m depend on the inputs before m only)
+        sens = self._sens
+        ip = self._incr_psi
+        np.multiply(jac[4][:, None], self._t_v_stage, out=ip[:, :h])
+        self._incr_psi_flat[self._diag_a] = jac[7]
+        self._incr_psi_flat[self._diag_d] = jac[10]
+        np.add.accumulate(ip, axis=0, out=sens[2, 1:])
+        ixy = self._incr_xy
+        np.multiply(jac[:2, :, None], sens[2, :h], out=ixy)
+        ixy[:, :, :h] += jac[2:4, :, None] * self._t_v_stage
+        self._incr_xy_flat[:, self._diag_a] = jac[5:7]
+        self._incr_xy_flat[:, self._diag_d] = jac[8:10]
+        np.add.accumulate(ixy, axis=1, out=sens[:2, 1:])
+        # cost: the errors along / across the reference (rows of R = [[c, s], [-s, c]]) and in heading, weighted
+        pr = ref[1:]
+        cs = np.empty((2, h))
+        np.cos(pr[:, 2], out=cs[0])
+        np.sin(pr[:, 2], out=cs[1])
+        kc, ks = self._sq_pos * cs[0], self._sq_pos * cs[1]  # (2, H): [w_lon c, w_lat c], [w_lon s, w_lat s]
+        E = self._E
+        t_x, t_y = sens[0, 1:], sens[1, 1:]
+        np.multiply(kc[0][:, None], t_x, out=E[0])
+        E[0] += ks[0][:, None] * t_y
+        np.multiply(kc[1][:, None], t_y, out=E[1])
+        E[1] -= ks[1][:, None] * t_x
+        np.multiply(self._sq_psi, sens[2, 1:], out=E[2])
+        r = self._resid
+        ex, ey = free[0, 1:] - pr[:, 0], free[1, 1:] - pr[:, 1]
+        np.multiply(kc[0], ex, out=r[0])
+        r[0] += ks[0] * ey
+        np.multiply(kc[1], ey, out=r[1])
+        r[1] -= ks[1] * ex
+        np.subtract(free[2, 1:], pr[:, 2], out=r[2])
+        r[2] *= self._sq_psi[:, 0]
+        E2 = self._E2
+        hess = np.matmul(E2.T, E2, out=self._hess)
+        hess += self._h_const
+        grad = np.matmul(r.reshape(-1), E2, out=self._grad)
+        grad[:h] += self._tv_w @ (free[3, 1:] - pr[:, 3])
+        grad[:h] += self._q_a * u_ref[:, 0]
+        grad[h:] += self._q_d * u_ref[:, 1]
+        grad[h] -= 2.0 * self._w_rate * prev
+        # bounds: d_0 within the first steer-rate step of prev; 0 <= v_k <= max(max_speed, what braking reaches)
+        bu, bl = self._bu, self._bl
+        dd0 = self._rate_bound
+        hi_s, lo_s = self._box
+        bu[h], bl[h] = min(hi_s, prev + dd0), max(lo_s, prev - dd0)
+        np.negative(free[3, 1:], out=bl[self._r_v:])
+        np.maximum(self._v_max0, x_rel[3] - self._v_brake, out=bu[self._r_v:])
+        bu[self._r_v:] -= free[3, 1:]
+        if not math.isfinite(float(np.add.reduce(hess, axis=None)) + float(np.add.reduce(grad))):
+            return self._fallback(x0, prev, "non-finite condensed QP", t_start)
+        model = self._qp
+        try:
+            if cfg.warm_start:
+                flag = model.update(H=hess, f=grad, bupper=bu, blower=bl)
+            else:  # no hot start either: an empty working set
+                flag = model.update(H=hess, f=grad, bupper=bu, blower=bl, sense=self._sense0)
+            if flag < 0:
+                return self._fallback(x0, prev, f"DAQP update exitflag {flag} ({_daqp_flag(flag)})", t_start)
+            u, _, flag, info = model.solve()
+        except Exception as exc:  # the control loop must never die on a solver error
+            return self._fallback(x0, prev, f"DAQP raised {type(exc).__name__}: {exc}", t_start)
+        iters = int(info["iterations"])
+        if flag < 1 or not np.logical_and.reduce(np.isfinite(u)):
+            return self._fallback(x0, prev, f"DAQP exitflag {flag} ({_daqp_flag(flag)})", t_start, iters)
+        states = np.matmul(sens, u)  # the prediction of the linearised dynamics, (4, H+1)
+        states += free
+        states = states.T.copy()
+        inputs = u.reshape(NU, h).T.copy()
+        return self._accept(x0, states, inputs, prev, origin, "solved", iters, t_start)
 
     def _fallback(self, x0: FloatArray, prev: float, why: str, t_start: float, iters: int = 0) -> MPCSolution:
         """Safe inputs when OSQP cannot be trusted: the rest of the previous plan if any, else braking.
@@ -746,6 +974,17 @@ class MPCTracker:
             status=f"{kind}: {why}", solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters,
             dt=cfg.dt,
         )
+
+
+_DAQP_FLAGS = {
+    2: "soft optimal", 1: "optimal", -1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
+    -5: "non-convex", -6: "overdetermined initial active set",
+}
+
+
+def _daqp_flag(flag: int) -> str:
+    """What a DAQP exit flag means (its documentation's table)."""
+    return _DAQP_FLAGS.get(flag, "unknown")
 
 
 # ---------------------------------------------------------------------- references

@@ -116,7 +116,8 @@ def bench_mpc(seed: int = 0, config: MPCConfig | None = None, params: VehiclePar
     2.5 m at 0.556 m/s (heading crosses +-pi); ``junction`` -- a 90 deg right turn of radius 1.2 m at
     0.278 m/s. ``seed`` draws the initial offset (lateral +-1 cm, heading +-0.02 rad, speed +-5 %).
     Simulation with exact :func:`step` at ``sim_dt`` [s], MPC every ``config.period``. Timings are the
-    wall time of :meth:`MPCTracker.solve` (assembly + OSQP); ``reference_ms`` is the sampling cost on top.
+    wall time of :meth:`MPCTracker.solve` (assembly + the QP solver, ``config.solver``); ``reference_ms`` is the
+    sampling cost on top.
     """
     prm = params if params is not None else VehicleParams()
     cfg = config if config is not None else MPCConfig()

@@ -33,7 +33,10 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
 def cmd_bench_mpc(args: argparse.Namespace) -> int:
     from tprl_sumo.bench.mpc import bench_mpc
 
-    res = bench_mpc(seed=args.seed)
+    from tprl_sumo.planning.mpc import MPCConfig
+
+    res = bench_mpc(seed=args.seed, config=MPCConfig(solver=args.solver))
+    res["solver"] = args.solver
     if not args.verbose:
         res.pop("scenarios", None)
     emit(res, args.json)
@@ -144,6 +147,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     be.set_defaults(func=cmd_bench_env)
     bm = bench_sub.add_parser("mpc", help="MPC solve time and tracking error (lane change, curve, junction turn)")
     bm.add_argument("--seed", type=seed, default=0)
+    bm.add_argument("--solver", choices=("osqp", "daqp"), default="osqp",
+                    help="MPCConfig.solver: the sparse QP by OSQP (default) or the condensed QP by DAQP")
     bm.add_argument("--verbose", action="store_true", help="include the per-scenario breakdown")
     bm.add_argument("--json", action="store_true")
     bm.set_defaults(func=cmd_bench_mpc)

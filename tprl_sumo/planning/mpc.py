@@ -749,12 +749,13 @@ class MPCTracker:
     def _build_condensed(self) -> None:
         """Constant parts of the condensed QP over the inputs ``u = [a_0..a_{H-1}, d_0..d_{H-1}]``; DAQP set-up.
 
-        The states follow from the inputs through the linearised dynamics, ``x_k = free_k + T_k u``: the speed
-        row is ``v_k = v_0 + dt sum_{j<k} a_j`` (its sensitivity ``T_v`` is constant), heading and position are
-        cumulative sums of the per-stage increments, so each sensitivity row is the running sum of the
-        Jacobian-weighted rows of the one below it (see :meth:`_solve_condensed`). Constant here: ``T_v``, the
-        input cost and the speed cost's Hessian (``T_v`` is), the constraint matrix (steer-rate rows and the
-        speed rows ``T_v`` over the accelerations) and the input boxes.
+        The states follow from the inputs through the linearised dynamics, ``x_k = S_k [u; 1]``: ``S``
+        ``(4, H+1, 2H+1)`` holds the sensitivities to the inputs and, in its last column, the affine part (the
+        response to ``u = 0``, with ``x_0``). The speed row is ``v_k = v_0 + dt sum_{j<k} a_j`` (its input part
+        is constant); heading and position are running sums of per-stage increments, each the Jacobian-weighted
+        rows of the states it depends on plus the stage's direct terms (``d/d a_m``, ``d/d d_m``, the offset),
+        see :meth:`_solve_condensed`. Constant here: the input part of ``S_v``, the input cost, the constraint
+        matrix (steer-rate rows and the speed rows ``S_v`` over the accelerations) and the input boxes.
         """
         try:
             import daqp
@@ -766,45 +767,40 @@ class MPCTracker:
         stage_w[-1] = cfg.terminal_factor
         w_rate = cfg.w_steer_rate / cfg.dt**2
         self._w_rate = w_rate
-        # sensitivities of the states x_0..x_H (rows) to u: [x, y, psi, v]; row 0 (x_0) stays zero
-        self._sens = np.zeros((NX, h + 1, n))
-        t_v = self._sens[3, :, :h]
-        t_v[:] = np.tril(np.full((h + 1, h), cfg.dt), -1)  # d v_k / d a_j = dt for j < k
-        self._t_v_stage = t_v[:h].copy()  # d v_m / d a for the stages m = 0..H-1 that drive psi, x, y
-        self._incr_psi = np.zeros((h, n))  # per-stage increments of psi's sensitivities
-        self._incr_xy = np.zeros((2, h, n))
-        self._incr_psi_flat = self._incr_psi.reshape(-1)
-        self._incr_xy_flat = self._incr_xy.reshape(2, -1)
+        sens = np.zeros((NX, h + 1, n + 1))
+        sens[3, :, :h] = np.tril(np.full((h + 1, h), cfg.dt), -1)  # d v_k / d a_j = dt for j < k
+        self._sens = sens
+        self._direct = np.zeros((3, h, n + 1))  # direct terms of the x, y, psi increments (zero elsewhere)
+        self._direct_flat = self._direct.reshape(3, -1)
+        self._direct_vals = np.empty((3, 3 * h))
         ks = np.arange(h)
-        self._diag_a = ks * n + ks  # flat positions of (stage m, a_m), (stage m, d_m) in an (H, 2H) array
-        self._diag_d = self._diag_a + h
-        # cost: sum_k w (e)^2 over the stages k = 1..H = 0.5 u' (E'E + H_const) u + f' u with E the weighted
-        # (rotated) position and heading sensitivities; square roots of 2 w stage_w
+        # flat positions of (stage m, a_m), (stage m, d_m), (stage m, affine column) in an (H, 2H+1) array
+        self._direct_pos = np.concatenate([ks * (n + 1) + ks, ks * (n + 1) + h + ks, ks * (n + 1) + n])
+        # cost over the stages k = 1..H: sum_k |E_k [u; 1]|^2 = 0.5 u' (E'E)_uu u + (E'E)_u1' u + const, E the
+        # errors along / across the reference, in heading and in speed, weighted by sqrt(2 w stage_w)
         self._sq_pos = np.sqrt(2.0 * np.array([[cfg.w_lon], [cfg.w_lat]]) * stage_w)  # (2, H)
-        self._sq_psi = np.sqrt(2.0 * cfg.w_heading * stage_w)[:, None]
-        self._w_v = 2.0 * cfg.w_speed * stage_w
-        self._tv_w = (t_v[1:] * self._w_v[:, None]).T.copy()  # T_v' diag(2 w_speed stage_w), (H, H)
-        self._E = np.empty((3, h, n))
-        self._E2 = self._E.reshape(3 * h, n)
-        self._free = np.empty((NX, h + 1))  # states of zero input deviation: x_k = free_k + T_k u
-        self._off_c = np.empty((NX, h))
-        self._resid = np.empty((3, h))
+        self._sq_psi_v = np.sqrt(2.0 * np.array([[cfg.w_heading], [cfg.w_speed]]) * stage_w)[:, :, None]
+        self._E = np.empty((NX, h, n + 1))
+        self._E2 = self._E.reshape(NX * h, n + 1)
+        self._cs = np.empty((2, h))
+        self._hess_aug = np.empty((n + 1, n + 1))
         self._hess = np.empty((n, n))
         self._grad = np.empty(n)
-        h_const = np.zeros((n, n))
-        h_const[:h, :h] = 2.0 * cfg.w_accel * np.eye(h) + t_v[1:].T @ (self._w_v[:, None] * t_v[1:])
+        self._u_aug = np.ones(n + 1)
+        h_const = np.zeros((n, n))  # the input cost
+        h_const[:h, :h] = 2.0 * cfg.w_accel * np.eye(h)
         diag_d = np.full(h, 2.0 * (cfg.w_steer + 2.0 * w_rate))
         diag_d[-1] = 2.0 * (cfg.w_steer + w_rate)
         h_const[h:, h:] = np.diag(diag_d) + np.diag(np.full(h - 1, -2.0 * w_rate), 1) \
             + np.diag(np.full(h - 1, -2.0 * w_rate), -1)
         self._h_const = h_const
-        self._q_a, self._q_d = _const(-2.0 * cfg.w_accel), _const(-2.0 * cfg.w_steer)
+        self._q_u_col = np.array([[-2.0 * cfg.w_accel], [-2.0 * cfg.w_steer]])
         # constraints: simple bounds on u (the first 2H), then H-1 steer-rate rows, then H speed rows
         a_rows = np.zeros((2 * h - 1, n))
         j = np.arange(1, h)
         a_rows[j - 1, h + j] = 1.0
         a_rows[j - 1, h + j - 1] = -1.0
-        a_rows[h - 1:, :h] = t_v[1:]
+        a_rows[h - 1:, :h] = sens[3, 1:, :h]
         m = n + a_rows.shape[0]
         self._bu, self._bl = np.empty(m), np.empty(m)
         self._bu[:h], self._bl[:h] = prm.max_accel, -prm.max_decel
@@ -818,9 +814,9 @@ class MPCTracker:
         self._a_rows = a_rows
         model = daqp.Model()
         model.settings = {"iter_limit": cfg.max_iter}
-        flag, _ = model.setup(h_const.copy(), np.zeros(n), a_rows, self._bu.copy(), self._bl.copy(),
+        flag, _ = model.setup(h_const + np.eye(n), np.zeros(n), a_rows, self._bu.copy(), self._bl.copy(),
                               self._sense0.copy())
-        if flag < 0:  # a bug in this module (the constant Hessian is positive definite)
+        if flag < 0:  # a bug in this module (the Hessian is positive definite)
             raise AssertionError(f"DAQP set-up of the condensed MPC failed (exitflag {flag})")
         self._qp = model
 
@@ -835,85 +831,76 @@ class MPCTracker:
         folded into the box of ``d_0``. DAQP keeps its working set from the previous solve (a hot start).
         """
         cfg, h = self.config, self._h
+        n = NU * h
         u_ref, xs_nom, us_nom, _ = self._nominal(x_rel, ref, origin)
         xbar = xs_nom[:h].T
         jac, inc = self._jacobian(xs_nom[:h], us_nom)
-        # affine offsets c = f(xbar, ubar) - J [psi, v, a, d]bar, per stage (4, H)
-        off = self._off_c
-        np.add(xbar, inc, out=off)
-        off -= xbar
+        # direct terms per stage: d/d a_m, d/d d_m of (x, y, psi)+, then the affine offset
+        # c = f(xbar, ubar) - J [psi, v, a, d]bar
+        vals = self._direct_vals
+        vals[:, :h] = jac[5:8]
+        vals[:, h:2 * h] = jac[8:]
+        off = vals[:, 2 * h:]
+        np.add(xbar[:3], inc[:3], out=off)
+        off -= xbar[:3]
         t_v = jac[2:5] * xbar[3]
         t_ad = jac[5:].reshape(2, 3, h) * us_nom.T[:, None, :]
         t_v += t_ad[0]
         t_v += t_ad[1]
-        off[:3] -= t_v
+        off -= t_v
         off[:2] -= jac[:2] * xbar[2]
-        off[3] -= inc[3]
-        # free response (u = 0): v, then psi (driven by v), then x, y (driven by psi and v)
-        free = self._free
-        free[:, 0] = x_rel
-        free[3, 1:] = off[3]
-        np.add.accumulate(free[3], out=free[3])
-        v_st, psi_st = free[3, :h], free[2, :h]
-        np.multiply(jac[4], v_st, out=free[2, 1:])
-        free[2, 1:] += off[2]
-        np.add.accumulate(free[2], out=free[2])
-        np.multiply(jac[:2], psi_st, out=free[:2, 1:])
-        free[:2, 1:] += jac[2:4] * v_st
-        free[:2, 1:] += off[:2]
-        np.add.accumulate(free[:2], axis=1, out=free[:2])
-        # sensitivities, the same recursion on T (a_m, d_m enter stage m's increment directly; the diagonal
-        # of the inherited terms is zero: psi_m and v_m depend on the inputs before m only)
+        self._direct_flat[:, self._direct_pos] = vals
+        direct = self._direct
+        # S, row by row: v (affine column: v0 + the offsets, (v + a dt) - v - a dt), psi (driven by v), x, y
+        # (driven by psi and v); row 0 is x_0
         sens = self._sens
-        ip = self._incr_psi
-        np.multiply(jac[4][:, None], self._t_v_stage, out=ip[:, :h])
-        self._incr_psi_flat[self._diag_a] = jac[7]
-        self._incr_psi_flat[self._diag_d] = jac[10]
-        np.add.accumulate(ip, axis=0, out=sens[2, 1:])
-        ixy = self._incr_xy
-        np.multiply(jac[:2, :, None], sens[2, :h], out=ixy)
-        ixy[:, :, :h] += jac[2:4, :, None] * self._t_v_stage
-        self._incr_xy_flat[:, self._diag_a] = jac[5:7]
-        self._incr_xy_flat[:, self._diag_d] = jac[8:10]
-        np.add.accumulate(ixy, axis=1, out=sens[:2, 1:])
-        # cost: the errors along / across the reference (rows of R = [[c, s], [-s, c]]) and in heading, weighted
-        pr = ref[1:]
-        cs = np.empty((2, h))
-        np.cos(pr[:, 2], out=cs[0])
-        np.sin(pr[:, 2], out=cs[1])
-        kc, ks = self._sq_pos * cs[0], self._sq_pos * cs[1]  # (2, H): [w_lon c, w_lat c], [w_lon s, w_lat s]
-        E = self._E
-        t_x, t_y = sens[0, 1:], sens[1, 1:]
-        np.multiply(kc[0][:, None], t_x, out=E[0])
-        E[0] += ks[0][:, None] * t_y
-        np.multiply(kc[1][:, None], t_y, out=E[1])
-        E[1] -= ks[1][:, None] * t_x
-        np.multiply(self._sq_psi, sens[2, 1:], out=E[2])
-        r = self._resid
-        ex, ey = free[0, 1:] - pr[:, 0], free[1, 1:] - pr[:, 1]
-        np.multiply(kc[0], ex, out=r[0])
-        r[0] += ks[0] * ey
-        np.multiply(kc[1], ey, out=r[1])
-        r[1] -= ks[1] * ex
-        np.subtract(free[2, 1:], pr[:, 2], out=r[2])
-        r[2] *= self._sq_psi[:, 0]
-        E2 = self._E2
-        hess = np.matmul(E2.T, E2, out=self._hess)
-        hess += self._h_const
-        grad = np.matmul(r.reshape(-1), E2, out=self._grad)
-        grad[:h] += self._tv_w @ (free[3, 1:] - pr[:, 3])
-        grad[:h] += self._q_a * u_ref[:, 0]
-        grad[h:] += self._q_d * u_ref[:, 1]
-        grad[h] -= 2.0 * self._w_rate * prev
+        sens[:, 0, n] = x_rel
+        v_aff = sens[3, :, n]
+        v_aff[1:] = xbar[3] + inc[3]
+        v_aff[1:] -= xbar[3]
+        v_aff[1:] -= inc[3]
+        np.add.accumulate(v_aff, out=v_aff)
+        s_psi = sens[2]
+        np.multiply(jac[4][:, None], sens[3, :h], out=s_psi[1:])
+        s_psi[1:] += direct[2]
+        np.add.accumulate(s_psi, axis=0, out=s_psi)
+        s_xy = sens[:2]
+        np.multiply(jac[:2, :, None], s_psi[:h], out=s_xy[:, 1:])
+        s_xy[:, 1:] += jac[2:4, :, None] * sens[3, :h]
+        s_xy[:, 1:] += direct[:2]
+        np.add.accumulate(s_xy, axis=1, out=s_xy)
         # bounds: d_0 within the first steer-rate step of prev; 0 <= v_k <= max(max_speed, what braking reaches)
         bu, bl = self._bu, self._bl
         dd0 = self._rate_bound
         hi_s, lo_s = self._box
         bu[h], bl[h] = min(hi_s, prev + dd0), max(lo_s, prev - dd0)
-        np.negative(free[3, 1:], out=bl[self._r_v:])
+        v_free = v_aff[1:]
+        np.negative(v_free, out=bl[self._r_v:])
         np.maximum(self._v_max0, x_rel[3] - self._v_brake, out=bu[self._r_v:])
-        bu[self._r_v:] -= free[3, 1:]
-        if not math.isfinite(float(np.add.reduce(hess, axis=None)) + float(np.add.reduce(grad))):
+        bu[self._r_v:] -= v_free
+        # cost: the affine column becomes the error of the free response (added back for the states)
+        pr = ref[1:]
+        aff = sens[:, 1:, n]
+        aff -= pr.T
+        cs = self._cs
+        np.cos(pr[:, 2], out=cs[0])
+        np.sin(pr[:, 2], out=cs[1])
+        kc, ks = self._sq_pos * cs[0], self._sq_pos * cs[1]  # (2, H): [w_lon c, w_lat c], [w_lon s, w_lat s]
+        E = self._E
+        t_x, t_y = sens[0, 1:], sens[1, 1:]
+        np.multiply(kc[:, :, None], sens[:2, 1:], out=E[:2])  # w_lon c x, w_lat c y
+        E[0] += ks[0][:, None] * t_y  # along: c x + s y
+        E[1] -= ks[1][:, None] * t_x  # across: c y - s x
+        np.multiply(self._sq_psi_v, sens[2:, 1:], out=E[2:])
+        E2 = self._E2
+        hess_aug = np.matmul(E2.T, E2, out=self._hess_aug)
+        hess = np.add(hess_aug[:n, :n], self._h_const, out=self._hess)
+        grad = self._grad
+        np.multiply(self._q_u_col, u_ref.T, out=grad.reshape(NU, h))
+        grad += hess_aug[:n, n]
+        grad[h] -= 2.0 * self._w_rate * prev
+        aff += pr.T
+        if not math.isfinite(float(np.add.reduce(hess_aug, axis=None))):
             return self._fallback(x0, prev, "non-finite condensed QP", t_start)
         model = self._qp
         try:
@@ -927,11 +914,13 @@ class MPCTracker:
         except Exception as exc:  # the control loop must never die on a solver error
             return self._fallback(x0, prev, f"DAQP raised {type(exc).__name__}: {exc}", t_start)
         iters = int(info["iterations"])
-        if flag < 1 or not np.logical_and.reduce(np.isfinite(u)):
+        if flag < 1:
             return self._fallback(x0, prev, f"DAQP exitflag {flag} ({_daqp_flag(flag)})", t_start, iters)
-        states = np.matmul(sens, u)  # the prediction of the linearised dynamics, (4, H+1)
-        states += free
-        states = states.T.copy()
+        if not np.logical_and.reduce(np.isfinite(u)):
+            return self._fallback(x0, prev, "DAQP returned non-finite inputs", t_start, iters)
+        u_aug = self._u_aug
+        u_aug[:n] = u
+        states = np.matmul(sens, u_aug).T.copy()  # the prediction of the linearised dynamics, (H+1, 4)
         inputs = u.reshape(NU, h).T.copy()
         return self._accept(x0, states, inputs, prev, origin, "solved", iters, t_start)
 

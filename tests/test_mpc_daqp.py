@@ -1,0 +1,303 @@
+"""The condensed MPC QP solved by DAQP (``MPCConfig(solver="daqp")``) against the sparse one solved by OSQP.
+
+Tolerances: OSQP stops at eps_abs = eps_rel = 1e-4 on its residuals, DAQP solves the same QP to its active-set
+precision (~1e-6 on the constraints, the optimum otherwise exact). The input block of the Hessian has curvature
+at least 2 min(w_accel, w_steer) = 2, so OSQP's first inputs are within a few 1e-4 of the exact optimum; we accept
+5e-4 (rad, m/s^2: 0.1 % of the steering range) between the two first inputs (measured on the bench's drives:
+<= 9e-5 rad, <= 3.2e-5 m/s^2). The plan's tail is weakly determined (OSQP's tolerance shows up to ~1e-3 rad
+there) and is not compared input by input; the exact check is that DAQP's states and inputs are feasible for the
+sparse QP and no worse in its objective.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+pytest.importorskip("daqp", reason="the 'daqp' package is not installed (MPCConfig(solver='daqp') needs it)")
+
+from test_mpc import (  # noqa: E402  (the helpers of the OSQP tests, same drives)
+    DT,
+    FULL,
+    SIM_DT,
+    TOL,
+    H,
+    P,
+    _bench_case,
+    assert_constraints,
+    closed_loop,
+    full_scale_config,
+    lane_keeping,
+)
+
+from tprl_sumo.bench import mpc as mpc_bench  # noqa: E402
+from tprl_sumo.bench.mpc import bench_mpc  # noqa: E402
+from tprl_sumo.planning.mpc import MPCConfig, MPCTracker, reference_from_path  # noqa: E402
+from tprl_sumo.planning.vehicle import rollout, step, wrap_angle  # noqa: E402
+from tprl_sumo.sim.frenet import FrenetFrame  # noqa: E402
+
+DAQP = MPCConfig(solver="daqp")
+FIRST_INPUT_TOL = 5e-4
+
+
+def daqp_of(cfg: MPCConfig) -> MPCConfig:
+    return dataclasses.replace(cfg, solver="daqp")
+
+
+def test_solver_is_validated() -> None:
+    with pytest.raises(ValueError, match="solver"):
+        MPCConfig(solver="qpoases")
+    assert "solver" in MPCConfig.UNSCALED and MPCConfig().solver == "osqp"
+
+
+def test_solution_fields_and_prediction() -> None:
+    tracker = MPCTracker(P, DAQP)
+    line = FrenetFrame([[0.0, 0.0], [10.0, 0.0]])
+    sol = tracker.solve([0.0, 0.02, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), 0.0)
+    assert sol.ok and sol.status == "solved"
+    assert sol.inputs.shape == (H, 2) and sol.states.shape == (H + 1, 4)
+    assert (sol.accel, sol.steer) == (sol.inputs[0, 0], sol.inputs[0, 1])
+    assert sol.iterations >= 1 and sol.solve_ms > 0.0
+    np.testing.assert_array_equal(sol.states[0], [0.0, 0.02, 0.0, 0.5])
+    assert sol.steer < 0.0  # left of a +x line: steer right
+    # the states are the linearised prediction: close to the exact bicycle under the same inputs
+    exact = rollout(sol.states[0], sol.inputs, DT, P)
+    assert np.abs(exact[:, :2] - sol.states[:, :2]).max() < 2e-3
+
+
+@pytest.mark.parametrize("name", ["lane_change", "curve", "junction", "junction_fast"])
+def test_first_inputs_agree_with_osqp_along_the_bench_drives(name: str) -> None:
+    """Both trackers get the same calls (the OSQP tracker drives); their first inputs agree to OSQP's tolerance."""
+    cfg, path, reference, x = _bench_case(name)
+    osqp_t, daqp_t = MPCTracker(P, cfg), MPCTracker(P, daqp_of(cfg))
+    every = int(round(cfg.period / SIM_DT))
+    accel = steer = 0.0
+    worst = np.zeros(2)
+    for i in range(int(round((path.length - 1.0) / x[3] / SIM_DT))):
+        if i % every == 0:
+            meas = x.copy()
+            meas[2] = wrap_angle(meas[2])
+            ref = reference(i * SIM_DT, meas)
+            a, b = osqp_t.solve(meas, ref, steer), daqp_t.solve(meas, ref, steer)
+            assert a.ok and b.status == "solved"
+            worst = np.maximum(worst, np.abs(a.inputs[0] - b.inputs[0]))
+            accel, steer = a.accel, a.steer
+        x = step(x, accel, steer, SIM_DT, P)
+    assert np.all(worst < FIRST_INPUT_TOL), f"max |da|, |dsteer| = {worst}"
+
+
+def _sparse_qp(tracker: MPCTracker) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+    """The QP the OSQP tracker handed over last (relative to the car)."""
+    n, m = tracker._n, len(tracker._l)
+    p_ind, p_ptr = tracker._pattern["P"]
+    a_ind, a_ptr = tracker._pattern["A"]
+    Pm = sp.csc_matrix((tracker._Px, p_ind, p_ptr), shape=(n, n))
+    Am = sp.csc_matrix((tracker._Ax, a_ind, a_ptr), shape=(m, n))
+    return Pm, tracker._q.copy(), Am, tracker._l.copy(), tracker._u.copy()
+
+
+@pytest.mark.parametrize("name", ["lane_change", "curve", "junction_fast"])
+def test_condensed_solution_solves_the_sparse_qp(name: str) -> None:
+    """With the same previous plan (so the same nominal), DAQP's states and inputs satisfy the sparse QP's
+    dynamics rows exactly (the states are the recursion of the same linearisation), its bounds to DAQP's
+    tolerance, and score no worse in its objective than OSQP's own solution."""
+    cfg, path, reference, x = _bench_case(name)
+    osqp_t, daqp_t = MPCTracker(P, cfg), MPCTracker(P, daqp_of(cfg))
+    every = int(round(cfg.period / SIM_DT))
+    accel = steer = 0.0
+    checked = 0
+    for i in range(int(round((path.length - 1.0) / x[3] / SIM_DT))):
+        if i % every == 0:
+            meas = x.copy()
+            meas[2] = wrap_angle(meas[2])
+            ref = reference(i * SIM_DT, meas)
+            osqp_t._prev = None if daqp_t._prev is None else tuple(a.copy() for a in daqp_t._prev)
+            osqp_t._fallback_age = daqp_t._fallback_age
+            a, b = osqp_t.solve(meas, ref, steer), daqp_t.solve(meas, ref, steer)
+            assert a.ok and b.ok
+            Pm, q, Am, lo, hi = _sparse_qp(osqp_t)
+            rel = b.states.copy()
+            rel[:, :2] -= meas[:2]
+            z_b = np.concatenate([rel.ravel(), b.inputs.ravel()])
+            z_a = np.concatenate([(a.states - np.r_[meas[:2], 0, 0]).ravel(), a.inputs.ravel()])
+            az = Am @ z_b
+            n_dyn = 4 * (H + 1)
+            np.testing.assert_allclose(az[:n_dyn], lo[:n_dyn], rtol=0, atol=1e-9)  # x0 and the dynamics
+            assert np.all(az[n_dyn:] >= lo[n_dyn:] - 1e-6) and np.all(az[n_dyn:] <= hi[n_dyn:] + 1e-6)
+            sym = Pm + sp.triu(Pm, 1).T  # OSQP's P is the upper triangle
+            obj_a = 0.5 * z_a @ (sym @ z_a) + q @ z_a
+            obj_b = 0.5 * z_b @ (sym @ z_b) + q @ z_b
+            assert obj_b <= obj_a + 1e-6 * max(1.0, abs(obj_a)), (obj_b, obj_a)
+            checked += 1
+            accel, steer = b.accel, b.steer
+        x = step(x, accel, steer, SIM_DT, P)
+    assert checked > 50
+
+
+def test_closed_loop_tracking_no_worse_than_osqp() -> None:
+    """The bench's three drives, each solver in its own closed loop."""
+    ref, got = bench_mpc(seed=0), bench_mpc(seed=0, config=DAQP)
+    assert got["n_fallbacks"] == 0 and got["n_solves"] == ref["n_solves"]
+    for key in ("lateral_rms_m", "lateral_max_m", "lateral_max_after_2s_m"):
+        assert got[key] <= ref[key] * 1.01 + 1e-6, (key, got[key], ref[key])
+    for name, sc in got["scenarios"].items():  # type: ignore[union-attr]
+        assert sc["lateral_rms_m"] <= ref["scenarios"][name]["lateral_rms_m"] * 1.01 + 1e-6, name  # type: ignore[index]
+
+
+def test_constraints_hold_on_lateral_step() -> None:
+    """The reference jumps a lane sideways: steer and steer rate saturate (the active-set solver iterates)."""
+    line = FrenetFrame([[-10.0, 0.5], [50.0, 0.5]])
+    tracker = MPCTracker(P, DAQP)
+    run = closed_loop(tracker, lane_keeping(line, 0.556), np.array([0.0, 0.0, 0.0, 0.556]), duration=4.0,
+                      path=line, prev_steer=0.0)
+    assert np.all(run["status"] == "solved")
+    assert_constraints(run)
+    assert np.max(np.abs(run["u"][:, 1])) == pytest.approx(P.max_steer, abs=1e-6)
+    assert np.max(np.abs(run["u"][:, 1] - run["prev"])) == pytest.approx(P.max_steer_rate * DT, abs=1e-6)
+    assert run["lat"][-1] < 0.005
+
+
+def test_speed_limits_hold() -> None:
+    line = FrenetFrame([[-10.0, 0.0], [80.0, 0.0]])
+    fast = closed_loop(MPCTracker(P, DAQP), lane_keeping(line, 3.0), np.array([0.0, 0.0, 0.0, 0.3]), duration=4.0)
+    assert_constraints(fast)
+    assert fast["x"][:, 3].max() <= P.max_speed + 1e-6
+    assert fast["x"][-1, 3] == pytest.approx(P.max_speed, abs=0.01)
+    stop = closed_loop(MPCTracker(P, DAQP), lane_keeping(line, 0.0), np.array([0.0, 0.0, 0.0, 0.556]), duration=3.0)
+    assert_constraints(stop)
+    assert stop["x"][-1, 3] < 0.01
+    # handed over above max_speed: still feasible, brakes at the comfortable limit
+    over = closed_loop(MPCTracker(P, DAQP), lane_keeping(line, 0.5), np.array([0.0, 0.0, 0.0, 1.6]), duration=3.0)
+    assert np.all(over["status"] == "solved")
+    assert over["u"][0, 0] == pytest.approx(-P.max_decel, abs=1e-6)
+    assert over["x"][-1, 3] == pytest.approx(0.5, abs=0.01)
+
+
+def test_prev_steer_outside_limits_is_clamped() -> None:
+    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
+    sol = MPCTracker(P, DAQP).solve([0.0, 0.0, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), prev_steer=3.0)
+    assert sol.ok
+    assert P.max_steer - P.max_steer_rate * DT - TOL <= sol.steer <= P.max_steer + TOL
+
+
+@pytest.mark.parametrize("offset", [(350.0, -100.0), (20000.0, 15000.0)])
+def test_solution_does_not_depend_on_where_the_map_puts_the_car(offset: tuple[float, float]) -> None:
+    """As the OSQP test of the same name: the condensed QP is posed relative to the car too."""
+    def run(dx: float, dy: float) -> np.ndarray:
+        path = FrenetFrame(mpc_bench.arc_path((dx, dy), 0.3, [(60.0, 0.0), (200.0, 1 / 150.0)], ds=0.5))
+        tracker = MPCTracker(FULL, daqp_of(full_scale_config()))
+        speeds = np.linspace(28.0, 23.0, H + 1)
+        return closed_loop(tracker, lambda t, x: reference_from_path(
+            path, path.project(x[0], x[1], extend=True)[0], speeds, DT, H), np.array([dx, dy, 0.3, 28.0]), 2.0)["u"]
+
+    np.testing.assert_allclose(run(*offset), run(0.0, 0.0), rtol=0, atol=2e-3)
+
+
+# ---------------------------------------------------------------- bad numbers, solver failures
+
+def test_non_finite_input_falls_back_without_raising() -> None:
+    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
+    ref = reference_from_path(line, 0.0, 0.5, DT, H)
+    tracker = MPCTracker(P, DAQP)
+    sol = tracker.solve([np.nan, 0.0, 0.0, 0.5], ref, 0.1)
+    assert not sol.ok and sol.status.startswith("fallback_brake")
+    good = tracker.solve([0.0, 0.0, 0.0, 0.5], ref, 0.0)
+    assert good.ok
+    bad_ref = ref.copy()
+    bad_ref[4, 1] = np.inf
+    bad = tracker.solve([0.05, 0.0, 0.0, 0.5], bad_ref, good.steer)
+    assert bad.status.startswith("fallback_shifted")
+    np.testing.assert_allclose(bad.inputs[:-1], good.inputs[1:], atol=1e-9)
+    assert tracker.solve([0.05, 0.0, 0.0, 0.5], ref, bad.steer).ok  # recovers
+
+
+def test_iteration_limit_falls_back() -> None:
+    """A solve that needs active constraints (steer saturated) cannot finish in one active-set iteration."""
+    line = FrenetFrame([[-10.0, 0.5], [50.0, 0.5]])
+    sol = MPCTracker(P, MPCConfig(solver="daqp", max_iter=1)).solve(
+        [0.0, 0.0, 0.0, 0.556], reference_from_path(line, 0.0, 0.556, DT, H), 0.0)
+    assert sol.status.startswith("fallback_brake") and "iteration limit" in sol.status
+    assert sol.accel == -P.max_decel and sol.iterations >= 0
+
+
+class _Broken:
+    """Stands in for DAQP's workspace: a failing exit flag or an exception."""
+
+    def __init__(self, flag: int | None = None, update_flag: int = 0) -> None:
+        self.flag, self.update_flag = flag, update_flag
+
+    def update(self, **kwargs: object) -> int:
+        return self.update_flag
+
+    def solve(self) -> tuple[np.ndarray, float, int, dict]:
+        if self.flag is None:
+            raise RuntimeError("boom")
+        return np.full(2 * H, np.nan if self.flag > 0 else 0.0), 0.0, self.flag, {"iterations": 7}
+
+
+@pytest.mark.parametrize("broken, why", [
+    (_Broken(flag=-1), "DAQP exitflag -1 (infeasible)"),
+    (_Broken(flag=1), "DAQP returned non-finite inputs"),
+    (_Broken(update_flag=-5), "DAQP update exitflag -5 (non-convex)"),
+    (_Broken(flag=None), "DAQP raised RuntimeError: boom"),
+])
+def test_solver_failure_falls_back(broken: _Broken, why: str) -> None:
+    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
+    tracker = MPCTracker(P, DAQP)
+    tracker._qp = broken
+    sol = tracker.solve([0.0, 0.1, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), 0.0)
+    assert sol.status.startswith("fallback_brake") and why in sol.status, sol.status
+    assert sol.accel == -P.max_decel and np.all(np.diff(sol.states[:, 3]) <= 0.0)
+
+
+def test_warm_start_off_solves_the_same() -> None:
+    """warm_start=False: nominal = the reference and an empty working set each call; the same QP as OSQP's
+    without warm start (which, cold, stops ~30 iterations in and further from the optimum: 2e-3 here)."""
+    cfg, path, reference, x = _bench_case("curve")
+    a_t = MPCTracker(P, DAQP)
+    b_t = MPCTracker(P, dataclasses.replace(DAQP, warm_start=False))
+    c_t = MPCTracker(P, dataclasses.replace(MPCConfig(), warm_start=False))
+    steer = 0.0
+    for i in range(40):
+        meas = x.copy()
+        meas[2] = wrap_angle(meas[2])
+        ref = reference(i * DT, meas)
+        a, b, c = a_t.solve(meas, ref, steer), b_t.solve(meas, ref, steer), c_t.solve(meas, ref, steer)
+        assert a.ok and b.ok and c.ok
+        assert abs(b.steer - c.steer) < 2e-3 and abs(b.accel - c.accel) < 2e-3
+        steer = a.steer
+        for _ in range(5):
+            x = step(x, a.accel, a.steer, SIM_DT, P)
+    assert math.isfinite(steer)
+
+
+def test_full_scale_exact_where_osqp_stops_at_its_tolerance() -> None:
+    """A 4.5 m car at 28 m/s in a 150 m curve, both trackers from the same previous plan: OSQP's warm-started
+    solves stop with the dynamics rows violated by ~1e-3 and a first acceleration up to 0.4 m/s^2 from the
+    optimum (the along-track cost is flat at this scale); DAQP's solution is feasible to 1e-9 and no worse in
+    the objective, and the steering agrees."""
+    cfg = full_scale_config()
+    path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), 0.3, [(60.0, 0.0), (200.0, 1 / 150.0)], ds=0.5))
+    osqp_t, daqp_t = MPCTracker(FULL, cfg), MPCTracker(FULL, daqp_of(cfg))
+    speeds = np.linspace(28.0, 23.0, H + 1)
+    x, steer = np.array([0.0, 0.0, 0.3, 28.0]), 0.0
+    for _ in range(10):
+        ref = reference_from_path(path, path.project(x[0], x[1], extend=True)[0], speeds, DT, H)
+        osqp_t._prev = None if daqp_t._prev is None else tuple(a.copy() for a in daqp_t._prev)
+        a, b = osqp_t.solve(x, ref, steer), daqp_t.solve(x, ref, steer)
+        Pm, q, Am, lo, hi = _sparse_qp(osqp_t)
+        sym = Pm + sp.triu(Pm, 1).T
+        off = np.r_[x[:2], 0.0, 0.0]
+        z_a = np.concatenate([(a.states - off).ravel(), a.inputs.ravel()])
+        z_b = np.concatenate([(b.states - off).ravel(), b.inputs.ravel()])
+        az = Am @ z_b
+        assert np.all(az >= lo - 1e-9) and np.all(az <= hi + 1e-9)
+        assert 0.5 * z_b @ (sym @ z_b) + q @ z_b <= 0.5 * z_a @ (sym @ z_a) + q @ z_a + 1e-9
+        assert abs(a.steer - b.steer) < 1e-3
+        steer = b.steer
+        for _ in range(5):
+            x = step(x, b.accel, b.steer, SIM_DT, FULL)

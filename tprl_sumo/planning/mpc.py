@@ -11,6 +11,14 @@ floating-point operations in the same order as the plain per-entry formulas (the
 one they give; ``tests/test_mpc.py`` checks that against a reference build), and OSQP's extension object
 is called directly, without the Python wrapper's per-call bookkeeping.
 
+Alternative solver (``MPCConfig.solver = "daqp"``): the same QP condensed onto the 2H inputs (the states
+eliminated by the forward recursion of the same linearised dynamics, see :meth:`MPCTracker._build_condensed`),
+solved by DAQP's dual active-set method to its own precision, hot-started from the previous working set. Measured
+(``tprl bench mpc --solver daqp``, alternated with OSQP under load): 5-13 % faster per solve, the same tracking;
+most of a solve is still the numpy assembly (nominal + Jacobian ~65 us, condensing ~80 us) and DAQP's
+refactorisation of the changed Hessian (~40 us). At full scale its first accelerations differ from OSQP's by
+up to 0.4 m/s^2 -- OSQP's warm-started solves stop at their tolerance there; DAQP's are the exact optimum.
+
 Model: the exact discrete bicycle of :func:`tprl_sumo.planning.vehicle.step` (constant inputs over ``dt``
 move the rear axle on an arc), linearised at each stage about the nominal trajectory (the previous
 solution shifted by one control period, or the reference when there is none). The prediction therefore

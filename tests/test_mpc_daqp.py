@@ -20,7 +20,7 @@ import scipy.sparse as sp
 
 pytest.importorskip("daqp", reason="the 'daqp' package is not installed (MPCConfig(solver='daqp') needs it)")
 
-from test_mpc import (  # noqa: E402  (the helpers of the OSQP tests, same drives)
+from test_mpc import (
     DT,
     FULL,
     SIM_DT,
@@ -34,11 +34,11 @@ from test_mpc import (  # noqa: E402  (the helpers of the OSQP tests, same drive
     lane_keeping,
 )
 
-from tprl_sumo.bench import mpc as mpc_bench  # noqa: E402
-from tprl_sumo.bench.mpc import bench_mpc  # noqa: E402
-from tprl_sumo.planning.mpc import MPCConfig, MPCTracker, reference_from_path  # noqa: E402
-from tprl_sumo.planning.vehicle import rollout, step, wrap_angle  # noqa: E402
-from tprl_sumo.sim.frenet import FrenetFrame  # noqa: E402
+from tprl_sumo.bench import mpc as mpc_bench
+from tprl_sumo.bench.mpc import bench_mpc
+from tprl_sumo.planning.mpc import MPCConfig, MPCTracker, reference_from_path
+from tprl_sumo.planning.vehicle import rollout, step, wrap_angle
+from tprl_sumo.sim.frenet import FrenetFrame
 
 DAQP = MPCConfig(solver="daqp")
 FIRST_INPUT_TOL = 5e-4

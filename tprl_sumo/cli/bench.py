@@ -32,7 +32,6 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
 
 def cmd_bench_mpc(args: argparse.Namespace) -> int:
     from tprl_sumo.bench.mpc import bench_mpc
-
     from tprl_sumo.planning.mpc import MPCConfig
 
     res = bench_mpc(seed=args.seed, config=MPCConfig(solver=args.solver))

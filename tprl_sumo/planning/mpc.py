@@ -44,7 +44,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import ClassVar, overload
+from typing import Any, ClassVar, overload
 
 import numpy as np
 import osqp
@@ -246,7 +246,7 @@ class MPCTracker:
         self._iu0 = NX * (h + 1)  # index of u_0[0] in z
         self._prev: tuple[FloatArray, FloatArray] | None = None  # last predicted states, inputs
         self._fallback_age = 0  # consecutive fallbacks since the last good solve
-        self._qp = None  # DAQP's workspace (solver "daqp"), else None
+        self._qp: Any = None  # DAQP's workspace, a daqp.Model (solver "daqp"), else None
         self._build_common()
         if cfg.solver == "daqp":
             self._build_condensed()
@@ -674,7 +674,7 @@ class MPCTracker:
         Raises ``ValueError`` only for wrong shapes (a programming error); bad numbers give a fallback.
         """
         t_start = time.perf_counter()
-        cfg, prm, h = self.config, self.params, self._h
+        prm, h = self.params, self._h
         x0 = np.array(state, dtype=float).reshape(-1)
         ref = np.array(reference, dtype=float)
         if x0.shape != (NX,):

@@ -111,23 +111,27 @@ class FrenetFrame:
         s0 = self._py[5]
         n = self._n_seg
         segs = self._segs
+        length = self.length
         closed = self.closed
-        centre = bisect.bisect_right(s0, s_hint % self.length if closed else s_hint) - 1
-        centre = min(max(centre, 0), n - 1)
+        centre = bisect.bisect_right(s0, s_hint % length if closed else s_hint) - 1
+        centre = 0 if centre < 0 else (n - 1 if centre > n - 1 else centre)
         # the window centre-3 .. centre+3, in that order; the first strictly closer segment wins (by 1e-15).
         # On a loop, segment k is k mod n and the centre is kept in [0, n) (shifting a window by n visits the
         # same segments in the same order), so k + _PAD indexes the padded list directly.
+        # (Per-step hot path, ~5 calls a step: the window is a slice iterated directly, and the bar a segment
+        # must beat, best_d2 - 1e-15, is kept instead of recomputed: the same comparisons on the same floats.)
         for _ in range(64):
-            best_d2 = math.inf
+            if closed:
+                lo = centre - 3
+                window = segs[lo + _PAD : centre + 4 + _PAD]
+            else:
+                lo = centre - 3 if centre > 3 else 0
+                window = segs[lo : centre + 4]
+            bar = math.inf  # best_d2 - 1e-15 (inf - 1e-15 == inf)
             best_k = 0
             best_t = best_d = 0.0
-            if closed:
-                lo, hi = centre - 3, centre + 4
-            else:
-                lo, hi = max(centre - 3, 0), min(centre + 4, n)
-            off = _PAD if closed else 0
-            for k in range(lo, hi):
-                ax, ay, ux, uy, ln = segs[k + off]
+            k = lo
+            for ax, ay, ux, uy, ln in window:
                 rx = x - ax
                 ry = y - ay
                 t = rx * ux + ry * uy
@@ -138,15 +142,16 @@ class FrenetFrame:
                 ex = rx - t * ux
                 ey = ry - t * uy
                 dist2 = ex * ex + ey * ey
-                if dist2 < best_d2 - 1e-15:
-                    best_d2, best_k, best_t, best_d = dist2, k, t, ux * ry - uy * rx
-            if abs(best_k - centre) < 3 or (not closed and (best_k == 0 or best_k == n - 1)):
+                if dist2 < bar:
+                    bar, best_k, best_t, best_d = dist2 - 1e-15, k, t, ux * ry - uy * rx
+                k += 1
+            if -3 < best_k - centre < 3 or (not closed and (best_k == 0 or best_k == n - 1)):
                 break
             centre = best_k % n if closed else best_k
         j = best_k % n if closed else best_k
         s = s0[j] + best_t
-        if closed and s >= self.length:
-            s -= self.length
+        if closed and s >= length:
+            s -= length
         return s, best_d
 
     def _segment_at(self, s: float) -> tuple[int, float]:

@@ -211,7 +211,9 @@ def test_a_batch_lost_with_its_node_counts_as_a_lost_worker(ray_cluster):
 
 def test_a_worker_no_node_can_take_stops_the_run_with_a_clear_error(ray_cluster, tmp_path, monkeypatch):
     """A node with a worker leaves a cluster without a free CPU: the replacement cannot be placed, and the
-    training stops with RolloutWorkerLost after RESTART_TIMEOUT_S instead of waiting for ever."""
+    training stops with RolloutWorkerLost after RESTART_TIMEOUT_S instead of waiting for ever. Ray takes a moment
+    to see a killed raylet as dead; a replacement it schedules onto the leaving node in that moment dies with it
+    (ActorDiedError): the same stop, with that reason."""
     from tprl_sumo.agents import rollout_workers
     from tprl_sumo.agents.rollout_workers import RolloutWorkerLost
 
@@ -221,14 +223,15 @@ def test_a_worker_no_node_can_take_stops_the_run_with_a_clear_error(ray_cluster,
     def remove_the_other_node() -> None:
         _wait_for(RunDir(out).collectors, timeout=300)  # the workers are up: from now on, wait 10 s at most
         monkeypatch.setattr(rollout_workers, "RESTART_TIMEOUT_S", 10.0)
-        time.sleep(1.0)
+        time.sleep(0.3)  # into the epoch's batch (20,000 steps a worker: ~10 s on an idle core)
         cluster.remove_node(next(iter(cluster.worker_nodes)), allow_graceful=False)  # it has a worker: 1 CPU each
 
     remover = threading.Thread(target=remove_the_other_node)
     remover.start()
     try:
-        with pytest.raises(RolloutWorkerLost, match="could not be restarted: no answer from the Ray actor within 10 s"):
-            train(config(**{"env.variant": "no-skip", "run.steps_per_epoch": 4000, "run.epochs": 1,
+        with pytest.raises(RolloutWorkerLost, match=r"could not be restarted: (no answer from the Ray actor within "
+                                                   r"10 s|Ray actor \(ActorDiedError\))"):
+            train(config(**{"env.variant": "no-skip", "run.steps_per_epoch": 40000, "run.epochs": 1,
                              "run.ray": cluster.address}), out)
     finally:
         remover.join()

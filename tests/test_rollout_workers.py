@@ -158,7 +158,7 @@ def test_a_node_that_leaves_mid_epoch_is_replaced_and_the_metrics_do_not_change(
         head = cluster.head_node.node_id
         victim = next(w for w in workers if w["node"] != head)
         node = next(n for n in cluster.worker_nodes if n.node_id == victim["node"])
-        time.sleep(1.0)  # into the collection
+        time.sleep(0.3)  # into the collection (see the comment on `over`)
         seen.update(worker=victim, removed_at=time.monotonic())
         cluster.remove_node(node, allow_graceful=False)
 

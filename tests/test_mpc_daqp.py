@@ -301,3 +301,53 @@ def test_full_scale_exact_where_osqp_stops_at_its_tolerance() -> None:
         steer = b.steer
         for _ in range(5):
             x = step(x, b.accel, b.steer, SIM_DT, FULL)
+
+
+# ---------------------------------------------------------------- the numba kernels
+
+def test_numba_kernels_match_the_numpy_path() -> None:
+    """The kernels of tprl_sumo.planning._mpc_numba against the numpy version (``_nb = None``), both from the same
+    previous plan along the bench drives: the bounds bit for bit, the QP and the solution to the last bits (the
+    sums of E'E and S [u; 1] run in another order than BLAS's, sin/cos/tan are libm's)."""
+    pytest.importorskip("numba")
+    worst = np.zeros(3)
+    for name in ("lane_change", "curve", "junction_fast"):
+        cfg, path, reference, x = _bench_case(name)
+        a_t, b_t = MPCTracker(P, daqp_of(cfg)), MPCTracker(P, daqp_of(cfg))
+        assert a_t._nb is not None
+        b_t._nb = None
+        every = int(round(cfg.period / SIM_DT))
+        accel = steer = 0.0
+        for i in range(int(round((path.length - 1.0) / x[3] / SIM_DT))):
+            if i % every == 0:
+                meas = x.copy()
+                meas[2] = wrap_angle(meas[2])
+                ref = reference(i * SIM_DT, meas)
+                b_t._prev = None if a_t._prev is None else tuple(s.copy() for s in a_t._prev)
+                a = a_t.solve(meas, ref, steer)
+                hess, grad = a_t._hess.copy(), a_t._grad.copy()
+                b = b_t.solve(meas, ref, steer)
+                assert a.status == b.status == "solved"
+                np.testing.assert_array_equal(a_t._bu, b_t._bu)
+                np.testing.assert_array_equal(a_t._bl, b_t._bl)
+                scale = np.abs(b_t._hess).max()
+                worst = np.maximum(worst, [np.abs(hess - b_t._hess).max() / scale,
+                                           np.abs(grad - b_t._grad).max() / max(1.0, np.abs(b_t._grad).max()),
+                                           max(np.abs(a.inputs - b.inputs).max(), np.abs(a.states - b.states).max())])
+                accel, steer = a.accel, a.steer
+            x = step(x, accel, steer, SIM_DT, P)
+    assert np.all(worst < [1e-12, 1e-12, 1e-10]), worst
+
+
+def test_osqp_default_does_not_import_numba() -> None:
+    """numba (~100 MB, a compile) is loaded by the daqp path only."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import numpy as np; from tprl_sumo.planning.mpc import MPCTracker, MPCConfig; "
+            "from tprl_sumo.planning.vehicle import VehicleParams; "
+            "t = MPCTracker(VehicleParams(), MPCConfig()); "
+            "r = np.zeros((21, 4)); r[:, 0] = np.arange(21) * 0.05; r[:, 3] = 0.5; "
+            "assert t.solve([0, 0, 0, 0.5], r, 0.0).ok; print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

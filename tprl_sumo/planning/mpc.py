@@ -827,9 +827,89 @@ class MPCTracker:
         if flag < 0:  # a bug in this module (the Hessian is positive definite)
             raise AssertionError(f"DAQP set-up of the condensed MPC failed (exitflag {flag})")
         self._qp = model
+        self._build_kernels()
+
+    def _build_kernels(self) -> None:
+        """The numba kernels of the condensed path and their constant arrays (``_nb`` None: numba is not installed,
+        the numpy version :meth:`_solve_condensed_numpy` runs instead)."""
+        try:
+            from tprl_sumo.planning import _mpc_numba as nb
+        except ImportError:  # pragma: no cover - depends on the environment
+            self._nb: Any = None
+            return
+        cfg, prm, h = self.config, self.params, self._h
+        n = NU * h
+        consts = {
+            "dt": cfg.dt, "wheelbase": prm.wheelbase, "half_dt2": float(self._dt_factors[1, 0, 0]),
+            "u_lo_a": self._u_lo[0], "u_lo_d": self._u_lo[1], "u_hi_a": self._u_hi[0], "u_hi_d": self._u_hi[1],
+            "dev_p": cfg.max_nominal_dev[0], "dev_psi": cfg.max_nominal_dev[1], "two_w_rate": 2.0 * self._w_rate,
+            "q_a": self._q_u_col[0, 0], "q_d": self._q_u_col[1, 0], "rate_bound": self._rate_bound,
+            "hi_s": self._box[0], "lo_s": self._box[1], "v_max": prm.max_speed, "shift": cfg.period / cfg.dt,
+            "max_decel": prm.max_decel, "hold": min(cfg.period, cfg.dt),
+        }
+        self._nb_prm = np.array([consts[k] for k in nb.PRM_FIELDS], dtype=float)
+        arr = np.zeros((5 + n, n))
+        arr[:2, :h] = self._sq_pos
+        arr[2:4, :h] = self._sq_psi_v[:, :, 0]
+        arr[4, :h] = self._v_brake
+        arr[5:] = self._h_const
+        self._nb_arr = arr
+        self._nb_E = np.empty((NX * h, n + 1))
+        self._nb_work = np.empty((max(h + 1, 15), h + 8))
+        self._nb_none = (np.zeros((h + 1, NX)), np.zeros((h, NU)))  # stands in for the previous solution
+        self._nb = nb
 
     def _solve_condensed(self, x0: FloatArray, x_rel: FloatArray, ref: FloatArray, prev: float,
                          origin: FloatArray, t_start: float) -> MPCSolution:
+        """One solve of the condensed QP (``MPCConfig.solver == "daqp"``) by the numba kernels of
+        :mod:`tprl_sumo.planning._mpc_numba` (the arithmetic of :meth:`_solve_condensed_numpy`, to the last bits);
+        DAQP's update and solve are called from here."""
+        nb = self._nb
+        if nb is None:
+            return self._solve_condensed_numpy(x0, x_rel, ref, prev, origin, t_start)
+        h = self._h
+        has_prev = self.config.warm_start and self._prev is not None
+        prev_states, prev_inputs = self._prev if has_prev else self._nb_none  # type: ignore[misc]
+        if nb.condensed_qp(x_rel, ref, prev, has_prev, prev_states, prev_inputs, origin, self._nb_prm, self._nb_arr,
+                           self._sens, self._hess_aug, self._hess, self._grad, self._bu, self._bl, self._nb_E,
+                           self._nb_work):
+            return self._fallback(x0, prev, "non-finite condensed QP", t_start)
+        got = self._daqp_solve(x0, prev, t_start)
+        if isinstance(got, MPCSolution):
+            return got
+        u, iters = got
+        states, inputs = np.empty((h + 1, NX)), np.empty((h, NU))
+        nb.condensed_solution(self._sens, u, x0, origin, prev, self._nb_prm, states, inputs)
+        self._prev = (states, inputs)
+        self._fallback_age = 0
+        return MPCSolution(
+            accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states, status="solved",
+            solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters, dt=self.config.dt,
+        )
+
+    def _daqp_solve(self, x0: FloatArray, prev: float, t_start: float) -> MPCSolution | tuple[FloatArray, int]:
+        """DAQP's update and solve of the condensed QP in ``_hess``, ``_grad``, ``_bu``, ``_bl``: ``(u, iterations)``,
+        or the fallback solution when DAQP fails."""
+        model = self._qp
+        try:
+            if self.config.warm_start:
+                flag = model.update(H=self._hess, f=self._grad, bupper=self._bu, blower=self._bl)
+            else:  # no hot start either: an empty working set
+                flag = model.update(H=self._hess, f=self._grad, bupper=self._bu, blower=self._bl, sense=self._sense0)
+            if flag < 0:
+                return self._fallback(x0, prev, f"DAQP update exitflag {flag} ({_daqp_flag(flag)})", t_start)
+            u, _, flag, info = model.solve()
+        except Exception as exc:  # the control loop must never die on a solver error
+            return self._fallback(x0, prev, f"DAQP raised {type(exc).__name__}: {exc}", t_start)
+        iters = int(info["iterations"])
+        if flag < 1:
+            return self._fallback(x0, prev, f"DAQP exitflag {flag} ({_daqp_flag(flag)})", t_start, iters)
+        if not np.logical_and.reduce(np.isfinite(u)):
+            return self._fallback(x0, prev, "DAQP returned non-finite inputs", t_start, iters)
+        return u, iters
+
+    def _solve_condensed_numpy(self, x0: FloatArray, x_rel: FloatArray, ref: FloatArray, prev: float,
+                               origin: FloatArray, t_start: float) -> MPCSolution:
         """One solve of the condensed QP (``MPCConfig.solver == "daqp"``); arguments as :meth:`_assemble`'s plus
         the world state ``x0`` (for the fallback and the solution) and ``t_start``.
 
@@ -838,7 +918,7 @@ class MPCTracker:
         the sparse QP's dynamics rows), the input boxes are DAQP's simple bounds, the first steer-rate bound is
         folded into the box of ``d_0``. DAQP keeps its working set from the previous solve (a hot start).
         """
-        cfg, h = self.config, self._h
+        h = self._h
         n = NU * h
         u_ref, xs_nom, us_nom, _ = self._nominal(x_rel, ref, origin)
         xbar = xs_nom[:h].T
@@ -902,7 +982,7 @@ class MPCTracker:
         np.multiply(self._sq_psi_v, sens[2:, 1:], out=E[2:])
         E2 = self._E2
         hess_aug = np.matmul(E2.T, E2, out=self._hess_aug)
-        hess = np.add(hess_aug[:n, :n], self._h_const, out=self._hess)
+        np.add(hess_aug[:n, :n], self._h_const, out=self._hess)
         grad = self._grad
         np.multiply(self._q_u_col, u_ref.T, out=grad.reshape(NU, h))
         grad += hess_aug[:n, n]
@@ -910,22 +990,10 @@ class MPCTracker:
         aff += pr.T
         if not math.isfinite(float(np.add.reduce(hess_aug, axis=None))):
             return self._fallback(x0, prev, "non-finite condensed QP", t_start)
-        model = self._qp
-        try:
-            if cfg.warm_start:
-                flag = model.update(H=hess, f=grad, bupper=bu, blower=bl)
-            else:  # no hot start either: an empty working set
-                flag = model.update(H=hess, f=grad, bupper=bu, blower=bl, sense=self._sense0)
-            if flag < 0:
-                return self._fallback(x0, prev, f"DAQP update exitflag {flag} ({_daqp_flag(flag)})", t_start)
-            u, _, flag, info = model.solve()
-        except Exception as exc:  # the control loop must never die on a solver error
-            return self._fallback(x0, prev, f"DAQP raised {type(exc).__name__}: {exc}", t_start)
-        iters = int(info["iterations"])
-        if flag < 1:
-            return self._fallback(x0, prev, f"DAQP exitflag {flag} ({_daqp_flag(flag)})", t_start, iters)
-        if not np.logical_and.reduce(np.isfinite(u)):
-            return self._fallback(x0, prev, "DAQP returned non-finite inputs", t_start, iters)
+        got = self._daqp_solve(x0, prev, t_start)
+        if isinstance(got, MPCSolution):
+            return got
+        u, iters = got
         u_aug = self._u_aug
         u_aug[:n] = u
         states = np.matmul(sens, u_aug).T.copy()  # the prediction of the linearised dynamics, (H+1, 4)

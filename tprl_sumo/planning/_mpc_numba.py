@@ -2,7 +2,8 @@
 
 Imported only by :meth:`tprl_sumo.planning.mpc.MPCTracker._build_condensed` (numba costs ~100 MB of RSS and a
 compile on first use; the OSQP default never imports it). Compiled with ``cache=True`` (machine code kept in
-``__pycache__`` beside this file, or numba's user-wide cache when that is not writable) and without fastmath, so
+``__pycache__`` beside this file, or numba's user-wide cache when that is not writable, or nowhere: see
+:func:`_jit`) and without fastmath, so
 every result is the IEEE result of the loops as written.
 
 The mathematics is that of ``MPCTracker._solve_condensed_numpy`` (the numpy version, kept as the reference):
@@ -18,6 +19,8 @@ Layout of ``prm`` (float64): see :data:`PRM_FIELDS`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numba
 import numpy as np
@@ -35,7 +38,17 @@ PRM_FIELDS = (
 _TWO_PI = 2.0 * math.pi
 
 
-@numba.njit(cache=True)
+def _jit(func: Callable[..., Any]) -> Any:
+    """``numba.njit(cache=True)``, or without the on-disk cache when numba finds no writable place for it (neither
+    ``__pycache__`` beside this file nor its user-wide cache directory: numba then raises at decoration); the
+    kernels are then compiled in every process that uses them (seconds)."""
+    try:
+        return numba.njit(cache=True)(func)
+    except RuntimeError:  # "cannot cache function ...: no locator available for file ..."
+        return numba.njit(func)
+
+
+@_jit
 def _nominal(x_rel, ref, has_prev, prev_states, prev_inputs, origin, prm, u_ref, xs, us):
     """Unwrap ``ref``'s headings in place, the feed-forward ``u_ref`` and the nominal ``xs`` (H+1, 4), ``us``
     (H, 2) (``_nominal`` of the numpy path). Returns True when the nominal is the shifted previous solution."""
@@ -111,7 +124,7 @@ def _nominal(x_rel, ref, has_prev, prev_states, prev_inputs, origin, prm, u_ref,
     return False
 
 
-@numba.njit(cache=True)
+@_jit
 def _jacobian(xs, us, prm, jac, inc):
     """``MPCTracker._jacobian`` for the first H rows of ``xs``: ``jac`` (11, H), ``inc`` (4, H)."""
     h = us.shape[0]
@@ -161,7 +174,7 @@ def _jacobian(xs, us, prm, jac, inc):
         jac[8, k], jac[9, k], jac[10, k] = dth_x * dk_th, dth_y * dk_th, 2.0 * dk_th
 
 
-@numba.njit(cache=True)
+@_jit
 def condensed_qp(x_rel, ref, prev, has_prev, prev_states, prev_inputs, origin, prm, arr, sens, hess_aug, hess,
                  grad, bu, bl, E, work):
     """One solve's condensed QP into the preallocated arrays: ``sens`` (4, H+1, 2H+1) the state sensitivities
@@ -269,7 +282,7 @@ def condensed_qp(x_rel, ref, prev, has_prev, prev_states, prev_inputs, origin, p
     return 0
 
 
-@numba.njit(cache=True)
+@_jit
 def condensed_solution(sens, u, x0, origin, prev, prm, states, inputs):
     """From DAQP's ``u``: the predicted states ``S [u; 1]`` (world coordinates, ``states[0] = x0``, v >= 0) and
     the inputs (H, 2) clipped as ``MPCTracker._accept`` clips them."""

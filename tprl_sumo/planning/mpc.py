@@ -13,11 +13,15 @@ is called directly, without the Python wrapper's per-call bookkeeping.
 
 Alternative solver (``MPCConfig.solver = "daqp"``): the same QP condensed onto the 2H inputs (the states
 eliminated by the forward recursion of the same linearised dynamics, see :meth:`MPCTracker._build_condensed`),
-solved by DAQP's dual active-set method to its own precision, hot-started from the previous working set. Measured
-(``tprl bench mpc --solver daqp``, alternated with OSQP under load): 5-13 % faster per solve, the same tracking;
-most of a solve is still the numpy assembly (nominal + Jacobian ~65 us, condensing ~80 us) and DAQP's
-refactorisation of the changed Hessian (~40 us). At full scale its first accelerations differ from OSQP's by
-up to 0.4 m/s^2 -- OSQP's warm-started solves stop at their tolerance there; DAQP's are the exact optimum.
+solved by DAQP's dual active-set method to its own precision, hot-started from the previous working set. The
+per-solve arithmetic around DAQP runs as numba kernels (:mod:`tprl_sumo.planning._mpc_numba`, imported by this
+path only; without numba the numpy version :meth:`MPCTracker._solve_condensed_numpy` runs). Measured
+(``tools/mpc_solver_split.py``, alternated, under load): median whole call ~105-113 us with the kernels
+(DAQP's update, i.e. its refactorisation of the changed Hessian, ~40 us; its solve ~6 us; the kernels ~27 us),
+~245-370 us with the numpy version, ~275-290 us with OSQP; the first solve of a process costs 0.3-0.8 s with
+numba's on-disk cache (4-7 s compiling without) and numba adds ~110 MB of RSS. At full scale its first
+accelerations differ from OSQP's by up to 0.4 m/s^2 -- OSQP's warm-started solves stop at their tolerance there;
+DAQP's are the exact optimum.
 
 Model: the exact discrete bicycle of :func:`tprl_sumo.planning.vehicle.step` (constant inputs over ``dt``
 move the rear axle on an arc), linearised at each stage about the nominal trajectory (the previous

@@ -69,24 +69,35 @@ def test_solution_fields_and_prediction() -> None:
     assert np.abs(exact[:, :2] - sol.states[:, :2]).max() < 2e-3
 
 
-@pytest.mark.parametrize("name", ["lane_change", "curve", "junction", "junction_fast"])
-def test_first_inputs_agree_with_osqp_along_the_bench_drives(name: str) -> None:
-    """Both trackers get the same calls (the OSQP tracker drives); their first inputs agree to OSQP's tolerance."""
+def _drive(name: str, lead: MPCTracker, follow: MPCTracker, same_plan: bool = False):
+    """Bench case `name` driven closed loop by `lead`; at every solve `follow` gets the same call (with
+    `same_plan`, after taking the lead's previous plan and fallback count: the same nominal). Yields
+    (measured state, lead's solution, follow's solution) per solve."""
     cfg, path, reference, x = _bench_case(name)
-    osqp_t, daqp_t = MPCTracker(P, cfg), MPCTracker(P, daqp_of(cfg))
     every = int(round(cfg.period / SIM_DT))
     accel = steer = 0.0
-    worst = np.zeros(2)
     for i in range(int(round((path.length - 1.0) / x[3] / SIM_DT))):
         if i % every == 0:
             meas = x.copy()
             meas[2] = wrap_angle(meas[2])
             ref = reference(i * SIM_DT, meas)
-            a, b = osqp_t.solve(meas, ref, steer), daqp_t.solve(meas, ref, steer)
-            assert a.ok and b.status == "solved"
-            worst = np.maximum(worst, np.abs(a.inputs[0] - b.inputs[0]))
+            if same_plan:
+                follow._prev = None if lead._prev is None else tuple(a.copy() for a in lead._prev)
+                follow._fallback_age = lead._fallback_age
+            a, b = lead.solve(meas, ref, steer), follow.solve(meas, ref, steer)
+            yield meas, a, b
             accel, steer = a.accel, a.steer
         x = step(x, accel, steer, SIM_DT, P)
+
+
+@pytest.mark.parametrize("name", ["lane_change", "curve", "junction", "junction_fast"])
+def test_first_inputs_agree_with_osqp_along_the_bench_drives(name: str) -> None:
+    """Both trackers get the same calls (the OSQP tracker drives); their first inputs agree to OSQP's tolerance."""
+    cfg = _bench_case(name)[0]
+    worst = np.zeros(2)
+    for _, a, b in _drive(name, MPCTracker(P, cfg), MPCTracker(P, daqp_of(cfg))):
+        assert a.ok and b.status == "solved"
+        worst = np.maximum(worst, np.abs(a.inputs[0] - b.inputs[0]))
     assert np.all(worst < FIRST_INPUT_TOL), f"max |da|, |dsteer| = {worst}"
 
 
@@ -105,36 +116,25 @@ def test_condensed_solution_solves_the_sparse_qp(name: str) -> None:
     """With the same previous plan (so the same nominal), DAQP's states and inputs satisfy the sparse QP's
     dynamics rows exactly (the states are the recursion of the same linearisation), its bounds to DAQP's
     tolerance, and score no worse in its objective than OSQP's own solution."""
-    cfg, path, reference, x = _bench_case(name)
+    cfg = _bench_case(name)[0]
     osqp_t, daqp_t = MPCTracker(P, cfg), MPCTracker(P, daqp_of(cfg))
-    every = int(round(cfg.period / SIM_DT))
-    accel = steer = 0.0
     checked = 0
-    for i in range(int(round((path.length - 1.0) / x[3] / SIM_DT))):
-        if i % every == 0:
-            meas = x.copy()
-            meas[2] = wrap_angle(meas[2])
-            ref = reference(i * SIM_DT, meas)
-            osqp_t._prev = None if daqp_t._prev is None else tuple(a.copy() for a in daqp_t._prev)
-            osqp_t._fallback_age = daqp_t._fallback_age
-            a, b = osqp_t.solve(meas, ref, steer), daqp_t.solve(meas, ref, steer)
-            assert a.ok and b.ok
-            Pm, q, Am, lo, hi = _sparse_qp(osqp_t)
-            rel = b.states.copy()
-            rel[:, :2] -= meas[:2]
-            z_b = np.concatenate([rel.ravel(), b.inputs.ravel()])
-            z_a = np.concatenate([(a.states - np.r_[meas[:2], 0, 0]).ravel(), a.inputs.ravel()])
-            az = Am @ z_b
-            n_dyn = 4 * (H + 1)
-            np.testing.assert_allclose(az[:n_dyn], lo[:n_dyn], rtol=0, atol=1e-9)  # x0 and the dynamics
-            assert np.all(az[n_dyn:] >= lo[n_dyn:] - 1e-6) and np.all(az[n_dyn:] <= hi[n_dyn:] + 1e-6)
-            sym = Pm + sp.triu(Pm, 1).T  # OSQP's P is the upper triangle
-            obj_a = 0.5 * z_a @ (sym @ z_a) + q @ z_a
-            obj_b = 0.5 * z_b @ (sym @ z_b) + q @ z_b
-            assert obj_b <= obj_a + 1e-6 * max(1.0, abs(obj_a)), (obj_b, obj_a)
-            checked += 1
-            accel, steer = b.accel, b.steer
-        x = step(x, accel, steer, SIM_DT, P)
+    for meas, b, a in _drive(name, daqp_t, osqp_t, same_plan=True):  # DAQP drives; a: OSQP's, b: DAQP's
+        assert a.ok and b.ok
+        Pm, q, Am, lo, hi = _sparse_qp(osqp_t)
+        rel = b.states.copy()
+        rel[:, :2] -= meas[:2]
+        z_b = np.concatenate([rel.ravel(), b.inputs.ravel()])
+        z_a = np.concatenate([(a.states - np.r_[meas[:2], 0, 0]).ravel(), a.inputs.ravel()])
+        az = Am @ z_b
+        n_dyn = 4 * (H + 1)
+        np.testing.assert_allclose(az[:n_dyn], lo[:n_dyn], rtol=0, atol=1e-9)  # x0 and the dynamics
+        assert np.all(az[n_dyn:] >= lo[n_dyn:] - 1e-6) and np.all(az[n_dyn:] <= hi[n_dyn:] + 1e-6)
+        sym = Pm + sp.triu(Pm, 1).T  # OSQP's P is the upper triangle
+        obj_a = 0.5 * z_a @ (sym @ z_a) + q @ z_a
+        obj_b = 0.5 * z_b @ (sym @ z_b) + q @ z_b
+        assert obj_b <= obj_a + 1e-6 * max(1.0, abs(obj_a)), (obj_b, obj_a)
+        checked += 1
     assert checked > 50
 
 
@@ -312,30 +312,18 @@ def test_numba_kernels_match_the_numpy_path() -> None:
     pytest.importorskip("numba")
     worst = np.zeros(3)
     for name in ("lane_change", "curve", "junction_fast"):
-        cfg, path, reference, x = _bench_case(name)
+        cfg = _bench_case(name)[0]
         a_t, b_t = MPCTracker(P, daqp_of(cfg)), MPCTracker(P, daqp_of(cfg))
         assert a_t._nb is not None
         b_t._nb = None
-        every = int(round(cfg.period / SIM_DT))
-        accel = steer = 0.0
-        for i in range(int(round((path.length - 1.0) / x[3] / SIM_DT))):
-            if i % every == 0:
-                meas = x.copy()
-                meas[2] = wrap_angle(meas[2])
-                ref = reference(i * SIM_DT, meas)
-                b_t._prev = None if a_t._prev is None else tuple(s.copy() for s in a_t._prev)
-                a = a_t.solve(meas, ref, steer)
-                hess, grad = a_t._hess.copy(), a_t._grad.copy()
-                b = b_t.solve(meas, ref, steer)
-                assert a.status == b.status == "solved"
-                np.testing.assert_array_equal(a_t._bu, b_t._bu)
-                np.testing.assert_array_equal(a_t._bl, b_t._bl)
-                scale = np.abs(b_t._hess).max()
-                worst = np.maximum(worst, [np.abs(hess - b_t._hess).max() / scale,
-                                           np.abs(grad - b_t._grad).max() / max(1.0, np.abs(b_t._grad).max()),
-                                           max(np.abs(a.inputs - b.inputs).max(), np.abs(a.states - b.states).max())])
-                accel, steer = a.accel, a.steer
-            x = step(x, accel, steer, SIM_DT, P)
+        for _, a, b in _drive(name, a_t, b_t, same_plan=True):  # the kernels drive, numpy follows
+            assert a.status == b.status == "solved"
+            np.testing.assert_array_equal(a_t._bu, b_t._bu)
+            np.testing.assert_array_equal(a_t._bl, b_t._bl)
+            scale = np.abs(b_t._hess).max()
+            worst = np.maximum(worst, [np.abs(a_t._hess - b_t._hess).max() / scale,
+                                       np.abs(a_t._grad - b_t._grad).max() / max(1.0, np.abs(b_t._grad).max()),
+                                       max(np.abs(a.inputs - b.inputs).max(), np.abs(a.states - b.states).max())])
     assert np.all(worst < [1e-12, 1e-12, 1e-10]), worst
 
 

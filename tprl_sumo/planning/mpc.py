@@ -750,11 +750,17 @@ class MPCTracker:
         states[:, :2] += origin
         states[0] = x0
         np.maximum(states[:, 3], _ZERO, out=states[:, 3])  # v >= 0 holds to the solver's tolerance; make it exact
+        return self._solved(states, inputs, status, iters, t_start)
+
+    def _solved(self, states: FloatArray, inputs: FloatArray, status: str, iters: int,
+                t_start: float) -> MPCSolution:
+        """Keep a finished solve's ``states`` (world coordinates) and clipped ``inputs`` as the next warm start
+        and return them."""
         self._prev = (states, inputs)
         self._fallback_age = 0
         return MPCSolution(
             accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states, status=status,
-            solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters, dt=cfg.dt,
+            solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters, dt=self.config.dt,
         )
 
     # ------------------------------------------------------------------ condensed QP, solved by DAQP
@@ -823,7 +829,6 @@ class MPCTracker:
         self._bu[self._r_v:], self._bl[self._r_v:] = prm.max_speed, 0.0
         self._box = (float(prm.max_steer), float(-prm.max_steer))
         self._sense0 = np.zeros(m, dtype=np.intc)
-        self._a_rows = a_rows
         model = daqp.Model()
         model.settings = {"iter_limit": cfg.max_iter}
         flag, _ = model.setup(h_const + np.eye(n), np.zeros(n), a_rows, self._bu.copy(), self._bl.copy(),
@@ -884,12 +889,7 @@ class MPCTracker:
         u, iters = got
         states, inputs = np.empty((h + 1, NX)), np.empty((h, NU))
         nb.condensed_solution(self._sens, u, x0, origin, prev, self._nb_prm, states, inputs)
-        self._prev = (states, inputs)
-        self._fallback_age = 0
-        return MPCSolution(
-            accel=float(inputs[0, 0]), steer=float(inputs[0, 1]), inputs=inputs, states=states, status="solved",
-            solve_ms=(time.perf_counter() - t_start) * 1e3, iterations=iters, dt=self.config.dt,
-        )
+        return self._solved(states, inputs, "solved", iters, t_start)
 
     def _daqp_solve(self, x0: FloatArray, prev: float, t_start: float) -> MPCSolution | tuple[FloatArray, int]:
         """DAQP's update and solve of the condensed QP in ``_hess``, ``_grad``, ``_bu``, ``_bl``: ``(u, iterations)``,

@@ -19,7 +19,10 @@ def test_cli_bench_env_json_reports_world_and_env_runs(capsys) -> None:
         assert out[key] > 0, key
     # the floor replays the drive's SUMO writes alone (it checks it reproduced the drive): faster than the drive
     assert out["override_floor_steps_per_s"] > out["sim_steps_per_s"]
-    for key in ("override_floor_us", "sumo_step_us", "driver_us", "mpc_us", "world_rest_us"):
+    # the World alone (the drivers' poses replayed, checked to reproduce the drive): between the two
+    assert out["override_floor_steps_per_s"] > out["world_only_steps_per_s"] > out["sim_steps_per_s"]
+    assert out["world_only_ratio"] > out["ratio"]
+    for key in ("override_floor_us", "world_only_us", "sumo_step_us", "driver_us", "mpc_us", "world_rest_us"):
         assert out["breakdown_us_per_step"][key] > 0, key
     for key in ("sumo_step_us", "world_us", "rules_us", "policy_us", "env_rest_us"):
         assert out["env_breakdown_us_per_step"][key] > 0, key

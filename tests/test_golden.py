@@ -4,9 +4,10 @@ The rule policy drives the oval and the crossroad for 3,000 simulation steps, an
 runs from a fixed seed; the trajectories (every vehicle's pose and speed each step), the driver's commands and
 refusals, and the training's metrics.csv (every column but the timings) must equal the recorded ones in
 tests/golden/ (positions within 1e-6 m). The references were recorded at commit 5a35a30 (the architecture
-step, behaviour-identical to before it) and re-recorded once, for the MPC posed relative to the car (issue 13:
-the same commands, refusals and brakes; positions moved by at most 1.3 mm, docs/performance.md). Re-record only
-for a documented behaviour change:
+step, behaviour-identical to before it) and re-recorded twice: for the MPC posed relative to the car (issue 13:
+the same commands, refusals and brakes; positions moved by at most 1.3 mm) and for DAQP as the MPC's default
+solver (issue 12: the same commands, refusals, lane changes and brakes; positions moved by at most 1.8 mm;
+both in docs/performance.md). Re-record only for a documented behaviour change:
 
     python tests/test_golden.py --record
 """

@@ -31,10 +31,21 @@ from tprl_sumo.sim.frenet import FrenetFrame
 
 P = VehicleParams()
 CFG = MPCConfig()
+OSQP = MPCConfig(solver="osqp")  # the sparse QP's own tests (its assembly, its extension calls, its failures)
 H, DT, SIM_DT = CFG.horizon, CFG.dt, 0.02
 TOL = 1e-9  # constraint slack accepted on the applied inputs (they are clipped, so this is rounding only)
 
 Reference = Callable[[float, np.ndarray], np.ndarray]
+
+
+@pytest.fixture(params=["daqp", "osqp"])
+def solver(request) -> str:
+    """The tracking, constraint and fallback behaviour holds with either QP solver (daqp: the default)."""
+    return request.param
+
+
+def tracker_of(solver: str, **config: float) -> MPCTracker:
+    return MPCTracker(P, MPCConfig(solver=solver, **config))  # type: ignore[arg-type]
 
 
 def closed_loop(tracker: MPCTracker, reference: Reference, x0: np.ndarray, duration: float,
@@ -113,7 +124,7 @@ def test_wrong_shapes_raise() -> None:
 # ---------------------------------------------------------------- model inside the QP
 
 def test_linearisation_matches_finite_differences_of_step() -> None:
-    tracker = MPCTracker(P)
+    tracker = MPCTracker(P, OSQP)
     rng = np.random.default_rng(3)
     xs = np.column_stack([rng.normal(size=(H, 2)), rng.uniform(-4, 4, H), rng.uniform(0.1, 1.0, H)])
     us = np.column_stack([rng.uniform(-0.5, 0.5, H), rng.uniform(-0.5, 0.5, H)])
@@ -228,10 +239,10 @@ def test_frame_rejects_bad_polylines(pts: list, match: str) -> None:
 
 # ---------------------------------------------------------------- closed-loop tracking
 
-def test_tracks_lane_change_from_planned_trajectory() -> None:
+def test_tracks_lane_change_from_planned_trajectory(solver: str) -> None:
     t, traj = mpc_bench.lane_change_trajectory(0.5, 3.0, 0.556)
     path = FrenetFrame(traj[:, :2])
-    run = closed_loop(MPCTracker(P), lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H),
+    run = closed_loop(tracker_of(solver), lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H),
                       traj[0], duration=(path.length - 2.0) / 0.556, path=path)
     assert np.all(run["status"] == "solved")
     assert run["lat"].max() < 0.01
@@ -240,12 +251,12 @@ def test_tracks_lane_change_from_planned_trajectory() -> None:
     assert_constraints(run)
 
 
-def test_tracks_curve_across_heading_wrap() -> None:
+def test_tracks_curve_across_heading_wrap(solver: str) -> None:
     """Radius 2.5 m, 180 deg left from heading pi/2: the heading crosses +-pi mid-curve."""
     path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), math.pi / 2,
                                          [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
     x0 = np.array([*path.pose_at(0.0), 0.556])
-    run = closed_loop(MPCTracker(P), lane_keeping(path, 0.556), x0, duration=(path.length - 1.0) / 0.556,
+    run = closed_loop(tracker_of(solver), lane_keeping(path, 0.556), x0, duration=(path.length - 1.0) / 0.556,
                       path=path)
     assert np.all(run["status"] == "solved")
     assert run["lat"].max() < 0.01
@@ -255,10 +266,10 @@ def test_tracks_curve_across_heading_wrap() -> None:
     assert_constraints(run)
 
 
-def test_tracks_junction_turn_with_faster_control_rate() -> None:
+def test_tracks_junction_turn_with_faster_control_rate(solver: str) -> None:
     """90 deg right turn, radius 1.2 m at 0.278 m/s, solving every 0.04 s (control period != dt)."""
     path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), 0.0, [(0.8, 0.0), (math.pi / 2 * 1.2, -1 / 1.2), (1.0, 0.0)]))
-    tracker = MPCTracker(P, MPCConfig(control_period=0.04))
+    tracker = tracker_of(solver, control_period=0.04)
     run = closed_loop(tracker, lane_keeping(path, 0.278), np.array([*path.pose_at(0.0), 0.278]),
                       duration=(path.length - 0.4) / 0.278, path=path)
     assert np.all(run["status"] == "solved")
@@ -266,11 +277,11 @@ def test_tracks_junction_turn_with_faster_control_rate() -> None:
     assert_constraints(run, period=0.04)
 
 
-def test_slow_control_rate_plays_out_the_sequence() -> None:
+def test_slow_control_rate_plays_out_the_sequence(solver: str) -> None:
     """Solving every 0.3 s (> dt) and applying ``input_at`` between solves still tracks the lane change."""
     t, traj = mpc_bench.lane_change_trajectory(0.5, 3.0, 0.556)
     path = FrenetFrame(traj[:, :2])
-    tracker = MPCTracker(P, MPCConfig(control_period=0.3))
+    tracker = tracker_of(solver, control_period=0.3)
     x, steer, sol, t_sol = traj[0].copy(), 0.0, None, 0.0
     steers, lat = [0.0], []
     for i in range(int((path.length - 2.0) / 0.556 / SIM_DT)):
@@ -288,12 +299,12 @@ def test_slow_control_rate_plays_out_the_sequence() -> None:
     assert x[1] == pytest.approx(0.5, abs=0.005)
 
 
-def test_heading_wrap_reference_given_on_the_other_branch() -> None:
+def test_heading_wrap_reference_given_on_the_other_branch(solver: str) -> None:
     """Driving along -x: state heading near -pi, reference headings near +pi (and vice versa)."""
     line = FrenetFrame([[10.0, 0.0], [-10.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
     ref[:, 2] = math.pi - 1e-3  # +pi branch
-    tracker = MPCTracker(P)
+    tracker = tracker_of(solver)
     sol = tracker.solve([10.0, 0.0, -math.pi + 1e-3, 0.5], ref, 0.0)
     assert sol.ok
     assert abs(sol.steer) < 0.05  # no attempt to turn around by 2 pi
@@ -308,10 +319,10 @@ def test_heading_wrap_reference_given_on_the_other_branch() -> None:
 
 # ---------------------------------------------------------------- constraints under demanding references
 
-def test_constraints_hold_on_lateral_step() -> None:
+def test_constraints_hold_on_lateral_step(solver: str) -> None:
     """Reference jumps a full lane (0.5 m) sideways: steer and steer rate saturate but hold."""
     line = FrenetFrame([[-10.0, 0.5], [50.0, 0.5]])
-    run = closed_loop(MPCTracker(P), lane_keeping(line, 0.556), np.array([0.0, 0.0, 0.0, 0.556]), duration=4.0,
+    run = closed_loop(tracker_of(solver), lane_keeping(line, 0.556), np.array([0.0, 0.0, 0.0, 0.556]), duration=4.0,
                       path=line, prev_steer=0.0)
     assert_constraints(run)
     assert np.max(np.abs(run["u"][:, 1])) == pytest.approx(P.max_steer, abs=1e-6)  # saturated at some point
@@ -319,35 +330,35 @@ def test_constraints_hold_on_lateral_step() -> None:
     assert run["lat"][-1] < 0.005  # and it gets there
 
 
-def test_speed_limits_hold() -> None:
+def test_speed_limits_hold(solver: str) -> None:
     line = FrenetFrame([[-10.0, 0.0], [80.0, 0.0]])
-    fast = closed_loop(MPCTracker(P), lane_keeping(line, 3.0), np.array([0.0, 0.0, 0.0, 0.3]), duration=4.0)
+    fast = closed_loop(tracker_of(solver), lane_keeping(line, 3.0), np.array([0.0, 0.0, 0.0, 0.3]), duration=4.0)
     assert_constraints(fast)
     assert fast["x"][:, 3].max() <= P.max_speed + 1e-6
     assert fast["x"][-1, 3] == pytest.approx(P.max_speed, abs=0.01)
-    stop = closed_loop(MPCTracker(P), lane_keeping(line, 0.0), np.array([0.0, 0.0, 0.0, 0.556]), duration=3.0)
+    stop = closed_loop(tracker_of(solver), lane_keeping(line, 0.0), np.array([0.0, 0.0, 0.0, 0.556]), duration=3.0)
     assert_constraints(stop)
     assert stop["x"][-1, 3] < 0.01
     # handed over above max_speed: still feasible, brakes at the comfortable limit
-    over = closed_loop(MPCTracker(P), lane_keeping(line, 0.5), np.array([0.0, 0.0, 0.0, 1.6]), duration=3.0)
+    over = closed_loop(tracker_of(solver), lane_keeping(line, 0.5), np.array([0.0, 0.0, 0.0, 1.6]), duration=3.0)
     assert np.all(over["status"] == "solved")
     assert over["u"][0, 0] == pytest.approx(-P.max_decel, abs=1e-6)
     assert over["x"][-1, 3] == pytest.approx(0.5, abs=0.01)
 
 
-def test_prev_steer_outside_limits_is_clamped() -> None:
+def test_prev_steer_outside_limits_is_clamped(solver: str) -> None:
     line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
-    sol = MPCTracker(P).solve([0.0, 0.0, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), prev_steer=3.0)
+    sol = tracker_of(solver).solve([0.0, 0.0, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), prev_steer=3.0)
     assert sol.ok
     assert P.max_steer - P.max_steer_rate * DT - TOL <= sol.steer <= P.max_steer + TOL
 
 
 # ---------------------------------------------------------------- fallbacks
 
-def test_non_finite_input_falls_back_without_raising() -> None:
+def test_non_finite_input_falls_back_without_raising(solver: str) -> None:
     line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
-    tracker = MPCTracker(P)
+    tracker = tracker_of(solver)
     sol = tracker.solve([np.nan, 0.0, 0.0, 0.5], ref, 0.1)
     assert not sol.ok and sol.status.startswith("fallback_brake")
     assert sol.accel == -P.max_decel and sol.steer == pytest.approx(0.1)
@@ -369,19 +380,19 @@ def test_non_finite_input_falls_back_without_raising() -> None:
     assert not np.any(np.isfinite(tracker.solve([np.inf, 0, 0, 0], ref, 0.0).states))  # no fake prediction
 
 
-def test_solver_failure_falls_back() -> None:
+def test_osqp_iteration_limit_falls_back() -> None:
     line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
-    sol = MPCTracker(P, MPCConfig(max_iter=1)).solve([0.0, 0.1, 0.0, 0.5], ref, 0.0)
+    sol = MPCTracker(P, MPCConfig(max_iter=1, solver="osqp")).solve([0.0, 0.1, 0.0, 0.5], ref, 0.0)
     assert sol.status.startswith("fallback_brake") and "maximum iterations" in sol.status
     assert sol.accel == -P.max_decel
     assert sol.states.shape == (H + 1, 4) and np.all(np.diff(sol.states[:, 3]) <= 0.0)
 
 
-def test_reset_forgets_previous_plan() -> None:
+def test_reset_forgets_previous_plan(solver: str) -> None:
     line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
     ref = reference_from_path(line, 0.0, 0.5, DT, H)
-    tracker = MPCTracker(P)
+    tracker = tracker_of(solver)
     tracker.solve([0.0, 0.0, 0.0, 0.5], ref, 0.0)
     tracker.reset()
     assert tracker.solve([np.nan, 0.0, 0.0, 0.5], ref, 0.0).status.startswith("fallback_brake")
@@ -399,20 +410,20 @@ FULL = VehicleParams(length=4.5, width=1.8, wheelbase=2.7, rear_overhang=0.9, ma
                      max_accel=2.6, max_decel=4.5, emergency_decel=9.0, max_speed=42.5)
 
 
-def full_scale_config() -> MPCConfig:
+def full_scale_config(solver: str = "osqp") -> MPCConfig:
     """The MPC settings of a 4.5 m car at 28 m/s in 3.5 m lanes (`DriverConfig.for_vehicle`'s scaling)."""
     from tprl_sumo.scaling import Scale, scaled
 
-    return scaled(MPCConfig(), Scale.of(4.5, 3.5, 28.0))
+    return scaled(MPCConfig(solver=solver), Scale.of(4.5, 3.5, 28.0))
 
 
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (350.0, -100.0), (20000.0, 15000.0)])
-def test_solution_does_not_depend_on_where_the_map_puts_the_car(offset: tuple[float, float]) -> None:
+def test_solution_does_not_depend_on_where_the_map_puts_the_car(offset: tuple[float, float], solver: str) -> None:
     """The same manoeuvre anywhere on the map gets the same inputs (the QP is posed relative to the car:
     in world coordinates OSQP's relative tolerance grew with the distance from the map's origin)."""
     def run(dx: float, dy: float) -> np.ndarray:
         path = FrenetFrame(mpc_bench.arc_path((dx, dy), 0.3, [(60.0, 0.0), (200.0, 1 / 150.0)], ds=0.5))
-        tracker = MPCTracker(FULL, full_scale_config())
+        tracker = MPCTracker(FULL, full_scale_config(solver))
         speeds = np.linspace(28.0, 23.0, H + 1)
         return closed_loop(tracker, lambda t, x: reference_from_path(
             path, path.project(x[0], x[1], extend=True)[0], speeds, DT, H), np.array([dx, dy, 0.3, 28.0]), 2.0)["u"]
@@ -421,11 +432,11 @@ def test_solution_does_not_depend_on_where_the_map_puts_the_car(offset: tuple[fl
     np.testing.assert_allclose(run(*offset), run(0.0, 0.0), rtol=0, atol=2e-3)
 
 
-def test_full_scale_car_follows_a_planned_slow_down_in_a_curve() -> None:
+def test_full_scale_car_follows_a_planned_slow_down_in_a_curve(solver: str) -> None:
     """A 4.5 m car at 28 m/s tracks a lane change that slows to 23 m/s in a 150 m curve 360 m from the map's
     origin (soak highway_ring episode 56: the warm-started solve stopped at the tolerance with the car still at
     28 m/s, 18 m ahead of the plan, and it left the road)."""
-    cfg = full_scale_config()
+    cfg = full_scale_config(solver)
     lane = FrenetFrame(mpc_bench.arc_path((330.0, -75.0), 1.0, [(20.0, 0.0), (300.0, 1 / 150.0)], ds=0.5))
     t = np.arange(0.0, 6.01, 0.02)
     v = np.maximum(28.0 - 4.2 * t, 23.0)  # the episode's plan: 28 -> 23 m/s in 1.2 s
@@ -651,18 +662,18 @@ def assert_hands_over_the_reference_qp(tracker: MPCTracker, calls: list) -> None
 
 
 def _bench_case(name: str) -> tuple[MPCConfig, FrenetFrame, Callable[[float, np.ndarray], np.ndarray], np.ndarray]:
-    """The bench's scenarios (`tprl_sumo.bench.mpc`): config, path, reference(t, state), start state."""
+    """The bench's scenarios (`tprl_sumo.bench.mpc`): config (OSQP's), path, reference(t, state), start state."""
     if name == "lane_change":
         t, traj = mpc_bench.lane_change_trajectory(0.5, 3.0, 0.556)
-        return CFG, FrenetFrame(traj[:, :2]), lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H), traj[0]
+        return OSQP, FrenetFrame(traj[:, :2]), lambda tt, x: reference_from_trajectory(t, traj, tt, DT, H), traj[0]
     if name == "curve":
         path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), math.pi / 2,
                                              [(1.0, 0.0), (math.pi * 2.5, 1 / 2.5), (2.0, 0.0)]))
-        speed, cfg = 0.556, CFG
+        speed, cfg = 0.556, OSQP
     else:  # the junction turn, also at the faster control rate (previous plan shifted by a fraction of dt)
         path = FrenetFrame(mpc_bench.arc_path((0.0, 0.0), 0.0, [(1.0, 0.0), (math.pi / 2 * 1.2, -1 / 1.2),
                                                                  (1.5, 0.0)]))
-        speed, cfg = 0.278, (MPCConfig(control_period=0.04) if name == "junction_fast" else CFG)
+        speed, cfg = 0.278, (MPCConfig(control_period=0.04, solver="osqp") if name == "junction_fast" else OSQP)
     return cfg, path, lane_keeping(path, speed), np.array([*path.pose_at(0.0), speed])
 
 

@@ -1,4 +1,6 @@
-"""The condensed MPC QP solved by DAQP (``MPCConfig(solver="daqp")``) against the sparse one solved by OSQP.
+"""The condensed MPC QP solved by DAQP (``MPCConfig(solver="daqp")``, the default) against the sparse one solved
+by OSQP (``solver="osqp"``). The behaviour both must show (tracking, constraints, fallbacks on bad numbers) is
+tested for each solver in test_mpc.py; here: that they solve the same QP, and DAQP's own failure paths.
 
 Tolerances: OSQP stops at eps_abs = eps_rel = 1e-4 on its residuals, DAQP solves the same QP to its active-set
 precision (~1e-6 on the constraints, the optimum otherwise exact). The input block of the Hessian has curvature
@@ -24,14 +26,10 @@ from test_mpc import (
     DT,
     FULL,
     SIM_DT,
-    TOL,
     H,
     P,
     _bench_case,
-    assert_constraints,
-    closed_loop,
     full_scale_config,
-    lane_keeping,
 )
 
 from tprl_sumo.bench import mpc as mpc_bench
@@ -51,7 +49,7 @@ def daqp_of(cfg: MPCConfig) -> MPCConfig:
 def test_solver_is_validated() -> None:
     with pytest.raises(ValueError, match="solver"):
         MPCConfig(solver="qpoases")
-    assert "solver" in MPCConfig.UNSCALED and MPCConfig().solver == "osqp"
+    assert "solver" in MPCConfig.UNSCALED and MPCConfig().solver == "daqp"
 
 
 def test_solution_fields_and_prediction() -> None:
@@ -148,72 +146,7 @@ def test_closed_loop_tracking_no_worse_than_osqp() -> None:
         assert sc["lateral_rms_m"] <= ref["scenarios"][name]["lateral_rms_m"] * 1.01 + 1e-6, name  # type: ignore[index]
 
 
-def test_constraints_hold_on_lateral_step() -> None:
-    """The reference jumps a lane sideways: steer and steer rate saturate (the active-set solver iterates)."""
-    line = FrenetFrame([[-10.0, 0.5], [50.0, 0.5]])
-    tracker = MPCTracker(P, DAQP)
-    run = closed_loop(tracker, lane_keeping(line, 0.556), np.array([0.0, 0.0, 0.0, 0.556]), duration=4.0,
-                      path=line, prev_steer=0.0)
-    assert np.all(run["status"] == "solved")
-    assert_constraints(run)
-    assert np.max(np.abs(run["u"][:, 1])) == pytest.approx(P.max_steer, abs=1e-6)
-    assert np.max(np.abs(run["u"][:, 1] - run["prev"])) == pytest.approx(P.max_steer_rate * DT, abs=1e-6)
-    assert run["lat"][-1] < 0.005
-
-
-def test_speed_limits_hold() -> None:
-    line = FrenetFrame([[-10.0, 0.0], [80.0, 0.0]])
-    fast = closed_loop(MPCTracker(P, DAQP), lane_keeping(line, 3.0), np.array([0.0, 0.0, 0.0, 0.3]), duration=4.0)
-    assert_constraints(fast)
-    assert fast["x"][:, 3].max() <= P.max_speed + 1e-6
-    assert fast["x"][-1, 3] == pytest.approx(P.max_speed, abs=0.01)
-    stop = closed_loop(MPCTracker(P, DAQP), lane_keeping(line, 0.0), np.array([0.0, 0.0, 0.0, 0.556]), duration=3.0)
-    assert_constraints(stop)
-    assert stop["x"][-1, 3] < 0.01
-    # handed over above max_speed: still feasible, brakes at the comfortable limit
-    over = closed_loop(MPCTracker(P, DAQP), lane_keeping(line, 0.5), np.array([0.0, 0.0, 0.0, 1.6]), duration=3.0)
-    assert np.all(over["status"] == "solved")
-    assert over["u"][0, 0] == pytest.approx(-P.max_decel, abs=1e-6)
-    assert over["x"][-1, 3] == pytest.approx(0.5, abs=0.01)
-
-
-def test_prev_steer_outside_limits_is_clamped() -> None:
-    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
-    sol = MPCTracker(P, DAQP).solve([0.0, 0.0, 0.0, 0.5], reference_from_path(line, 0.0, 0.5, DT, H), prev_steer=3.0)
-    assert sol.ok
-    assert P.max_steer - P.max_steer_rate * DT - TOL <= sol.steer <= P.max_steer + TOL
-
-
-@pytest.mark.parametrize("offset", [(350.0, -100.0), (20000.0, 15000.0)])
-def test_solution_does_not_depend_on_where_the_map_puts_the_car(offset: tuple[float, float]) -> None:
-    """As the OSQP test of the same name: the condensed QP is posed relative to the car too."""
-    def run(dx: float, dy: float) -> np.ndarray:
-        path = FrenetFrame(mpc_bench.arc_path((dx, dy), 0.3, [(60.0, 0.0), (200.0, 1 / 150.0)], ds=0.5))
-        tracker = MPCTracker(FULL, daqp_of(full_scale_config()))
-        speeds = np.linspace(28.0, 23.0, H + 1)
-        return closed_loop(tracker, lambda t, x: reference_from_path(
-            path, path.project(x[0], x[1], extend=True)[0], speeds, DT, H), np.array([dx, dy, 0.3, 28.0]), 2.0)["u"]
-
-    np.testing.assert_allclose(run(*offset), run(0.0, 0.0), rtol=0, atol=2e-3)
-
-
 # ---------------------------------------------------------------- bad numbers, solver failures
-
-def test_non_finite_input_falls_back_without_raising() -> None:
-    line = FrenetFrame([[-10.0, 0.0], [50.0, 0.0]])
-    ref = reference_from_path(line, 0.0, 0.5, DT, H)
-    tracker = MPCTracker(P, DAQP)
-    sol = tracker.solve([np.nan, 0.0, 0.0, 0.5], ref, 0.1)
-    assert not sol.ok and sol.status.startswith("fallback_brake")
-    good = tracker.solve([0.0, 0.0, 0.0, 0.5], ref, 0.0)
-    assert good.ok
-    bad_ref = ref.copy()
-    bad_ref[4, 1] = np.inf
-    bad = tracker.solve([0.05, 0.0, 0.0, 0.5], bad_ref, good.steer)
-    assert bad.status.startswith("fallback_shifted")
-    np.testing.assert_allclose(bad.inputs[:-1], good.inputs[1:], atol=1e-9)
-    assert tracker.solve([0.05, 0.0, 0.0, 0.5], ref, bad.steer).ok  # recovers
-
 
 def test_iteration_limit_falls_back() -> None:
     """A solve that needs active constraints (steer saturated) cannot finish in one active-set iteration."""
@@ -260,7 +193,7 @@ def test_warm_start_off_solves_the_same() -> None:
     cfg, path, reference, x = _bench_case("curve")
     a_t = MPCTracker(P, DAQP)
     b_t = MPCTracker(P, dataclasses.replace(DAQP, warm_start=False))
-    c_t = MPCTracker(P, dataclasses.replace(MPCConfig(), warm_start=False))
+    c_t = MPCTracker(P, dataclasses.replace(cfg, warm_start=False))  # OSQP
     steer = 0.0
     for i in range(40):
         meas = x.copy()
@@ -327,14 +260,14 @@ def test_numba_kernels_match_the_numpy_path() -> None:
     assert np.all(worst < [1e-12, 1e-12, 1e-10]), worst
 
 
-def test_osqp_default_does_not_import_numba() -> None:
+def test_the_osqp_path_does_not_import_numba() -> None:
     """numba (~100 MB, a compile) is loaded by the daqp path only."""
     import subprocess
     import sys
 
     code = ("import sys; import numpy as np; from tprl_sumo.planning.mpc import MPCTracker, MPCConfig; "
             "from tprl_sumo.planning.vehicle import VehicleParams; "
-            "t = MPCTracker(VehicleParams(), MPCConfig()); "
+            "t = MPCTracker(VehicleParams(), MPCConfig(solver='osqp')); "
             "r = np.zeros((21, 4)); r[:, 0] = np.arange(21) * 0.05; r[:, 3] = 0.5; "
             "assert t.solve([0, 0, 0, 0.5], r, 0.0).ok; print('numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -1,10 +1,10 @@
-"""`tprl bench env`'s World run with every MPC on another QP solver (the default stays OSQP).
+"""`tprl bench env`'s World run with every MPC on the given QP solver (the default is DAQP).
 
     python tools/bench_env_solver.py osqp|daqp [STEPS]
 
 Makes `MPCConfig()` default to the given solver in this process (every driver the bench builds then uses it)
-and prints the bench's steps/s, ratio, per-step breakdown and RSS. For comparing solvers on the full stack
-before one of them becomes the default; alternate the two in one run.
+and prints the bench's steps/s, ratio, per-step breakdown and RSS: the two solvers
+side by side on the full stack; alternate the two in one run.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from tprl_sumo.planning import mpc
 
 
 def main() -> None:
-    solver = sys.argv[1] if len(sys.argv) > 1 else "osqp"
+    solver = sys.argv[1] if len(sys.argv) > 1 else "daqp"
     steps = int(sys.argv[2]) if len(sys.argv) > 2 else 20000
     names = [f.name for f in dataclasses.fields(mpc.MPCConfig)]
     defaults = list(mpc.MPCConfig.__init__.__defaults__ or ())

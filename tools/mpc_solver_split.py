@@ -55,7 +55,7 @@ class _Timed:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--solver", choices=("osqp", "daqp"), default="osqp")
+    ap.add_argument("--solver", choices=("osqp", "daqp"), default="daqp")
     args = ap.parse_args()
     init = mpc.MPCTracker.__init__
 

@@ -7,7 +7,9 @@ Each repeat measures, one simulation after the other (libsumo runs one per proce
    split into SUMO's step, the driver (of which planning and MPC) and the rest of the World; then, untimed,
    the same drive again with SUMO's writes recorded (moveToXY, setPreviousSpeed, setRoute), and those writes
    replayed from the same start with nothing but `simulationStep` in between: the *override floor*, what SUMO
-   itself costs per step with the egos overridden, whatever Python drives them;
+   itself costs per step with the egos overridden, whatever Python drives them; and the drivers' poses handed
+   back to `World.step` from the same start by drivers that cost nothing: the *World alone* (`world_only_*`),
+   what the stack costs without its drivers;
 3. the same rule-policy drive through the env that training and evaluation use: a `TPRLParallelEnv`, variant
    `no-skip`, the rule policy choosing every step's action as `tprl evaluate rule` does; on top of the World
    this adds the rule book (labels + LTL monitors + rewards), observations and infos.
@@ -80,9 +82,10 @@ def _world_run(scenario: Scenario, steps: int) -> tuple[float, float, dict[str, 
         mpc_n = sum(len(d.mpc_ms) for d in drivers.values())
         mpc_s = sum(sum(d.mpc_ms) for d in drivers.values()) / 1e3
         driver_s = sum(c.total for c in ctl.values())
-        floor = _override_floor(world, egos, steps)
+        floor, world_only = _replays(world, egos, steps)
         parts = {
             "override_floor_us": 1e6 / floor,
+            "world_only_us": 1e6 / world_only,
             "sumo_step_us": sumo_step.total / steps * 1e6,
             "driver_us": driver_s / steps * 1e6,
             "planner_us": plan_s / steps * 1e6,
@@ -101,13 +104,34 @@ def _world_run(scenario: Scenario, steps: int) -> tuple[float, float, dict[str, 
 _OVERRIDE_WRITES = ("moveToXY", "setPreviousSpeed", "setRoute")
 
 
-def _override_floor(world: World, egos: list[str], steps: int) -> float:
-    """SUMO's steps/s with the egos overridden and no Python stack: the World's rule-policy drive of `steps`
-    steps run again (untimed) with its SUMO writes recorded, then those writes replayed from the same start
-    (the same seed and departures: SUMO is deterministic), each step's writes then `simulationStep`."""
+class _PoseReplay:
+    """A driver that costs nothing: it hands the World, step by step, the poses a recorded drive's drivers
+    returned (the ego was attached by that drive's driver; SUMO's control of it is already off)."""
+
+    def __init__(self, poses: list) -> None:
+        self._poses = iter(poses)
+
+    def control(self, world: World, vid: str):
+        return next(self._poses)
+
+
+def _replays(world: World, egos: list[str], steps: int) -> tuple[float, float]:
+    """The override floor and the World without its drivers' cost [steps/s], from the World's rule-policy drive
+    of `steps` steps run again (untimed) with its SUMO writes and its drivers' poses recorded:
+
+    - the floor: those SUMO writes replayed from the same start (the same seed and departures: SUMO is
+      deterministic), each step's writes then `simulationStep`, nothing else -- what SUMO itself costs per step
+      with the egos overridden, whatever Python drives them;
+    - the World alone: `World.step` from the same start with drivers that return the recorded poses -- all but
+      the drivers (SUMO, the World's reads, placements and collision checks), what the stack costs with a
+      driver that costs nothing.
+
+    Both are checked to reproduce the drive (every vehicle's final position), else they would time another
+    drive than the World's."""
     tv = world.traci.vehicle
     originals = {name: getattr(tv, name) for name in _OVERRIDE_WRITES}
     calls: list[list[tuple[Any, tuple]]] = []
+    poses: dict[str, list] = {vid: [] for vid in egos}
 
     def recording(fn):
         def call(*args):
@@ -115,8 +139,18 @@ def _override_floor(world: World, egos: list[str], steps: int) -> float:
             return fn(*args)
         return call
 
-    world.drivers.update({vid: PlannerDriver(policy=RulePolicy()) for vid in egos})
-    world.reset_until_departed()
+    def restart() -> None:
+        world.drivers.update({vid: PlannerDriver(policy=RulePolicy()) for vid in egos})
+        world.reset_until_departed()
+
+    restart()
+    drivers = dict(world.drivers)
+    for vid, d in drivers.items():
+        def control(w, v, _fn=d.control, _out=poses[vid]):
+            pose = _fn(w, v)
+            _out.append(pose)
+            return pose
+        d.control = control  # type: ignore[method-assign]
     for name, fn in originals.items():
         setattr(tv, name, recording(fn))
     try:
@@ -127,8 +161,14 @@ def _override_floor(world: World, egos: list[str], steps: int) -> float:
         for name, fn in originals.items():
             setattr(tv, name, fn)
     driven = {vid: tv.getPosition(vid) for vid in tv.getIDList()}
-    world.drivers.update({vid: PlannerDriver(policy=RulePolicy()) for vid in egos})
-    world.reset_until_departed()
+
+    def check(what: str) -> None:
+        replayed = {vid: tv.getPosition(vid) for vid in tv.getIDList()}
+        if replayed != driven:
+            raise RuntimeError(f"bench env: {what} did not reproduce the drive ({driven} driven, {replayed} "
+                               "replayed)")
+
+    restart()
     sumo_step = world.session.traci.simulationStep
     t0 = time.perf_counter()
     for writes in calls:
@@ -136,11 +176,16 @@ def _override_floor(world: World, egos: list[str], steps: int) -> float:
             fn(*args)
         sumo_step()
     floor = steps / (time.perf_counter() - t0)
-    replayed = {vid: tv.getPosition(vid) for vid in tv.getIDList()}
-    if replayed != driven:  # the floor would then time another drive than the World's
-        raise RuntimeError(f"bench env: the replayed SUMO writes did not reproduce the drive ({driven} driven, "
-                           f"{replayed} replayed)")
-    return floor
+    check("the replayed SUMO writes")
+
+    restart()  # (the World calls each driver in the steps its ego is present: the same steps as recorded)
+    world.drivers.update({vid: _PoseReplay(p) for vid, p in poses.items()})  # type: ignore[misc]
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        world.step()
+    world_only = steps / (time.perf_counter() - t0)
+    check("the World with the recorded poses")
+    return floor, world_only
 
 
 def _env_run(scenario: Scenario, steps: int) -> tuple[float, dict[str, Any]]:
@@ -264,6 +309,8 @@ def bench_env(scenario: Scenario, steps: int = 20000, repeats: int = 3) -> dict[
         "ratio": round(f / b, 4),
         "override_floor_steps_per_s": round(1e6 / med["override_floor_us"], 1),
         "ratio_to_floor": round(f * med["override_floor_us"] / 1e6, 4),
+        "world_only_steps_per_s": round(1e6 / med["world_only_us"], 1),
+        "world_only_ratio": round(1e6 / med["world_only_us"] / b, 4),
         "per_step_us": round(1e6 / f, 2),
         "breakdown_us_per_step": med,
         "full_runs": [round(x, 1) for x in full],

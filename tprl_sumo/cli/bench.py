@@ -146,8 +146,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     be.set_defaults(func=cmd_bench_env)
     bm = bench_sub.add_parser("mpc", help="MPC solve time and tracking error (lane change, curve, junction turn)")
     bm.add_argument("--seed", type=seed, default=0)
-    bm.add_argument("--solver", choices=("osqp", "daqp"), default="osqp",
-                    help="MPCConfig.solver: the sparse QP by OSQP (default) or the condensed QP by DAQP")
+    bm.add_argument("--solver", choices=("osqp", "daqp"), default="daqp",
+                    help="MPCConfig.solver: the condensed QP by DAQP (default) or the sparse QP by OSQP")
     bm.add_argument("--verbose", action="store_true", help="include the per-scenario breakdown")
     bm.add_argument("--json", action="store_true")
     bm.set_defaults(func=cmd_bench_mpc)

@@ -1,8 +1,23 @@
-"""Linear time-varying MPC tracking a reference with the kinematic bicycle, solved by OSQP.
+"""Linear time-varying MPC tracking a reference with the kinematic bicycle: one QP per control period, solved by
+DAQP on the condensed QP (the default) or by OSQP on the sparse one (``MPCConfig.solver``).
 
 Why this shape: the tracker runs inside RL training at every control period, so nothing may be rebuilt per
-call. The QP (states and inputs over the horizon, sparse) is set up once with a fixed sparsity pattern; each
-:meth:`MPCTracker.solve` only recomputes the numbers -- the bicycle's discrete Jacobians along a nominal
+call.
+
+DAQP (``solver = "daqp"``, the default): the QP condensed onto the 2H inputs (the states eliminated by the
+forward recursion of the same linearised dynamics, see :meth:`MPCTracker._build_condensed`), solved by DAQP's
+dual active-set method to its own precision, hot-started from the previous working set. The per-solve
+arithmetic around DAQP runs as numba kernels (:mod:`tprl_sumo.planning._mpc_numba`, imported by this path only;
+without numba the numpy version :meth:`MPCTracker._solve_condensed_numpy` runs). Measured
+(``tools/mpc_solver_split.py``, alternated, idle): median whole call ~110-116 us (DAQP's update, i.e. its
+refactorisation of the changed Hessian, ~40 us; its solve ~6 us; the kernels ~27 us) against ~275-284 us with
+OSQP; the first solve of a process costs 0.2-0.8 s with numba's on-disk cache (4-7 s compiling without) and
+numba adds ~110 MB of RSS. It is the default because it is exact where OSQP stops at its tolerance (at full
+scale OSQP's first accelerations differ from the optimum by up to 0.4 m/s^2) and 2.5x cheaper
+(docs/performance.md, "Issue 12, the DAQP path the default").
+
+OSQP (``solver = "osqp"``): the QP over states and inputs, sparse, set up once with a fixed sparsity pattern;
+each :meth:`MPCTracker.solve` only recomputes the numbers -- the bicycle's discrete Jacobians along a nominal
 trajectory, the cost's rotation into the reference frame, the bounds -- writes them into OSQP's CSC data
 through a precomputed index map and calls ``update`` + ``solve`` warm-started from the shifted previous
 solution. The per-call numbers are computed with few, stacked numpy operations (a call on a 20-element
@@ -10,18 +25,6 @@ array costs about as much as its arithmetic, so the count of calls is the cost),
 floating-point operations in the same order as the plain per-entry formulas (the QP is bit-for-bit the
 one they give; ``tests/test_mpc.py`` checks that against a reference build), and OSQP's extension object
 is called directly, without the Python wrapper's per-call bookkeeping.
-
-Alternative solver (``MPCConfig.solver = "daqp"``): the same QP condensed onto the 2H inputs (the states
-eliminated by the forward recursion of the same linearised dynamics, see :meth:`MPCTracker._build_condensed`),
-solved by DAQP's dual active-set method to its own precision, hot-started from the previous working set. The
-per-solve arithmetic around DAQP runs as numba kernels (:mod:`tprl_sumo.planning._mpc_numba`, imported by this
-path only; without numba the numpy version :meth:`MPCTracker._solve_condensed_numpy` runs). Measured
-(``tools/mpc_solver_split.py``, alternated, under load): median whole call ~105-113 us with the kernels
-(DAQP's update, i.e. its refactorisation of the changed Hessian, ~40 us; its solve ~6 us; the kernels ~27 us),
-~245-370 us with the numpy version, ~275-290 us with OSQP; the first solve of a process costs 0.3-0.8 s with
-numba's on-disk cache (4-7 s compiling without) and numba adds ~110 MB of RSS. At full scale its first
-accelerations differ from OSQP's by up to 0.4 m/s^2 -- OSQP's warm-started solves stop at their tolerance there;
-DAQP's are the exact optimum.
 
 Model: the exact discrete bicycle of :func:`tprl_sumo.planning.vehicle.step` (constant inputs over ``dt``
 move the rear axle on an arc), linearised at each stage about the nominal trajectory (the previous
@@ -137,10 +140,10 @@ class MPCConfig:
     max_nominal_dev: tuple[float, float] = (0.3, 0.5)
     """Largest (position [m], heading [rad]) gap between the state and the shifted previous solution for the
     latter to be the linearisation point; otherwise the reference is used."""
-    solver: str = "osqp"
-    """QP solver: ``"osqp"`` (the sparse QP over states and inputs, the default) or ``"daqp"`` (the condensed
-    QP over the inputs alone -- states eliminated through the same linearised dynamics -- solved by DAQP's dual
-    active-set method; needs the ``daqp`` package). ``eps_abs``, ``eps_rel``, ``polish``,
+    solver: str = "daqp"
+    """QP solver: ``"daqp"`` (the default: the condensed QP over the inputs alone -- states eliminated through
+    the same linearised dynamics -- solved by DAQP's dual active-set method) or ``"osqp"`` (the sparse QP over
+    states and inputs). ``eps_abs``, ``eps_rel``, ``polish``,
     ``check_termination`` and ``time_limit`` are OSQP's; DAQP takes ``max_iter`` as its iteration cap (active-set
     iterations) and solves to its own tolerances (~1e-6 on the constraints, the optimum exactly otherwise)."""
 

@@ -111,6 +111,9 @@ class _PoseReplay:
     def __init__(self, poses: list) -> None:
         self._poses = iter(poses)
 
+    def attach(self, world: World, vid: str) -> None:  # (an ego departing in the replay, as in the drive)
+        world.take_control(vid)
+
     def control(self, world: World, vid: str):
         return next(self._poses)
 

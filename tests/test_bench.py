@@ -34,3 +34,29 @@ def test_light_benchmarks_load_neither_torch_nor_sumo() -> None:
             "print(sorted(m for m in ('torch', 'torchrl', 'libsumo') if m in sys.modules))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert res.stdout.strip() == "[]"
+
+
+def test_bare_sumo_keeps_the_looping_vehicles_on_the_net() -> None:
+    """Without the World sliding their 3-edge route windows, the oval's vehicles leave the net within ~5,000
+    steps; the bare SUMO run gives them the laps of the run first (and SUMO its control of the egos back), so
+    its figure is SUMO driving the scenario, not an empty network."""
+    from tprl_sumo import scenario
+    from tprl_sumo.bench.sim import bare_sumo_steps_per_s
+    from tprl_sumo.planning.driver import PlannerDriver
+    from tprl_sumo.sim.world import World
+
+    sc = scenario.load("oval_train")
+    world = World(sc, {v.id: PlannerDriver() for v in sc.egos})
+    try:
+        world.reset_until_departed()
+        ids = set(world.traci.vehicle.getIDList())
+        for _ in range(8000):  # the plain steps the bare runs used to time
+            world.session.step()
+        assert set(world.traci.vehicle.getIDList()) < ids
+        world.reset_until_departed()
+        assert bare_sumo_steps_per_s(world, 8000) > 0
+        tv = world.traci.vehicle
+        assert set(tv.getIDList()) == ids
+        assert all(tv.getSpeedMode(e.id) == 31 for e in sc.egos)  # SUMO drives the ego too
+    finally:
+        world.close()

@@ -26,6 +26,7 @@ import statistics
 import time
 from typing import Any
 
+from tprl_sumo.bench.sim import bare_sumo_steps_per_s
 from tprl_sumo.planning.driver import PlannerDriver
 from tprl_sumo.planning.policies import RulePolicy
 from tprl_sumo.scenario import Scenario
@@ -57,10 +58,7 @@ def _world_run(scenario: Scenario, steps: int) -> tuple[float, float, dict[str, 
     world = World(scenario, {vid: PlannerDriver(policy=RulePolicy()) for vid in egos})
     try:
         world.reset_until_departed()
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            world.session.step()
-        bare = steps / (time.perf_counter() - t0)
+        bare = bare_sumo_steps_per_s(world, steps)
 
         drivers = {vid: PlannerDriver(policy=RulePolicy()) for vid in egos}
         world.drivers.update(drivers)

@@ -2,14 +2,70 @@
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from typing import Any
 
 from tprl_sumo.scenario import Scenario
+from tprl_sumo.sim.session import TRACI_ERRORS
 from tprl_sumo.sim.world import World
 
-__all__ = ["bench_sim"]
+__all__ = ["bare_sumo_steps_per_s", "bench_sim"]
+
+#: SUMO's default speed and lane-change modes (a vehicle SUMO drives on its own)
+_SUMO_SPEED_MODE, _SUMO_LANE_CHANGE_MODE = 31, 1621
+#: a looping vehicle's bare-run route covers its desired speed x this over the run (SUMO's own drivers can go a
+#: little faster; the check after the run catches a vehicle that still reached its route's end)
+_SPEED_MARGIN = 2.0
+
+
+def bare_sumo_steps_per_s(world: World, steps: int) -> float:
+    """SUMO's own steps/s on `world`'s scenario from where it stands (every vehicle departed): `steps` calls of
+    `simulationStep`, no Python in between, SUMO driving every vehicle.
+
+    A looping vehicle's SUMO route is a short window of the edges ahead that the World slides along the lap
+    (`World._read`); with no World in the loop the window is never slid, the vehicles leave the net at its end
+    within seconds and SUMO steps an empty network. So first each looping vehicle gets a route of the laps it
+    can drive in `steps` steps, and the egos get SUMO's own control back (their drivers had it off). Checked:
+    every looping vehicle is still on the net at the end, else the figure would not be the scenario's. (Before
+    this, from a30d088 on, the bare runs of `bench sim` and `bench env` stepped a net the oval's two vehicles had
+    left after ~5,000 of their 20,000 steps: 330k-460k steps/s where SUMO driving them runs ~100k.)"""
+    tv = world.traci.vehicle
+    n_laps = {}
+    for vid, st in world.states.items():
+        if st.present and st.spec.loop:
+            lap = st.geometry.frame.length
+            n_laps[vid] = math.ceil(steps * world.step_length * st.spec.desired_speed * _SPEED_MARGIN / lap) + 1
+    pending = dict(n_laps)
+    for _ in range(1000):  # a vehicle on a junction-internal lane takes its new route at the next step
+        for vid in list(pending):
+            st = world.states[vid]
+            route = st.spec.route
+            try:
+                tv.setRoute(vid, [route[(st.lap_pos + k) % len(route)] for k in range(len(route) * pending[vid])])
+                del pending[vid]
+            except TRACI_ERRORS:
+                pass
+        if not pending:
+            break
+        world.step()
+    if pending:
+        raise RuntimeError(f"bench: could not give {sorted(pending)} a route for the bare SUMO run")
+    for vid in world.drivers:
+        if world.states[vid].present:
+            tv.setSpeedMode(vid, _SUMO_SPEED_MODE)
+            tv.setLaneChangeMode(vid, _SUMO_LANE_CHANGE_MODE if world.states[vid].spec.sumo_lane_changes else 0)
+    step = world.session.step
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    rate = steps / (time.perf_counter() - t0)
+    left = set(n_laps) - set(tv.getIDList())  # (a vehicle with a one-way trip may arrive, as in any run)
+    if left:
+        raise RuntimeError(f"bench: looping vehicles {sorted(left)} left the net during the bare SUMO run ({steps} "
+                           "steps): the figure would be of another scenario")
+    return rate
 
 
 def bench_sim(scenario: Scenario, steps: int = 20000, repeats: int = 5) -> dict[str, Any]:
@@ -22,10 +78,7 @@ def bench_sim(scenario: Scenario, steps: int = 20000, repeats: int = 5) -> dict[
     try:
         for _ in range(repeats):
             world.reset_until_departed()
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                world.session.step()
-            bare.append(steps / (time.perf_counter() - t0))
+            bare.append(bare_sumo_steps_per_s(world, steps))
             world.reset_until_departed()
             t0 = time.perf_counter()
             for _ in range(steps):

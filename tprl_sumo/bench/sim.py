@@ -37,21 +37,21 @@ def bare_sumo_steps_per_s(world: World, steps: int) -> float:
         if st.present and st.spec.loop:
             lap = st.geometry.frame.length
             n_laps[vid] = math.ceil(steps * world.step_length * st.spec.desired_speed * _SPEED_MARGIN / lap) + 1
-    pending = dict(n_laps)
-    for _ in range(1000):  # a vehicle on a junction-internal lane takes its new route at the next step
-        for vid in list(pending):
+    failed: list[str] = []
+    for _ in range(1000):  # SUMO refuses a new route on some junction-internal lanes: try again a step later
+        failed = []
+        for vid, laps in n_laps.items():
             st = world.states[vid]
             route = st.spec.route
             try:
-                tv.setRoute(vid, [route[(st.lap_pos + k) % len(route)] for k in range(len(route) * pending[vid])])
-                del pending[vid]
+                tv.setRoute(vid, [route[(st.lap_pos + k) % len(route)] for k in range(len(route) * laps)])
             except TRACI_ERRORS:
-                pass
-        if not pending:
+                failed.append(vid)
+        if not failed:
             break
-        world.step()
-    if pending:
-        raise RuntimeError(f"bench: could not give {sorted(pending)} a route for the bare SUMO run")
+        world.step()  # (which may slide the windows of those given their laps: all get them again)
+    if failed:
+        raise RuntimeError(f"bench: could not give {sorted(failed)} a route for the bare SUMO run")
     for vid in world.drivers:
         if world.states[vid].present:
             tv.setSpeedMode(vid, _SUMO_SPEED_MODE)

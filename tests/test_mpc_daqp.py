@@ -272,3 +272,12 @@ def test_the_osqp_path_does_not_import_numba() -> None:
             "assert t.solve([0, 0, 0, 0.5], r, 0.0).ok; print('numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_warm_up_solves_a_straight_lane(solver: str) -> None:
+    """`warm_up` (the decision server calls it at start): one solve that must succeed, its wall time back."""
+    from tprl_sumo.planning.mpc import warm_up
+
+    took = warm_up(MPCConfig(solver=solver))
+    assert math.isfinite(took) and took >= 0.0

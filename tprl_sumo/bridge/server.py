@@ -51,6 +51,7 @@ from tprl_sumo.bridge.protocol import (
 from tprl_sumo.envs.core import EnvConfig, observation_scales, observation_si, observation_size
 from tprl_sumo.envs.variants import sim_steps_per_env_step
 from tprl_sumo.errors import UserError
+from tprl_sumo.planning import mpc
 from tprl_sumo.planning.commands import Command, Outcome
 from tprl_sumo.planning.driver import PlannerDriver
 from tprl_sumo.planning.policies import KeepPolicy, RulePolicy
@@ -493,6 +494,7 @@ class DecisionServer:
         warm = Session(scenario, self.make_policy)  # builds the route geometry and corridor caches once, and:
         for vid, labeler in warm.book.labelers.items():  # the label tables (else built at a first frame)
             labeler.tables(warm.world.states[vid].geometry)
+        mpc.warm_up()  # and the MPC's compiled kernels (else loaded at the first frame with an ego: 0.2-0.8 s)
         self.sessions = 0
         self.address: tuple[str, int] | None = None
         self._dispatch: _InThreads | _InProcesses | None = None

@@ -67,6 +67,7 @@ __all__ = [
     "MPCTracker",
     "reference_from_trajectory",
     "reference_from_path",
+    "warm_up",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -1057,6 +1058,23 @@ _DAQP_FLAGS = {
 def _daqp_flag(flag: int) -> str:
     """What a DAQP exit flag means (its documentation's table)."""
     return _DAQP_FLAGS.get(flag, "unknown")
+
+
+def warm_up(config: MPCConfig | None = None) -> float:
+    """Solve one small tracking problem now; returns its wall time [s]. A process's first DAQP solve loads the
+    compiled kernels (0.2-0.8 s from numba's on-disk cache, 4-7 s compiling after an install or an edit): a caller
+    whose first real solve must be fast (the decision server's first reply) pays it here, at start."""
+    tracker = MPCTracker(VehicleParams(), config or MPCConfig())
+    h = tracker.config.horizon
+    ref = np.zeros((h + 1, 4))
+    ref[:, 0] = 0.05 * np.arange(h + 1)
+    ref[:, 3] = 0.5
+    t0 = time.perf_counter()
+    sol = tracker.solve([0.0, 0.0, 0.0, 0.5], ref, 0.0)
+    took = time.perf_counter() - t0
+    if not sol.ok:  # a solver that cannot solve a straight lane fails at start, not at the first frame
+        raise RuntimeError(f"MPC warm-up: the {tracker.config.solver} solve of a straight lane failed ({sol.status})")
+    return took
 
 
 # ---------------------------------------------------------------------- references

@@ -9,12 +9,10 @@ from typing import Any
 
 from tprl_sumo.scenario import Scenario
 from tprl_sumo.sim.session import TRACI_ERRORS
-from tprl_sumo.sim.world import World
+from tprl_sumo.sim.world import SumoDriver, World
 
 __all__ = ["bare_sumo_steps_per_s", "bench_sim"]
 
-#: SUMO's default speed and lane-change modes (a vehicle SUMO drives on its own)
-_SUMO_SPEED_MODE, _SUMO_LANE_CHANGE_MODE = 31, 1621
 #: a looping vehicle's bare-run route covers its desired speed x this over the run (SUMO's own drivers can go a
 #: little faster; the check after the run catches a vehicle that still reached its route's end)
 _SPEED_MARGIN = 2.0
@@ -54,8 +52,7 @@ def bare_sumo_steps_per_s(world: World, steps: int) -> float:
         raise RuntimeError(f"bench: could not give {sorted(failed)} a route for the bare SUMO run")
     for vid in world.drivers:
         if world.states[vid].present:
-            tv.setSpeedMode(vid, _SUMO_SPEED_MODE)
-            tv.setLaneChangeMode(vid, _SUMO_LANE_CHANGE_MODE if world.states[vid].spec.sumo_lane_changes else 0)
+            SumoDriver().attach(world, vid)  # SUMO drives the egos too
     step = world.session.step
     t0 = time.perf_counter()
     for _ in range(steps):

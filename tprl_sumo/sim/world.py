@@ -60,6 +60,7 @@ class SumoDriver:
 
     def attach(self, world: World, vid: str) -> None:
         spec = world.scenario.vehicle(vid)
+        world.traci.vehicle.setSpeedMode(vid, 31)  # SUMO's default: all its checks (an ego's driver had them off)
         # 0b011001010101 = SUMO default (1621); 0 = no lane changes at all (the vehicle keeps its lane)
         world.traci.vehicle.setLaneChangeMode(vid, 1621 if spec.sumo_lane_changes else 0)
 
